@@ -1,0 +1,1 @@
+"""deploy of torchrl_ctfde."""

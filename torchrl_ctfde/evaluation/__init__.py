@@ -1,0 +1,1 @@
+"""evaluation of torchrl_ctfde."""

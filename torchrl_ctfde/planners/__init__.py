@@ -1,0 +1,1 @@
+"""planners of torchrl_ctfde."""

@@ -1,0 +1,1 @@
+"""transforms of torchrl_ctfde."""
