@@ -1,0 +1,475 @@
+"""Tests of UAVPathfindingEnv: specs, IFDS against a brute-force reference, rewards, collisions,
+seeding, hazard redraws, resets, dynamics and bad input."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_ctfde.envs import (
+    PointMassConfig,
+    PointMassDynamics,
+    ScenarioConfig,
+    UAVPathfindingEnv,
+    ifds_velocity,
+)
+from torchrl_ctfde.envs.scenario import sample_goals, sample_hazards, sample_starts
+
+
+# ----------------------------------------------------------------------------- reference IFDS
+def reference_ifds(p, goal, action, obstacles, *, v0=1.0, arrival=0.1, u_max=5.0, decay=8.0,
+                   floor=0.0, eps=1e-6, clip=30.0):
+    """One UAV, Python loops over obstacles, explicit 3x3 matrices (the formulas of the paper).
+
+    ``obstacles`` is a list of ``(centre, rho, velocity)`` for the obstacles that act on the UAV.
+    """
+    p, goal = np.asarray(p, float), np.asarray(goal, float)
+    psi, theta, phi = action
+    d_goal = np.linalg.norm(p - goal)
+    u = -v0 * (p - goal) / max(d_goal, arrival)
+    if not obstacles:
+        ubar = u
+    else:
+        gammas, flows = [], []
+        for centre, rho, vel in obstacles:
+            centre, vel = np.asarray(centre, float), np.asarray(vel, float)
+            r = p - centre
+            d = np.linalg.norm(r)
+            gamma = max(d * d / (rho * rho), 1.0)
+            n = 2 * r / (rho * rho)  # dGamma/dp
+            s = d - rho
+            if s >= 0:
+                s = max(s, floor, eps)
+            else:
+                s = min(s, -eps)
+            shape = math.exp(min(max(1 - 1 / (max(d_goal, eps) * s), -clip), clip))
+            eta, tau = max(shape * psi, 1e-30), max(shape * theta, 1e-30)
+            kappa = np.array([math.cos(phi), math.sin(phi), 0.0])
+            nn = float(n @ n)
+            if d > eps:
+                nh = n / math.sqrt(nn)
+                t = nh * float(nh @ kappa) - kappa
+            else:
+                nh, t = np.zeros(3), -kappa
+            tn = np.linalg.norm(t)
+            M = np.eye(3)
+            if d > eps:
+                M -= np.outer(n, n) / (gamma ** (1 / eta) * nn)
+                if tn > eps:
+                    M += np.outer(t, n) / (gamma ** (1 / tau) * tn * math.sqrt(nn))
+            v_eff = vel * math.exp(-gamma / decay)
+            flows.append(M @ (u - v_eff) + v_eff)
+            gammas.append(gamma)
+        weights = []
+        for c in range(len(obstacles)):
+            w = 1.0
+            gc = max(gammas[c] - 1, eps)
+            for k in range(len(obstacles)):
+                if k != c:
+                    gk = max(gammas[k] - 1, eps)
+                    w *= gk / (gk + gc)
+            weights.append(w)
+        weights = np.array(weights) / sum(weights)
+        ubar = sum(w * f for w, f in zip(weights, flows))
+    speed = np.linalg.norm(ubar)
+    if speed > u_max:
+        ubar = ubar * u_max / speed
+    return ubar
+
+
+def _random_scene(rng, B, n, C):
+    p = rng.uniform(-3, 3, (B, n, 3))
+    goal = rng.uniform(-3, 3, (B, n, 3))
+    action = rng.uniform(0.1, 3.0, (B, n, 3))
+    centres = rng.uniform(-3, 3, (B, n, C, 3))
+    rho = rng.uniform(0.3, 0.9, (B, n, C))
+    mask = rng.uniform(size=(B, n, C)) < 0.7
+    vel = rng.normal(size=(B, n, C, 3)) * (rng.uniform(size=(B, n, C, 1)) < 0.5)
+    return p, goal, action, centres, rho, mask, vel
+
+
+@pytest.mark.parametrize("floor", [0.0, 0.4])
+def test_ifds_matches_bruteforce_reference(floor):
+    rng = np.random.default_rng(0)
+    B, n, C = 6, 4, 7
+    p, goal, action, centres, rho, mask, vel = _random_scene(rng, B, n, C)
+    t = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
+    out = ifds_velocity(t(p), t(goal), t(action), t(centres), t(rho), torch.as_tensor(mask), t(vel),
+                        surface_floor=floor)
+    for b in range(B):
+        for i in range(n):
+            obstacles = [(centres[b, i, c], rho[b, i, c], vel[b, i, c]) for c in range(C) if mask[b, i, c]]
+            ref = reference_ifds(p[b, i], goal[b, i], action[b, i], obstacles, floor=floor)
+            np.testing.assert_allclose(out[b, i].numpy(), ref, rtol=1e-6, atol=1e-8)
+
+
+def test_ifds_float32_close_to_reference():
+    rng = np.random.default_rng(1)
+    p, goal, action, centres, rho, mask, vel = _random_scene(rng, 4, 3, 5)
+    t = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731
+    out = ifds_velocity(t(p), t(goal), t(action), t(centres), t(rho), torch.as_tensor(mask), t(vel))
+    for b in range(4):
+        for i in range(3):
+            obstacles = [(centres[b, i, c], rho[b, i, c], vel[b, i, c]) for c in range(5) if mask[b, i, c]]
+            np.testing.assert_allclose(out[b, i].numpy(), reference_ifds(p[b, i], goal[b, i], action[b, i], obstacles),
+                                       rtol=1e-3, atol=1e-4)
+
+
+def test_ifds_without_obstacles_is_goal_flow():
+    p = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    goal = torch.tensor([[3.0, 4.0, 1.0], [0.05, 0.0, 1.0]])
+    u = ifds_velocity(p, goal, torch.ones(2, 3), torch.zeros(2, 1, 3), torch.ones(2, 1), torch.zeros(2, 1, dtype=torch.bool))
+    torch.testing.assert_close(u[0], torch.tensor([0.6, 0.8, 0.0]))
+    # inside the arrival radius the step lands on the goal: p + u dt = goal
+    torch.testing.assert_close(p[1] + 0.1 * u[1], goal[1])
+
+
+def test_ifds_deflects_around_hazard_ahead():
+    p = torch.tensor([[0.0, 0.0, 2.0]])
+    goal = torch.tensor([[6.0, 0.0, 2.0]])
+    centre = torch.tensor([[[1.2, 0.0, 2.0]]])
+    u = ifds_velocity(p, goal, torch.tensor([[2.0, 2.0, math.pi / 2]]), centre, torch.full((1, 1), 0.7),
+                      torch.ones(1, 1, dtype=torch.bool), surface_floor=0.4)
+    assert u[0, 0] < 0.9  # slowed toward the hazard
+    assert u[0, 1] > 0.05  # phi = pi/2: kappa = +y, passes on the +y side
+
+
+finite = st.floats(-2.0, 2.0, allow_nan=False, width=32)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    p=st.tuples(finite, finite, finite),
+    goal_offset=st.sampled_from([0.0, 1e-7, 1e-3, 0.05, 1.0]),
+    surface=st.sampled_from([-0.7, -0.3, -1e-7, 0.0, 1e-7, 1e-4, 0.2]),
+    coincident=st.booleans(),
+    action=st.tuples(st.floats(0.1, 3.0), st.floats(0.1, 3.0), st.floats(0.1, 3.0)),
+    floor=st.sampled_from([0.0, 0.4]),
+)
+def test_ifds_finite_on_degenerate_geometry(p, goal_offset, surface, coincident, action, floor):
+    """At the goal, on/inside a surface, at an obstacle centre, coincident UAVs: always finite."""
+    p = torch.tensor([p])
+    goal = p + torch.tensor([[goal_offset, 0.0, 0.0]])
+    rho = 0.7
+    # hazard whose surface is at signed distance `surface` from the UAV (|surface| < rho -> inside)
+    direction = torch.tensor([[0.6, 0.0, 0.8]])
+    hazard = p - direction * (rho + surface)
+    uav = p.clone() if coincident else p + torch.tensor([[0.0, 0.4, 0.0]])
+    centres = torch.stack([hazard, uav, p], 1)  # third obstacle sits exactly on the UAV
+    radii = torch.tensor([[rho, 0.4, 0.4]])
+    vel = torch.randn(1, 3, 3)
+    u = ifds_velocity(p, goal, torch.tensor([action]), centres, radii, torch.ones(1, 3, dtype=torch.bool), vel,
+                      surface_floor=floor)
+    assert torch.isfinite(u).all()
+    assert u.norm() <= 5.0 + 1e-4
+
+
+# ----------------------------------------------------------------------------- specs
+@pytest.mark.parametrize("mode", ["ctpde", "ctfde"])
+@pytest.mark.parametrize("dynamics", ["kinematic", "point_mass"])
+@pytest.mark.parametrize("num_envs", [1, 64])
+def test_check_env_specs(mode, dynamics, num_envs):
+    env = UAVPathfindingEnv(num_envs=num_envs, mode=mode, dynamics=dynamics, seed=0)
+    check_env_specs(env)
+
+
+def test_keys_and_shapes():
+    env = UAVPathfindingEnv(num_envs=3, n_uavs=5, n_targets=2, n_hazards=(3, 5), seed=0)
+    td = env.rollout(4)
+    assert td["agents", "observation"].shape == (3, 4, 5, env.observation_dim)
+    assert env.observation_dim == 12 + 4 * 5
+    assert td["next", "agents", "reward"].shape == (3, 4, 5, 1)
+    assert td["next", "agents", "info", "collisions"].shape == (3, 4, 5, 1)
+    assert td["hazards", "position"].shape == (3, 4, 5, 3)
+    assert td["targets", "position"].shape == (3, 4, 2, 3)
+    assert td["next", "done"].shape == (3, 4, 1)
+    for key in ["observation", "position", "velocity", "goal", "start"]:
+        assert torch.isfinite(td["next", "agents", key]).all()
+    assert env.full_action_spec["agents", "action"].space.low.min() == pytest.approx(0.1)
+
+
+# ----------------------------------------------------------------------------- rewards and collisions
+def test_reward_matches_paper_formulas_hand_built():
+    cfg = ScenarioConfig(surface_floor=0.4)
+    env = UAVPathfindingEnv(num_envs=1, n_uavs=3, n_targets=2, n_hazards=(1, 2), scenario=cfg, seed=0)
+    start = torch.tensor([[-4.0, 0.0, 2.0], [-4.0, 0.5, 2.0], [3.8, 2.0, 2.0]])
+    goal = torch.tensor([[4.0, 0.0, 2.0], [4.0, 0.5, 2.0], [4.0, 2.0, 2.0]])
+    # hazard 0.9 ahead of UAV 0 (inside its threat zone 0.7 + 0.4), hazard 2 far away
+    hazards = torch.tensor([[[-3.1, -0.2, 2.0], [0.0, -4.0, 2.0]]])
+    td = env.set_instance(start=start, goal=goal, hazard_position=hazards)
+    action = torch.full((1, 3, 3), 1.0)
+    out = env.step(td.set(("agents", "action"), action))
+    nxt = out["next"]
+    pos = nxt["agents", "position"][0].double()
+    rew = nxt["agents", "reward"][0, :, 0].double()
+    hz = hazards[0].double()
+    expected = []
+    for i in range(3):
+        d_goal = (pos[i] - goal[i]).norm().item()
+        d0 = (start[i] - goal[i]).norm().item()
+        r = -d_goal / d0 + (cfg.r_b if d_goal < cfg.d_com else 0.0)  # eq. (15)
+        for k in range(2):  # eq. (10)
+            d = (pos[i] - hz[k]).norm().item()
+            if d < cfg.rho_ik + cfg.d_thr:
+                r += (d - (cfg.rho_ik + cfg.d_thr)) / cfg.rho_ik - cfg.r_a
+        for j in range(3):  # eq. (11)
+            if j != i:
+                d = (pos[i] - pos[j]).norm().item()
+                if d < cfg.rho_ij + cfg.d_thr:
+                    r += (d - (cfg.rho_ij + cfg.d_thr)) / cfg.rho_ij - cfg.r_a
+        seg = (pos[i] - start[i].double()).norm().item()
+        z = pos[i, 2].item()
+        violated = (seg < cfg.le_min and d_goal >= cfg.d_com) or not (cfg.h_min <= z <= cfg.h_max) or seg > cfg.le_total
+        r += -cfg.r_c if violated else 0.0  # r_con
+        expected.append(r)
+    torch.testing.assert_close(rew, torch.tensor(expected, dtype=torch.float64), rtol=1e-5, atol=1e-5)
+    # UAV 0 is in a hazard's threat zone and UAVs 0/1 in each other's: both penalties present
+    assert expected[0] < -(1 + cfg.r_a)
+    # UAV 2 starts 0.2 from its goal: reached on step one, bonus paid once, then parked at 0
+    assert nxt["agents", "info", "reached"][0, 2, 0]
+    assert rew[2] > cfg.r_b - 1.0  # bonus minus d/d0 = 0.1/0.2
+    out2 = env.step(nxt.set(("agents", "action"), action))
+    assert out2["next", "agents", "reward"][0, 2, 0] == 0
+    torch.testing.assert_close(out2["next", "agents", "position"][0, 2], nxt["agents", "position"][0, 2])
+
+
+def test_constraint_penalty_altitude_and_budget():
+    cfg = ScenarioConfig(le_total=0.15)
+    env = UAVPathfindingEnv(num_envs=1, n_uavs=2, n_targets=1, n_hazards=(0, 1), scenario=cfg, seed=0)
+    start = torch.tensor([[-4.0, -2.0, 0.2], [-4.0, 2.0, 2.0]])  # UAV 0 below h_min
+    goal = torch.tensor([[4.0, -2.0, 0.2], [4.0, 2.0, 2.0]])
+    td = env.set_instance(start=start, goal=goal)
+    a = torch.full((1, 2, 3), 1.0)
+    nxt = env.step(td.set(("agents", "action"), a))["next"]
+    assert nxt["agents", "info", "violation"][0, :, 0].tolist() == [True, False]
+    nxt = env.step(nxt.set(("agents", "action"), a))["next"]  # 0.2 flown > le_total = 0.15
+    assert nxt["agents", "info", "violation"][0, :, 0].tolist() == [True, True]
+    d = (nxt["agents", "position"][0] - goal).norm(dim=-1)
+    d0 = (start - goal).norm(dim=-1)
+    torch.testing.assert_close(nxt["agents", "reward"][0, :, 0], -d / d0 - cfg.r_c)
+
+
+def test_collision_counts_hand_built():
+    """Entering a hazard and touching a neighbour are counted once per contact onset."""
+    env = UAVPathfindingEnv(num_envs=1, n_uavs=3, n_targets=1, n_hazards=(1, 1), seed=0,
+                            scenario=ScenarioConfig(surface_floor=0.0))
+    rho_ik = env.scenario.rho_ik
+    # UAV 0 flies straight into a hazard that is just ahead (low psi: weak repulsion)
+    start = torch.tensor([[-2.0, 0.0, 2.0], [0.0, 3.0, 2.0], [0.0, 3.35, 2.0]])
+    goal = torch.tensor([[4.0, 0.0, 2.0], [0.0, 3.0, 2.0], [0.0, 3.35, 2.0]])
+    hazard = torch.tensor([[[-2.0 + rho_ik + 0.05, 0.0, 2.0]]])
+    td = env.set_instance(start=start, goal=goal, hazard_position=hazard)
+    # UAVs 1 and 2 start 0.35 apart (< 2 rho_u = 0.4): in contact from the start, not an onset
+    assert env._contact_u[0, 1, 2]
+    a = torch.full((1, 3, 3), 0.1)
+    counts, inside = [], []
+    for _ in range(6):
+        td = env.step(td.set(("agents", "action"), a))["next"]
+        counts.append(td["agents", "info", "collisions"][0, :, 0].tolist())
+        p = td["agents", "position"][0, 0]
+        inside.append((p - hazard[0, 0]).norm().item() < rho_ik)
+    assert any(inside)
+    # the brute-force count of onsets for UAV 0
+    onsets = sum(1 for t in range(len(inside)) if inside[t] and (t == 0 or not inside[t - 1]))
+    assert counts[-1][0] == onsets >= 1
+    assert counts[-1][1] == counts[-1][2] == 0  # parked in contact, never re-entered
+
+
+# ----------------------------------------------------------------------------- episodes
+def test_same_seed_same_trajectory_and_different_seed_differs():
+    def run(seed):
+        env = UAVPathfindingEnv(num_envs=4, change_interval=3, seed=seed)
+        torch.manual_seed(123)
+        return env.rollout(20)
+
+    a, b, c = run(7), run(7), run(8)
+    torch.testing.assert_close(a["next", "agents", "position"], b["next", "agents", "position"])
+    torch.testing.assert_close(a["next", "hazards", "position"], b["next", "hazards", "position"])
+    assert not torch.allclose(a["agents", "start"], c["agents", "start"])
+
+
+def test_hazards_redraw_every_interval_and_never_enclose_uavs():
+    env = UAVPathfindingEnv(num_envs=32, n_uavs=8, n_targets=4, change_interval=2, seed=3)
+    td = env.rollout(40, break_when_any_done=False)
+    hp = td["next", "hazards", "position"]
+    changed = (hp[:, 1:] != hp[:, :-1]).any(-1).any(-1).any(0)
+    # positions change exactly on the redraw steps (every 2 steps)
+    assert changed[0::2].all() and not changed[1::2].any()
+    # new hazards: clear of every UAV at the moment they appear
+    mask = td["next", "hazards", "mask"][..., 0]
+    pos = td["next", "agents", "position"]
+    d = (pos.unsqueeze(-2) - hp.unsqueeze(-3)).norm(dim=-1)  # [B, T, n, K]
+    clearance = env.scenario.rho_ik + env.scenario.spawn_margin
+    assert (d[:, 1::2] >= clearance - 1e-5)[mask[:, 1::2].unsqueeze(-2).expand_as(d[:, 1::2])].all()
+    counts = mask.sum(-1)
+    assert counts.min() >= 0 and counts.max() <= 5
+
+
+@settings(max_examples=50, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n_uavs=st.integers(1, 24), k=st.integers(1, 5))
+def test_sampled_hazards_never_enclose_a_uav_property(seed, n_uavs, k):
+    cfg = ScenarioConfig()
+    gen = torch.Generator().manual_seed(seed)
+    uavs = torch.rand(16, n_uavs, 3, generator=gen) * torch.tensor([6.0, 8.0, 2.0]) + torch.tensor([-3.0, -4.0, 1.0])
+    goals = torch.rand(16, n_uavs, 3, generator=gen) * 2
+    centres, mask = sample_hazards(cfg, 16, (k, k), uavs, goals, gen)
+    d = torch.cdist(centres, torch.cat([uavs, goals], 1))
+    assert (d >= cfg.rho_u + cfg.rho_o + cfg.spawn_margin - 1e-6)[mask].all()
+    assert not mask[:, k:].any()
+
+
+@pytest.mark.parametrize("n_uavs,n_targets", [(1, 1), (6, 4), (12, 4), (48, 4)])
+def test_starts_and_goals_are_separated(n_uavs, n_targets):
+    cfg = ScenarioConfig()
+    gen = torch.Generator().manual_seed(0)
+    s = sample_starts(cfg, 8, n_uavs, gen, "cpu")
+    targets, goals, assign = sample_goals(cfg, 8, n_uavs, n_targets, gen, "cpu")
+    off = ~torch.eye(n_uavs, dtype=torch.bool)
+    if n_uavs > 1:
+        assert torch.cdist(s, s)[:, off].min() > 2 * cfg.rho_u
+        d = torch.cdist(goals, goals)
+        same = (assign.unsqueeze(-1) == assign.unsqueeze(-2)) & off
+        assert d[same].min() > cfg.goal_spacing - 1e-4 if same.any() else True
+        assert d[:, off].min() > 2 * cfg.rho_u  # parked UAVs never touch
+    # every target area is used
+    assert all(len(torch.unique(a)) == n_targets for a in assign)
+
+
+def test_termination_truncation_and_partial_reset():
+    env = UAVPathfindingEnv(num_envs=3, n_uavs=2, n_targets=1, n_hazards=(0, 1), max_steps=5, seed=0)
+    start = torch.tensor([[-4.0, -1.0, 2.0], [-4.0, 1.0, 2.0]])
+    td = env.set_instance(start=start.expand(3, 2, 3), goal=start + torch.tensor([0.3, 0.0, 0.0]))
+    td = env.step(td.set(("agents", "action"), torch.ones(3, 2, 3)))["next"]
+    assert td["terminated"].all() and td["agents", "terminated"].all()
+    env2 = UAVPathfindingEnv(num_envs=3, n_uavs=2, n_targets=1, max_steps=5, seed=0)
+    td = env2.rollout(5, break_when_any_done=False)
+    assert td["next", "truncated"][:, -1].all() and not td["next", "truncated"][:, :-1].any()
+    # partial reset: only env 1 gets a new instance
+    before = env2._start.clone()
+    reset_td = env2.full_done_spec.zero()
+    reset_td.set("_reset", torch.tensor([[False], [True], [False]]))
+    out = env2.reset(reset_td)
+    assert torch.equal(env2._start[0], before[0]) and torch.equal(env2._start[2], before[2])
+    assert not torch.equal(env2._start[1], before[1])
+    assert env2._steps.tolist() == [5, 0, 5]
+    assert not out["done"][1]
+
+
+def test_ctfde_ignores_far_uavs_ctpde_does_not():
+    start = torch.tensor([[-4.0, 0.0, 2.0], [-4.0, 2.5, 2.0]])  # 2.5 apart > d_nei = 2
+    goal = torch.tensor([[4.0, 2.5, 2.0], [4.0, 0.0, 2.0]])  # crossing paths
+
+    def first_step(mode):
+        env = UAVPathfindingEnv(num_envs=1, n_uavs=2, n_targets=1, n_hazards=(0, 1), mode=mode, seed=0)
+        td = env.set_instance(start=start, goal=goal)
+        return env.step(td.set(("agents", "action"), torch.full((1, 2, 3), 3.0)))["next", "agents", "position"]
+
+    p_pde, p_fde = first_step("ctpde"), first_step("ctfde")
+    free = start + 0.1 * (goal - start) / (goal - start).norm(dim=-1, keepdim=True)
+    torch.testing.assert_close(p_fde[0], free)  # beyond d_nei: pure goal flow
+    assert not torch.allclose(p_pde[0], free)  # the centralised planner sees every UAV
+
+
+def test_planner_dropout_falls_back_to_local_sensing():
+    start = torch.tensor([[-4.0, 0.0, 2.0], [-4.0, 2.5, 2.0]])
+    goal = torch.tensor([[4.0, 2.5, 2.0], [4.0, 0.0, 2.0]])
+    env = UAVPathfindingEnv(num_envs=1, n_uavs=2, n_targets=1, n_hazards=(0, 1), planner_dropout=1.0, seed=0)
+    td = env.set_instance(start=start, goal=goal)
+    p = env.step(td.set(("agents", "action"), torch.full((1, 2, 3), 3.0)))["next", "agents", "position"]
+    free = start + 0.1 * (goal - start) / (goal - start).norm(dim=-1, keepdim=True)
+    torch.testing.assert_close(p[0], free)
+
+
+def test_fixed_ifds_reaches_targets():
+    env = UAVPathfindingEnv(num_envs=16, n_uavs=6, n_targets=4, seed=0, max_steps=400)
+    td = env.reset()
+    for _ in range(400):
+        td = env.step(td.set(("agents", "action"), torch.full((16, 6, 3), 1.55)))["next"]
+        if td["done"].all():
+            break
+    assert td["agents", "info", "reached"].float().mean() > 0.95
+
+
+# ----------------------------------------------------------------------------- dynamics
+def test_point_mass_tracks_commands_under_gravity_and_drag():
+    dyn = PointMassDynamics(PointMassConfig(), dt=0.1)
+    p, v = torch.zeros(4, 3), torch.zeros(4, 3)
+    direction = torch.nn.functional.normalize(torch.randn(4, 3), dim=-1)
+    errors = []
+    for t in range(60):
+        cmd = (t + 1) * 0.1 * direction
+        p, v = dyn.step(p, v, cmd, direction)
+        errors.append((p - cmd).norm(dim=-1).max().item())
+    assert max(errors[20:]) < 0.05
+    # with no command change the UAV hovers: gravity is compensated
+    hover = p.clone()
+    for _ in range(30):
+        p, v = dyn.step(p, v, hover, torch.zeros_like(hover))
+    assert (p - hover).norm(dim=-1).max() < 1e-2
+
+
+def test_point_mass_env_reaches_targets():
+    env = UAVPathfindingEnv(num_envs=8, n_uavs=4, n_targets=2, dynamics="point_mass", seed=1, max_steps=400)
+    td = env.reset()
+    for _ in range(400):
+        td = env.step(td.set(("agents", "action"), torch.full((8, 4, 3), 1.55)))["next"]
+        assert torch.isfinite(td["agents", "position"]).all()
+    assert td["agents", "info", "reached"].float().mean() > 0.9
+
+
+# ----------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(n_uavs=0), "n_uavs"),
+        (dict(n_targets=7, n_uavs=6), "n_targets"),
+        (dict(change_interval=0), "change_interval"),
+        (dict(num_envs=0), "num_envs"),
+        (dict(max_steps=0), "max_steps"),
+        (dict(mode="central"), "mode"),
+        (dict(dynamics="rigid"), "dynamics"),
+        (dict(n_hazards=(4, 2)), r"n_hazards\[1\]"),
+        (dict(planner_dropout=1.5), "planner_dropout"),
+        (dict(planner_dropout=0.5, mode="ctfde"), "planner_dropout"),
+    ],
+)
+def test_bad_constructor_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        UAVPathfindingEnv(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(rho_u=-0.1), "rho_u"),
+        (dict(rho_o=0.0), "rho_o"),
+        (dict(h_min=3.0, h_max=2.0), "h_min"),
+        (dict(d_com=float("nan")), "d_com"),
+        (dict(d_nei=0.5), "d_nei"),
+        (dict(dt=0), "dt"),
+        (dict(world_low=(0, 0, 0), world_high=(0, 1, 1)), "world_low"),
+        (dict(r_c=-1.0), "r_c"),
+    ],
+)
+def test_bad_scenario_values(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ScenarioConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "action,match",
+    [
+        (torch.full((2, 3, 3), float("nan")), r"inside \[0.1, 3.0\]"),
+        (torch.full((2, 3, 3), 3.5), r"inside \[0.1, 3.0\]"),
+        (torch.full((2, 3, 3), 0.0), r"inside \[0.1, 3.0\]"),
+        (torch.full((2, 3, 2), 1.0), "shape"),
+    ],
+)
+def test_bad_actions(action, match):
+    env = UAVPathfindingEnv(num_envs=2, n_uavs=3, n_targets=1, seed=0)
+    td = env.reset().set(("agents", "action"), action)
+    with pytest.raises(ValueError, match=match):
+        env.step(td)

@@ -1,0 +1,16 @@
+"""Environments: the batched stochastic multi-UAV pathfinding env and its parts."""
+from torchrl_ctfde.envs.dynamics import PointMassConfig, PointMassDynamics
+from torchrl_ctfde.envs.ifds import ifds_next_position, ifds_velocity
+from torchrl_ctfde.envs.scenario import ScenarioConfig
+from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW, UAVPathfindingEnv
+
+__all__ = [
+    "ACTION_HIGH",
+    "ACTION_LOW",
+    "PointMassConfig",
+    "PointMassDynamics",
+    "ScenarioConfig",
+    "UAVPathfindingEnv",
+    "ifds_next_position",
+    "ifds_velocity",
+]

@@ -1,0 +1,148 @@
+"""Batched interfered fluid dynamical system (IFDS), eq. (9)-(9.2) of the paper.
+
+Notation follows ``DESIGN.md`` section 2. For a UAV at ``p`` with goal ``p_e`` and obstacles
+``c`` (neighbour UAVs with ``rho_ic = 2 rho_u``, hazards with ``rho_ic = rho_u + rho_o``):
+
+* initial flow ``u = -V0 (p - p_e) / max(||p - p_e||, r_arr)``. ``r_arr = V0 dt`` by default, so
+  within one step of the goal the flow shrinks linearly and the step lands on the goal instead
+  of oscillating around it (the unclamped flow is singular at the goal);
+* ``Gamma_c = ||p - p_c||^2 / rho_ic^2``, ``n_c = dGamma/dp``;
+* ``eta_c = exp(1 - 1/(||p - p_e|| (||p - p_c|| - rho_ic))) psi`` and ``tau_c`` likewise with
+  ``theta`` (eq. 9.1), ``kappa = [cos phi, sin phi, 0]``;
+* ``M_c u = u - n (n.u) / (Gamma^(1/eta) n.n) + t (n.u) / (Gamma^(1/tau) ||t|| ||n||)``, applied
+  as vector operations with unit vectors, ``M_c u = u - g_n nh (nh.u) + g_t th (nh.u)``,
+  ``g_n = Gamma^(-1/eta)``, ``g_t = Gamma^(-1/tau)``;
+* the tangent ``t`` is minus ``kappa`` projected on the obstacle's tangent plane: the flow
+  toward an obstacle has ``n.u < 0``, so the term ``t (n.u)`` turns it toward ``+kappa`` and
+  ``phi`` chooses the side on which the UAV passes;
+* moving obstacles: ``ubar_c = M_c (u - v_c') + v_c'`` with ``v_c' = v_c exp(-Gamma_c/lambda)``;
+* several obstacles are combined with the standard IFDS weights
+  ``w_c = prod_{k != c} (Gamma_k - 1) / ((Gamma_k - 1) + (Gamma_c - 1))``, normalised to sum to
+  one over the obstacles present, so that with no obstacle ``ubar = u`` (the paper's literal sum
+  over obstacles would not move a UAV that has none);
+* ``||ubar|| <= u_max``; next position ``p + ubar dt``.
+
+Degenerate geometry stays finite: ``Gamma`` is clamped to ``>= 1``, so on and inside an obstacle
+surface the whole normal component of the flow toward (and away from) the obstacle is removed and
+the UAV slides along the surface instead of the formula diverging; the distances in eq. (9.1) are
+floored at ``eps`` in magnitude (keeping their sign) and the exponent is clamped to
+``[-exp_clip, exp_clip]``; coincident UAVs have no defined normal and exert no modulation on each
+other (their contact is still a collision for the reward); a UAV at its goal has zero flow.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["ifds_velocity", "ifds_next_position"]
+
+
+def _signed_floor(x: torch.Tensor, eps: float) -> torch.Tensor:
+    return torch.where(x >= 0, x.clamp(min=eps), x.clamp(max=-eps))
+
+
+def ifds_velocity(
+    position: torch.Tensor,
+    goal: torch.Tensor,
+    action: torch.Tensor,
+    obstacle_position: torch.Tensor,
+    obstacle_radius: torch.Tensor,
+    obstacle_mask: torch.Tensor,
+    obstacle_velocity: torch.Tensor | None = None,
+    *,
+    v0: float = 1.0,
+    arrival_radius: float = 0.1,
+    u_max: float = 5.0,
+    velocity_decay: float = 8.0,
+    surface_floor: float = 0.0,
+    eps: float = 1e-6,
+    exp_clip: float = 30.0,
+) -> torch.Tensor:
+    """Disturbed flow ``ubar`` of every UAV, vectorised over any batch of UAVs and obstacles.
+
+    Args:
+        position: ``[*B, 3]`` UAV positions ``p``.
+        goal: ``[*B, 3]`` goals ``p_e``.
+        action: ``[*B, 3]`` actions ``(psi, theta, phi)``.
+        obstacle_position: ``[*B, C, 3]`` obstacle centres ``p_c``.
+        obstacle_radius: ``[*B, C]`` (or broadcastable) collision radii ``rho_ic``.
+        obstacle_mask: ``[*B, C]`` bool, which obstacles act on the UAV (neighbours).
+        obstacle_velocity: ``[*B, C, 3]`` obstacle velocities ``v_c``, or ``None`` (static).
+        v0: speed of the initial flow.
+        arrival_radius: distance to the goal under which the initial flow shrinks linearly.
+        u_max: bound on ``||ubar||``.
+        velocity_decay: ``lambda`` in ``exp(-Gamma/lambda)``.
+        surface_floor: floor of the surface distance ``||p - p_c|| - rho_ic`` in eq. (9.1) for
+            UAVs outside the obstacle (``0`` is the paper's formula).
+        eps: floor of distances and of ``Gamma - 1`` in the weights.
+        exp_clip: bound on the exponent of eq. (9.1).
+
+    Returns:
+        ``[*B, 3]`` disturbed flow ``ubar``; ``position + ubar * dt`` is the next position.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_ctfde.envs.ifds import ifds_velocity
+        >>> p = torch.zeros(1, 3); goal = torch.tensor([[5.0, 0.0, 0.0]])
+        >>> a = torch.tensor([[1.0, 1.0, 1.57]])
+        >>> obs = torch.tensor([[[1.0, 0.0, 0.0]]])  # a hazard straight ahead
+        >>> u = ifds_velocity(p, goal, a, obs, torch.full((1, 1), 0.7), torch.ones(1, 1, dtype=torch.bool))
+        >>> bool(u[0, 0] < 1.0) and bool(u.norm() > 0)  # slowed down and deflected
+        True
+    """
+    psi, theta, phi = action.unbind(-1)
+    r_goal = position - goal
+    d_goal = r_goal.norm(dim=-1, keepdim=True)
+    u = -v0 * r_goal / d_goal.clamp(min=max(arrival_radius, eps))  # [*B, 3]
+
+    rel = position.unsqueeze(-2) - obstacle_position  # [*B, C, 3]
+    dist = rel.norm(dim=-1)  # [*B, C]
+    radius = obstacle_radius.expand_as(dist)
+    gamma = (dist / radius).square()
+    gamma_c = gamma.clamp(min=1.0)
+    nh = rel / dist.clamp(min=eps).unsqueeze(-1)  # unit normal, 0 for coincident centres
+
+    # eq. (9.1): eta = exp(1 - 1 / (d_goal (d_c - rho))) psi, same shape factor for tau.
+    surface = dist - radius
+    surface = torch.where(surface >= 0, surface.clamp(min=surface_floor), surface)
+    shape = 1.0 - 1.0 / (_signed_floor(surface, eps) * d_goal.clamp(min=eps))
+    shape = shape.clamp(-exp_clip, exp_clip).exp()
+    eta = (shape * psi.unsqueeze(-1)).clamp(min=1e-30)
+    tau = (shape * theta.unsqueeze(-1)).clamp(min=1e-30)
+    log_gamma = gamma_c.log()
+    g_n = torch.exp(-log_gamma / eta)  # Gamma^(-1/eta) in (0, 1]
+    g_t = torch.exp(-log_gamma / tau)
+
+    kappa = torch.stack([phi.cos(), phi.sin(), torch.zeros_like(phi)], -1).unsqueeze(-2)  # [*B, 1, 3]
+    t = nh * (nh * kappa).sum(-1, keepdim=True) - kappa
+    th = t / t.norm(dim=-1, keepdim=True).clamp(min=eps)
+
+    if obstacle_velocity is not None:
+        v_eff = obstacle_velocity * torch.exp(-gamma_c / velocity_decay).unsqueeze(-1)
+        rel_u = u.unsqueeze(-2) - v_eff
+    else:
+        v_eff = None
+        rel_u = u.unsqueeze(-2).expand_as(rel)
+    nu = (nh * rel_u).sum(-1, keepdim=True)
+    ubar_c = rel_u - g_n.unsqueeze(-1) * nh * nu + g_t.unsqueeze(-1) * th * nu
+    if v_eff is not None:
+        ubar_c = ubar_c + v_eff
+
+    # log w_c = sum_{k != c} log g_k - log(g_k + g_c), over the obstacles present.
+    g = (gamma_c - 1.0).clamp(min=eps)
+    log_g = g.log()
+    pair = log_g.unsqueeze(-2) - torch.log(g.unsqueeze(-2) + g.unsqueeze(-1))  # [*B, c, k]
+    keep = obstacle_mask.unsqueeze(-2) & ~torch.eye(dist.shape[-1], dtype=torch.bool, device=dist.device)
+    log_w = (pair * keep).sum(-1)
+    log_w = log_w.masked_fill(~obstacle_mask, -1e30)
+    w = torch.softmax(log_w, dim=-1)
+    # obstacles that are absent contribute the undisturbed flow, so a UAV without any gets u
+    ubar_c = torch.where(obstacle_mask.unsqueeze(-1), ubar_c, u.unsqueeze(-2))
+    ubar = (w.unsqueeze(-1) * ubar_c).sum(-2)
+
+    speed = ubar.norm(dim=-1, keepdim=True)
+    return ubar * (u_max / speed.clamp(min=u_max))
+
+
+def ifds_next_position(position: torch.Tensor, ubar: torch.Tensor, dt: float) -> torch.Tensor:
+    """Next planned position ``p + ubar dt`` of eq. (9.2)."""
+    return position + ubar * dt

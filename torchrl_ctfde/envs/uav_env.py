@@ -1,0 +1,575 @@
+"""The batched stochastic multi-UAV pathfinding environment of the paper (section III-C, IV-A, V-A)."""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from torchrl_ctfde.envs.dynamics import PointMassConfig, PointMassDynamics
+from torchrl_ctfde.envs.ifds import ifds_velocity
+from torchrl_ctfde.envs.reward import path_reward
+from torchrl_ctfde.envs.scenario import ScenarioConfig, sample_goals, sample_hazards, sample_starts
+
+__all__ = ["UAVPathfindingEnv", "ACTION_LOW", "ACTION_HIGH"]
+
+#: Action box of the authors' code for ``(psi, theta, phi)``.
+ACTION_LOW, ACTION_HIGH = 0.1, 3.0
+_MODES = ("ctpde", "ctfde")
+_DYNAMICS = ("kinematic", "point_mass")
+
+
+def _positive_int(name: str, value, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int,)) and not (
+        isinstance(value, float) and value.is_integer()
+    ):
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
+    value = int(value)
+    if value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
+    return value
+
+
+class UAVPathfindingEnv(EnvBase):
+    """Multi-UAV pathfinding among randomly re-drawn hazards, planned by IFDS with learned parameters.
+
+    ``I = n_uavs`` UAVs (orbs of radius ``rho_u``) fly from their starts to ``D = n_targets``
+    shared target areas while ``3`` to ``5`` spherical hazards (radius ``rho_o``) are re-drawn at
+    random places every ``change_interval`` (``V``) steps, never enclosing a UAV. Each step, every
+    UAV's action ``a^i = (psi, theta, phi)`` sets the repulsive and tangential parameters and the
+    tangent direction of the interfered fluid dynamical system (eq. 9.1); the IFDS flow around the
+    neighbouring UAVs and hazards gives the next position command (eq. 9.2), which the UAV reaches
+    (``dynamics="kinematic"``) or tracks with a position controller under gravity and drag
+    (``dynamics="point_mass"``). The reward is the paper's ``r_path = r_int + r_avo + r_con``
+    (eq. 13), per agent. Everything is batched over ``num_envs`` and vectorised in torch.
+
+    Modes (``DESIGN.md`` section 2):
+
+    * ``"ctpde"``: the centralised planner computes the next positions from every UAV's position
+      (all other UAVs are IFDS obstacles). With ``planner_dropout > 0`` a UAV loses its link to
+      the planner on that fraction of steps and falls back to the UAVs it senses itself (those
+      within ``d_nei``), the ablation of Fig. 5.
+    * ``"ctfde"``: each UAV computes its own IFDS step from the neighbours within ``d_nei`` that
+      it communicates with; its observation is meant to be extended by ``MeanFieldTransform``.
+
+    Keys (TorchRL multi-agent layout, group ``"agents"`` with shape ``[num_envs, n_uavs]``):
+
+    * ``("agents", "observation")``: ``z^i = (p^i, p^{i,s}, p^{i,e}, v^i, hazards)`` of eq. (7):
+      own position, start, goal and velocity, then for the ``n_observed_hazards`` nearest
+      neighbouring hazards (within ``d_nei``) their position relative to the UAV and a presence
+      flag (zeros for empty slots). Size ``12 + 4 * n_observed_hazards``.
+    * ``("agents", "position" | "velocity" | "start" | "goal")``: ``[..., 3]``.
+    * ``("agents", "action")``: ``(psi, theta, phi)`` in ``[0.1, 3.0]^3``.
+    * ``("agents", "reward")``, ``("agents", "done" | "terminated" | "truncated")``: ``[..., 1]``;
+      the agent-level done flags repeat the episode's. A UAV that has reached its target area
+      is parked there (its IFDS flow is zero on its goal) and earns zero reward from then on;
+      ``r_b`` is paid on its arrival step.
+    * ``("agents", "info", ...)``: ``collision`` (new contacts this step: entering a hazard or
+      touching a UAV), ``collisions`` (running count, the tables' "Co."), ``reached``,
+      ``violation`` (a path constraint of eq. 3-5 broken this step), ``path_length``,
+      ``distance_to_goal``.
+    * ``("hazards", "position" | "radius" | "mask")``: ``[num_envs, K_max, ...]``, the current
+      hazards (``mask`` marks the slots in use), for planners and plots.
+    * ``("targets", "position")``: ``[num_envs, n_targets, 3]`` the target area centres.
+    * root ``done``, ``terminated`` (every UAV has come within ``d_com`` of its goal), ``truncated``
+      (``max_steps`` reached): ``[num_envs, 1]``.
+
+    Args:
+        num_envs: number of independent instances stepped together (batch size).
+        n_uavs: number of UAVs ``I`` (the paper: 6).
+        n_targets: number of target areas ``D <= I`` (the paper: 4).
+        n_hazards: ``(k_min, k_max)`` number of hazards drawn at each change, or an int.
+        change_interval: ``V``, steps between hazard redraws (the paper trains at 15).
+        mode: ``"ctpde"`` or ``"ctfde"``.
+        dynamics: ``"kinematic"`` or ``"point_mass"``.
+        max_steps: episode length ``t_max`` before truncation.
+        scenario: :class:`ScenarioConfig` (radii, reward constants, constraints, world box).
+        point_mass: :class:`PointMassConfig` for ``dynamics="point_mass"``.
+        planner_dropout: in ``[0, 1]``, CTPDE only: probability per UAV and step that the
+            centralised planner link is down.
+        n_observed_hazards: hazard slots in the observation (default ``k_max``).
+        validate_actions: check every action for shape, NaN and box (one host sync per step).
+        device: torch device.
+        seed: seed of the env's own generator (scenarios, hazards); ``None`` draws one.
+
+    Examples:
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from torchrl_ctfde.envs import UAVPathfindingEnv
+        >>> env = UAVPathfindingEnv(num_envs=4, n_uavs=6, n_targets=4, change_interval=15, seed=0)
+        >>> check_env_specs(env)
+        >>> td = env.rollout(10)
+        >>> td["next", "agents", "reward"].shape
+        torch.Size([4, 10, 6, 1])
+        >>> td["hazards", "position"].shape
+        torch.Size([4, 10, 5, 3])
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        n_uavs: int = 6,
+        n_targets: int = 4,
+        n_hazards: int | Sequence[int] = (3, 5),
+        change_interval: int = 15,
+        mode: str = "ctpde",
+        dynamics: str = "kinematic",
+        max_steps: int = 500,
+        scenario: ScenarioConfig | None = None,
+        point_mass: PointMassConfig | None = None,
+        planner_dropout: float = 0.0,
+        n_observed_hazards: int | None = None,
+        validate_actions: bool = True,
+        device: torch.device | str = "cpu",
+        seed: int | None = None,
+    ):
+        num_envs = _positive_int("num_envs", num_envs)
+        self.n_uavs = _positive_int("n_uavs", n_uavs)
+        self.n_targets = _positive_int("n_targets", n_targets)
+        if self.n_targets > self.n_uavs:
+            raise ValueError(f"n_targets must be in [1, n_uavs={self.n_uavs}], got {n_targets!r}.")
+        if isinstance(n_hazards, (int, float)) and not isinstance(n_hazards, bool):
+            n_hazards = (n_hazards, n_hazards)
+        if len(tuple(n_hazards)) != 2:
+            raise ValueError(f"n_hazards must be an int or a (k_min, k_max) pair, got {n_hazards!r}.")
+        k_min = _positive_int("n_hazards[0]", n_hazards[0], minimum=0)
+        k_max = _positive_int("n_hazards[1]", n_hazards[1], minimum=max(k_min, 1))
+        self.n_hazards = (k_min, k_max)
+        self.change_interval = _positive_int("change_interval", change_interval)
+        self.max_steps = _positive_int("max_steps", max_steps)
+        if mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}, got {mode!r}.")
+        if dynamics not in _DYNAMICS:
+            raise ValueError(f"dynamics must be one of {_DYNAMICS}, got {dynamics!r}.")
+        if not (isinstance(planner_dropout, (int, float)) and 0.0 <= planner_dropout <= 1.0):
+            raise ValueError(f"planner_dropout must be in [0, 1], got {planner_dropout!r}.")
+        if planner_dropout > 0 and mode != "ctpde":
+            raise ValueError(f"planner_dropout only applies to mode='ctpde', got mode={mode!r}.")
+        self.n_observed_hazards = _positive_int(
+            "n_observed_hazards", k_max if n_observed_hazards is None else n_observed_hazards, minimum=0
+        )
+        if scenario is not None and not isinstance(scenario, ScenarioConfig):
+            raise TypeError(f"scenario must be a ScenarioConfig, got {type(scenario).__name__}.")
+        if point_mass is not None and not isinstance(point_mass, PointMassConfig):
+            raise TypeError(f"point_mass must be a PointMassConfig, got {type(point_mass).__name__}.")
+        self.scenario = scenario if scenario is not None else ScenarioConfig()
+        self.mode = mode
+        self.dynamics = dynamics
+        self.planner_dropout = float(planner_dropout)
+        self.validate_actions = bool(validate_actions)
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.num_envs = num_envs
+        self._dynamics = (
+            PointMassDynamics(point_mass if point_mass is not None else PointMassConfig(), self.scenario.dt)
+            if dynamics == "point_mass"
+            else None
+        )
+        self._gen = torch.Generator(device=self.device)
+        self._set_seed(seed)
+        self._make_specs()
+        self._init_state()
+
+    # ------------------------------------------------------------------ specs and state
+    @property
+    def observation_dim(self) -> int:
+        """Size of ``("agents", "observation")``'s last dim."""
+        return 12 + 4 * self.n_observed_hazards
+
+    def _make_specs(self) -> None:
+        B, n, K, D = self.num_envs, self.n_uavs, self.n_hazards[1], self.n_targets
+        dev = self.device
+        f = torch.float32
+
+        def vec(*shape, dtype=f):
+            return Unbounded(shape=(B, *shape), dtype=dtype, device=dev)
+
+        info = Composite(
+            collision=vec(n, 1, dtype=torch.int64),
+            collisions=vec(n, 1, dtype=torch.int64),
+            reached=Categorical(2, shape=(B, n, 1), dtype=torch.bool, device=dev),
+            violation=Categorical(2, shape=(B, n, 1), dtype=torch.bool, device=dev),
+            path_length=vec(n, 1),
+            distance_to_goal=vec(n, 1),
+            shape=(B, n),
+            device=dev,
+        )
+        agents = Composite(
+            observation=vec(n, self.observation_dim),
+            position=vec(n, 3),
+            velocity=vec(n, 3),
+            start=vec(n, 3),
+            goal=vec(n, 3),
+            info=info,
+            shape=(B, n),
+            device=dev,
+        )
+        hazards = Composite(
+            position=vec(K, 3),
+            radius=vec(K, 1),
+            mask=Categorical(2, shape=(B, K, 1), dtype=torch.bool, device=dev),
+            shape=(B, K),
+            device=dev,
+        )
+        targets = Composite(position=vec(D, 3), shape=(B, D), device=dev)
+        self.observation_spec = Composite(agents=agents, hazards=hazards, targets=targets, shape=(B,), device=dev)
+        self.action_spec = Composite(
+            agents=Composite(
+                action=Bounded(ACTION_LOW, ACTION_HIGH, shape=(B, n, 3), dtype=f, device=dev),
+                shape=(B, n),
+                device=dev,
+            ),
+            shape=(B,),
+            device=dev,
+        )
+        self.reward_spec = Composite(
+            agents=Composite(reward=vec(n, 1), shape=(B, n), device=dev), shape=(B,), device=dev
+        )
+
+        def flag(*shape):
+            return Categorical(2, shape=(B, *shape), dtype=torch.bool, device=dev)
+
+        self.done_spec = Composite(
+            done=flag(1),
+            terminated=flag(1),
+            truncated=flag(1),
+            agents=Composite(done=flag(n, 1), terminated=flag(n, 1), truncated=flag(n, 1), shape=(B, n), device=dev),
+            shape=(B,),
+            device=dev,
+        )
+        cfg = self.scenario
+        radii = torch.cat([torch.full((n,), cfg.rho_ij), torch.full((K,), cfg.rho_ik)]).to(dev)
+        self._obstacle_radius = radii
+        self._not_self = ~torch.eye(n, dtype=torch.bool, device=dev)
+
+    def _init_state(self) -> None:
+        B, n, K, D = self.num_envs, self.n_uavs, self.n_hazards[1], self.n_targets
+        z = dict(device=self.device, dtype=torch.float32)
+        self._pos = torch.zeros(B, n, 3, **z)
+        self._vel = torch.zeros(B, n, 3, **z)
+        self._start = torch.zeros(B, n, 3, **z)
+        self._goal = torch.zeros(B, n, 3, **z)
+        self._targets = torch.zeros(B, D, 3, **z)
+        self._path_len = torch.zeros(B, n, **z)
+        self._steps = torch.zeros(B, dtype=torch.int64, device=self.device)
+        self._hz_pos = torch.zeros(B, K, 3, **z)
+        self._hz_mask = torch.zeros(B, K, dtype=torch.bool, device=self.device)
+        self._contact_h = torch.zeros(B, n, K, dtype=torch.bool, device=self.device)
+        self._contact_u = torch.zeros(B, n, n, dtype=torch.bool, device=self.device)
+        self._collisions = torch.zeros(B, n, dtype=torch.int64, device=self.device)
+        self._arrived = torch.zeros(B, n, dtype=torch.bool, device=self.device)
+
+    def _set_seed(self, seed: int | None):
+        if seed is None:
+            seed = int(torch.empty((), dtype=torch.int64).random_().item())
+        self._gen.manual_seed(int(seed))
+        return seed
+
+    # ------------------------------------------------------------------ reset
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None
+        if tensordict is not None:
+            mask = tensordict.get("_reset", None)
+            if mask is None:
+                agent_reset = tensordict.get(("agents", "_reset"), None)
+                if agent_reset is not None:
+                    mask = agent_reset.reshape(self.num_envs, -1).any(-1)
+            else:
+                mask = mask.reshape(self.num_envs)
+        if mask is None or bool(mask.all()):
+            idx = None
+            m = self.num_envs
+        else:
+            idx = mask.nonzero().squeeze(-1)
+            m = idx.numel()
+        if m:
+            self._draw_instances(idx, m)
+        hz_dist = self._hazard_distance(self._pos)
+        zeros_b = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
+        reached = self._arrived
+        return self._output(hz_dist, reached, torch.zeros_like(self._collisions),
+                            torch.zeros_like(reached), None, zeros_b, zeros_b)
+
+    def _draw_instances(self, idx: torch.Tensor | None, m: int) -> None:
+        cfg, n, gen, dev = self.scenario, self.n_uavs, self._gen, self.device
+        start = sample_starts(cfg, m, n, gen, dev)
+        targets, goal, _ = sample_goals(cfg, m, n, self.n_targets, gen, dev)
+        hz_pos, hz_mask = sample_hazards(cfg, m, self.n_hazards, start, goal, gen)
+        fresh = {
+            "_pos": start,
+            "_start": start,
+            "_goal": goal,
+            "_targets": targets,
+            "_hz_pos": hz_pos,
+            "_hz_mask": hz_mask,
+        }
+        for name, value in fresh.items():
+            if idx is None:
+                setattr(self, name, value.clone())
+            else:
+                getattr(self, name)[idx] = value
+        for name in ("_vel", "_path_len", "_steps", "_contact_h", "_contact_u", "_collisions", "_arrived"):
+            buf = getattr(self, name)
+            if idx is None:
+                buf.zero_()
+            else:
+                buf[idx] = 0
+
+    def set_instance(
+        self,
+        start: torch.Tensor,
+        goal: torch.Tensor,
+        hazard_position: torch.Tensor | None = None,
+        hazard_mask: torch.Tensor | None = None,
+        position: torch.Tensor | None = None,
+        velocity: torch.Tensor | None = None,
+        targets: torch.Tensor | None = None,
+    ) -> TensorDictBase:
+        """Replaces the current instance of every env by a given one and returns its first observation.
+
+        Used to replay fixed evaluation instances, to hand-build scenes in tests and to mirror a
+        real swarm. Counters (steps, path lengths, collisions, arrivals) restart from zero; the
+        hazard schedule continues to re-draw every ``change_interval`` steps from the env's
+        generator.
+
+        Args:
+            start: ``[num_envs, n_uavs, 3]`` (or ``[n_uavs, 3]``, broadcast) starts.
+            goal: goals, same shape.
+            hazard_position: ``[num_envs, K, 3]`` hazard centres with ``K <= k_max`` (default: none).
+            hazard_mask: ``[num_envs, K]`` bool, slots in use (default: all given slots).
+            position: current positions (default: ``start``).
+            velocity: current velocities (default: zero).
+            targets: ``[num_envs, n_targets, 3]`` target area centres, for plots (default: kept).
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_ctfde.envs import UAVPathfindingEnv
+            >>> env = UAVPathfindingEnv(num_envs=1, n_uavs=2, n_targets=1, seed=0)
+            >>> td = env.set_instance(
+            ...     start=torch.tensor([[-4.0, 0.0, 2.0], [-4.0, 1.0, 2.0]]),
+            ...     goal=torch.tensor([[4.0, 0.0, 2.0], [4.0, 1.0, 2.0]]),
+            ...     hazard_position=torch.tensor([[[0.0, 0.0, 2.0]]]))
+            >>> td["agents", "position"][0, 0].tolist()
+            [-4.0, 0.0, 2.0]
+        """
+        B, n, K = self.num_envs, self.n_uavs, self.n_hazards[1]
+        dev = self.device
+
+        def per_env(x, name, tail):
+            x = torch.as_tensor(x, dtype=torch.float32, device=dev)
+            if x.dim() == len(tail):
+                x = x.expand(B, *x.shape)
+            if tuple(x.shape[1:]) != tuple(tail) or x.shape[0] != B:
+                raise ValueError(f"{name} must have shape ({B}, {', '.join(map(str, tail))}), got {tuple(x.shape)}.")
+            if not bool(torch.isfinite(x).all()):
+                raise ValueError(f"{name} must be finite.")
+            return x.clone()
+
+        self._start = per_env(start, "start", (n, 3))
+        self._goal = per_env(goal, "goal", (n, 3))
+        self._pos = per_env(position, "position", (n, 3)) if position is not None else self._start.clone()
+        self._vel = per_env(velocity, "velocity", (n, 3)) if velocity is not None else torch.zeros_like(self._pos)
+        if targets is not None:
+            self._targets = per_env(targets, "targets", (self.n_targets, 3))
+        self._hz_pos = torch.zeros(B, K, 3, device=dev)
+        self._hz_mask = torch.zeros(B, K, dtype=torch.bool, device=dev)
+        if hazard_position is not None:
+            hp = torch.as_tensor(hazard_position, dtype=torch.float32, device=dev)
+            if hp.dim() == 2:
+                hp = hp.expand(B, *hp.shape)
+            if hp.dim() != 3 or hp.shape[0] != B or hp.shape[-1] != 3 or hp.shape[1] > K:
+                raise ValueError(
+                    f"hazard_position must have shape ({B}, k, 3) with k <= n_hazards max ({K}), got {tuple(hp.shape)}."
+                )
+            k = hp.shape[1]
+            hm = (
+                torch.ones(B, k, dtype=torch.bool, device=dev)
+                if hazard_mask is None
+                else torch.as_tensor(hazard_mask, dtype=torch.bool, device=dev).expand(B, k)
+            )
+            self._hz_pos[:, :k] = torch.where(hm.unsqueeze(-1), hp, torch.zeros_like(hp))
+            self._hz_mask[:, :k] = hm
+        for name in ("_path_len", "_steps", "_contact_h", "_contact_u", "_collisions", "_arrived"):
+            getattr(self, name).zero_()
+        self._contact_h = self._hz_mask.unsqueeze(-2) & (self._hazard_distance(self._pos) < self.scenario.rho_ik)
+        dist = (self._pos.unsqueeze(-2) - self._pos.unsqueeze(-3)).norm(dim=-1)
+        self._contact_u = self._not_self & (dist < self.scenario.rho_ij)
+        zeros_b = torch.zeros(B, 1, dtype=torch.bool, device=dev)
+        return self._output(
+            self._hazard_distance(self._pos), self._arrived, torch.zeros_like(self._collisions),
+            torch.zeros_like(self._arrived), None, zeros_b, zeros_b,
+        )
+
+    # ------------------------------------------------------------------ step
+    def _check_action(self, action: torch.Tensor) -> None:
+        expected = (self.num_envs, self.n_uavs, 3)
+        if tuple(action.shape) != expected:
+            raise ValueError(
+                f"('agents', 'action') must have shape {expected} (num_envs, n_uavs, (psi, theta, phi)), "
+                f"got {tuple(action.shape)}."
+            )
+        tol = 1e-5
+        bad = ~torch.isfinite(action) | (action < ACTION_LOW - tol) | (action > ACTION_HIGH + tol)
+        if bool(bad.any()):
+            first = action[bad][0].item()
+            raise ValueError(
+                f"('agents', 'action') must be finite and inside [{ACTION_LOW}, {ACTION_HIGH}] "
+                f"(psi, theta, phi), got {bad.sum().item()} bad entries (e.g. {first})."
+            )
+
+    def _hazard_distance(self, pos: torch.Tensor) -> torch.Tensor:
+        return (pos.unsqueeze(-2) - self._hz_pos.unsqueeze(-3)).norm(dim=-1)  # [B, n, K]
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(("agents", "action"))
+        if self.validate_actions:
+            self._check_action(action)
+        cfg, n = self.scenario, self.n_uavs
+        pos, vel = self._pos, self._vel
+        B, K = self.num_envs, self.n_hazards[1]
+
+        # obstacles of UAV i: the other UAVs, then the hazard slots
+        uav_rel = pos.unsqueeze(-2) - pos.unsqueeze(-3)
+        uav_dist = uav_rel.norm(dim=-1)  # [B, n, n]
+        hz_dist = self._hazard_distance(pos)
+        uav_link = self._not_self.expand(B, n, n)
+        if self.mode == "ctfde":
+            uav_link = uav_link & (uav_dist < cfg.d_nei)
+        elif self.planner_dropout > 0:
+            dropped = torch.rand(B, n, 1, generator=self._gen, device=self.device) < self.planner_dropout
+            uav_link = uav_link & (~dropped | (uav_dist < cfg.d_nei))
+        hz_link = self._hz_mask.unsqueeze(-2) & (hz_dist < cfg.d_nei)
+        obs_pos = torch.cat([pos.unsqueeze(-3).expand(B, n, n, 3), self._hz_pos.unsqueeze(-3).expand(B, n, K, 3)], -2)
+        obs_vel = torch.cat([vel.unsqueeze(-3).expand(B, n, n, 3), torch.zeros(B, n, K, 3, device=self.device)], -2)
+        ubar = ifds_velocity(
+            pos,
+            self._goal,
+            action,
+            obs_pos,
+            self._obstacle_radius,
+            torch.cat([uav_link, hz_link], -1),
+            obs_vel,
+            v0=cfg.v0,
+            arrival_radius=cfg.v0 * cfg.dt,
+            u_max=cfg.u_max,
+            velocity_decay=cfg.velocity_decay,
+            surface_floor=cfg.surface_floor,
+        )
+        # parked UAVs (arrived at their target area) hold their position
+        ubar = torch.where(self._arrived.unsqueeze(-1), torch.zeros_like(ubar), ubar)
+        command = pos + ubar * cfg.dt
+        if self._dynamics is None:
+            new_pos, new_vel = command, ubar
+        else:
+            new_pos, new_vel = self._dynamics.step(pos, vel, command, ubar)
+
+        segment = (new_pos - pos).norm(dim=-1)
+        self._path_len = self._path_len + segment
+        self._steps = self._steps + 1
+        self._pos, self._vel = new_pos, new_vel
+
+        uav_dist = (new_pos.unsqueeze(-2) - new_pos.unsqueeze(-3)).norm(dim=-1)
+        hz_dist = self._hazard_distance(new_pos)
+        not_self = self._not_self.expand(B, n, n)
+        hz_present = self._hz_mask.unsqueeze(-2).expand(B, n, K)
+        reward, reached, violation = path_reward(
+            cfg, new_pos, self._start, self._goal, hz_dist, hz_present, uav_dist, not_self, segment, self._path_len,
+            self._arrived,
+        )
+        self._arrived = reached
+        contact_h = hz_present & (hz_dist < cfg.rho_ik)
+        contact_u = not_self & (uav_dist < cfg.rho_ij)
+        events = (contact_h & ~self._contact_h).sum(-1) + (contact_u & ~self._contact_u).sum(-1)
+        self._collisions = self._collisions + events
+        self._contact_h, self._contact_u = contact_h, contact_u
+
+        redraw = (self._steps % self.change_interval) == 0
+        if bool(redraw.any()):
+            self._redraw_hazards(redraw)
+            hz_dist = self._hazard_distance(new_pos)
+
+        terminated = reached.all(-1, keepdim=True)
+        truncated = (self._steps >= self.max_steps).unsqueeze(-1)
+        return self._output(hz_dist, reached, events, violation, reward, terminated, truncated)
+
+    def _redraw_hazards(self, redraw: torch.Tensor) -> None:
+        if bool(redraw.all()):
+            self._hz_pos, self._hz_mask = sample_hazards(
+                self.scenario, self.num_envs, self.n_hazards, self._pos, self._goal, self._gen
+            )
+            self._contact_h = torch.zeros_like(self._contact_h)
+            return
+        idx = redraw.nonzero().squeeze(-1)
+        hz_pos, hz_mask = sample_hazards(
+            self.scenario, idx.numel(), self.n_hazards, self._pos[idx], self._goal[idx], self._gen
+        )
+        self._hz_pos = self._hz_pos.index_put((idx,), hz_pos)
+        self._hz_mask = self._hz_mask.index_put((idx,), hz_mask)
+        self._contact_h = self._contact_h.index_put((idx,), torch.zeros_like(self._contact_h[idx]))
+
+    # ------------------------------------------------------------------ output
+    def _observe(self, hz_dist: torch.Tensor) -> torch.Tensor:
+        B, n = self.num_envs, self.n_uavs
+        parts = [self._pos, self._start, self._goal, self._vel]
+        slots = self.n_observed_hazards
+        if slots:
+            near = self._hz_mask.unsqueeze(-2) & (hz_dist < self.scenario.d_nei)
+            key = torch.where(near, hz_dist, torch.full_like(hz_dist, math.inf))
+            order = key.argsort(-1)[..., :slots]  # [B, n, slots]
+            present = torch.gather(near, -1, order)
+            if order.shape[-1] < slots:  # fewer hazard slots than observed slots
+                pad = slots - order.shape[-1]
+                order = torch.cat([order, order.new_zeros(B, n, pad)], -1)
+                present = torch.cat([present, present.new_zeros(B, n, pad)], -1)
+            hz = torch.gather(
+                self._hz_pos.unsqueeze(1).expand(B, n, -1, 3), 2, order.unsqueeze(-1).expand(B, n, slots, 3)
+            )
+            rel = (hz - self._pos.unsqueeze(-2)) * present.unsqueeze(-1)
+            parts += [rel.reshape(B, n, 3 * slots), present.to(torch.float32)]
+        return torch.cat(parts, -1)
+
+    def _output(self, hz_dist, reached, events, violation, reward, terminated, truncated) -> TensorDictBase:
+        B, n, K = self.num_envs, self.n_uavs, self.n_hazards[1]
+        done = terminated | truncated
+        agent_flags = (B, n, 1)
+        info = {
+            "collision": events.unsqueeze(-1),
+            "collisions": self._collisions.unsqueeze(-1),
+            "reached": reached.unsqueeze(-1),
+            "violation": violation.unsqueeze(-1),
+            "path_length": self._path_len.unsqueeze(-1),
+            "distance_to_goal": (self._pos - self._goal).norm(dim=-1, keepdim=True),
+        }
+        agents = {
+            "observation": self._observe(hz_dist),
+            "position": self._pos,
+            "velocity": self._vel,
+            "start": self._start,
+            "goal": self._goal,
+            "info": TensorDict(info, batch_size=(B, n), device=self.device),
+            "done": done.unsqueeze(-1).expand(agent_flags),
+            "terminated": terminated.unsqueeze(-1).expand(agent_flags),
+            "truncated": truncated.unsqueeze(-1).expand(agent_flags),
+        }
+        if reward is not None:
+            agents["reward"] = reward.unsqueeze(-1)
+        out = {
+            "agents": TensorDict(agents, batch_size=(B, n), device=self.device),
+            "hazards": TensorDict(
+                {
+                    "position": self._hz_pos,
+                    "radius": torch.full((B, K, 1), self.scenario.rho_o, device=self.device),
+                    "mask": self._hz_mask.unsqueeze(-1),
+                },
+                batch_size=(B, K),
+                device=self.device,
+            ),
+            "targets": TensorDict({"position": self._targets}, batch_size=(B, self.n_targets), device=self.device),
+            "done": done,
+            "terminated": terminated,
+            "truncated": truncated,
+        }
+        return TensorDict(out, batch_size=(B,), device=self.device)
