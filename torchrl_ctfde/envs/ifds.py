@@ -33,11 +33,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["ifds_velocity", "ifds_next_position"]
-
-
-def _signed_floor(x: torch.Tensor, eps: float) -> torch.Tensor:
-    return torch.where(x >= 0, x.clamp(min=eps), x.clamp(max=-eps))
+__all__ = ["ifds_velocity", "ifds_flow", "ifds_next_position"]
 
 
 def ifds_velocity(
@@ -89,56 +85,81 @@ def ifds_velocity(
         >>> bool(u[0, 0] < 1.0) and bool(u.norm() > 0)  # slowed down and deflected
         True
     """
-    psi, theta, phi = action.unbind(-1)
     r_goal = position - goal
     d_goal = r_goal.norm(dim=-1, keepdim=True)
-    u = -v0 * r_goal / d_goal.clamp(min=max(arrival_radius, eps))  # [*B, 3]
-
+    u = -v0 * r_goal / d_goal.clamp(min=max(arrival_radius, eps))
     rel = position.unsqueeze(-2) - obstacle_position  # [*B, C, 3]
-    dist = rel.norm(dim=-1)  # [*B, C]
+    dist = rel.norm(dim=-1)
+    rel_v = None if obstacle_velocity is None else (rel * obstacle_velocity).sum(-1)
+    return ifds_flow(
+        u, d_goal, action, rel, dist, obstacle_radius, obstacle_mask, rel_v,
+        u_max=u_max, velocity_decay=velocity_decay, surface_floor=surface_floor, eps=eps, exp_clip=exp_clip,
+    )
+
+
+def ifds_flow(
+    u: torch.Tensor,
+    d_goal: torch.Tensor,
+    action: torch.Tensor,
+    rel: torch.Tensor,
+    dist: torch.Tensor,
+    obstacle_radius: torch.Tensor,
+    obstacle_mask: torch.Tensor,
+    rel_v: torch.Tensor | None = None,
+    *,
+    u_max: float = 5.0,
+    velocity_decay: float = 8.0,
+    surface_floor: float = 0.0,
+    eps: float = 1e-6,
+    exp_clip: float = 30.0,
+) -> torch.Tensor:
+    """The kernel of :func:`ifds_velocity` on precomputed geometry (what the env already has).
+
+    Args:
+        u: ``[*B, 3]`` initial flow; ``d_goal``: ``[*B, 1]`` distance to the goal.
+        action: ``[*B, 3]``; ``rel``: ``[*B, C, 3]`` = ``p - p_c``; ``dist``: ``[*B, C]`` = ``||rel||``.
+        obstacle_radius, obstacle_mask: as in :func:`ifds_velocity`.
+        rel_v: ``[*B, C]`` = ``(p - p_c) . v_c`` for moving obstacles, or ``None``.
+
+    The sum over obstacles is reorganised so that nothing of size ``C x 3`` but the normals is
+    materialised: with unit normals ``nh_c``, ``s_c = nh_c . kappa`` and normalised weights
+    ``w_c``, ``ubar = u + sum_c w_c (nh_c . (u - v_c')) (g_t th_c - g_n nh_c)`` and
+    ``th_c = (s_c nh_c - kappa) / ||s_c nh_c - kappa||`` expand to one weighted sum of the
+    normals and one multiple of ``kappa``.
+    """
+    psi, theta, phi = action.unbind(-1)
+    inv_d = 1.0 / dist.clamp(min=eps)
+    nh = rel * inv_d.unsqueeze(-1)  # unit normal (shorter than 1 only for coincident centres)
     radius = obstacle_radius.expand_as(dist)
-    gamma = (dist / radius).square()
-    gamma_c = gamma.clamp(min=1.0)
-    nh = rel / dist.clamp(min=eps).unsqueeze(-1)  # unit normal, 0 for coincident centres
+    gamma_c = (dist / radius).square().clamp(min=1.0)
 
     # eq. (9.1): eta = exp(1 - 1 / (d_goal (d_c - rho))) psi, same shape factor for tau.
     surface = dist - radius
-    surface = torch.where(surface >= 0, surface.clamp(min=surface_floor), surface)
-    shape = 1.0 - 1.0 / (_signed_floor(surface, eps) * d_goal.clamp(min=eps))
-    shape = shape.clamp(-exp_clip, exp_clip).exp()
-    eta = (shape * psi.unsqueeze(-1)).clamp(min=1e-30)
-    tau = (shape * theta.unsqueeze(-1)).clamp(min=1e-30)
+    surface = torch.where(surface >= 0, surface.clamp(min=max(surface_floor, eps)), surface.clamp(max=-eps))
+    shape = (1.0 - 1.0 / (surface * d_goal.clamp(min=eps))).clamp(-exp_clip, exp_clip).exp()
     log_gamma = gamma_c.log()
-    g_n = torch.exp(-log_gamma / eta)  # Gamma^(-1/eta) in (0, 1]
-    g_t = torch.exp(-log_gamma / tau)
+    g_n = torch.exp(-log_gamma / (shape * psi.unsqueeze(-1)).clamp(min=1e-30))  # Gamma^(-1/eta) in (0, 1]
+    g_t = torch.exp(-log_gamma / (shape * theta.unsqueeze(-1)).clamp(min=1e-30))
 
-    kappa = torch.stack([phi.cos(), phi.sin(), torch.zeros_like(phi)], -1).unsqueeze(-2)  # [*B, 1, 3]
-    t = nh * (nh * kappa).sum(-1, keepdim=True) - kappa
-    th = t / t.norm(dim=-1, keepdim=True).clamp(min=eps)
+    kappa = torch.stack([phi.cos(), phi.sin(), torch.zeros_like(phi)], -1)  # [*B, 3]
+    s = (nh @ kappa.unsqueeze(-1)).squeeze(-1)  # nh . kappa
+    nu = (nh @ u.unsqueeze(-1)).squeeze(-1)  # nh . u
+    if rel_v is not None:
+        nu = nu - torch.exp(-gamma_c / velocity_decay) * rel_v * inv_d
+    t_sq = 1.0 - s.square() * (2.0 - (dist * inv_d).square())  # ||s nh - kappa||^2
+    inv_t = t_sq.clamp(min=eps * eps).rsqrt()
 
-    if obstacle_velocity is not None:
-        v_eff = obstacle_velocity * torch.exp(-gamma_c / velocity_decay).unsqueeze(-1)
-        rel_u = u.unsqueeze(-2) - v_eff
-    else:
-        v_eff = None
-        rel_u = u.unsqueeze(-2).expand_as(rel)
-    nu = (nh * rel_u).sum(-1, keepdim=True)
-    ubar_c = rel_u - g_n.unsqueeze(-1) * nh * nu + g_t.unsqueeze(-1) * th * nu
-    if v_eff is not None:
-        ubar_c = ubar_c + v_eff
-
-    # log w_c = sum_{k != c} log g_k - log(g_k + g_c), over the obstacles present.
+    # standard IFDS weights w_c = prod_{k != c} g_k / (g_k + g_c), g = Gamma - 1; absent k -> factor 1.
+    # The k = c factor (1/2 for every c) cancels in the normalisation, so it is not removed.
     g = (gamma_c - 1.0).clamp(min=eps)
-    log_g = g.log()
-    pair = log_g.unsqueeze(-2) - torch.log(g.unsqueeze(-2) + g.unsqueeze(-1))  # [*B, c, k]
-    keep = obstacle_mask.unsqueeze(-2) & ~torch.eye(dist.shape[-1], dtype=torch.bool, device=dist.device)
-    log_w = (pair * keep).sum(-1)
-    log_w = log_w.masked_fill(~obstacle_mask, -1e30)
-    w = torch.softmax(log_w, dim=-1)
-    # obstacles that are absent contribute the undisturbed flow, so a UAV without any gets u
-    ubar_c = torch.where(obstacle_mask.unsqueeze(-1), ubar_c, u.unsqueeze(-2))
-    ubar = (w.unsqueeze(-1) * ubar_c).sum(-2)
+    g_k = torch.where(obstacle_mask, g, torch.full_like(g, 1e30)).unsqueeze(-2)
+    w = (g_k / (g_k + g.unsqueeze(-1))).prod(-1) * obstacle_mask
+    w = w / w.sum(-1, keepdim=True).clamp(min=1e-30)  # all zero when no obstacle acts: ubar = u
 
+    coef = w * nu
+    alpha = coef * (g_t * s * inv_t - g_n)
+    beta = (coef * g_t * inv_t).sum(-1, keepdim=True)
+    ubar = u + (alpha.unsqueeze(-2) @ nh).squeeze(-2) - beta * kappa
     speed = ubar.norm(dim=-1, keepdim=True)
     return ubar * (u_max / speed.clamp(min=u_max))
 

@@ -10,7 +10,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_ctfde.envs.dynamics import PointMassConfig, PointMassDynamics
-from torchrl_ctfde.envs.ifds import ifds_velocity
+from torchrl_ctfde.envs.ifds import ifds_flow
 from torchrl_ctfde.envs.reward import path_reward
 from torchrl_ctfde.envs.scenario import ScenarioConfig, sample_goals, sample_hazards, sample_starts
 
@@ -431,32 +431,28 @@ class UAVPathfindingEnv(EnvBase):
         pos, vel = self._pos, self._vel
         B, K = self.num_envs, self.n_hazards[1]
 
-        # obstacles of UAV i: the other UAVs, then the hazard slots
-        uav_rel = pos.unsqueeze(-2) - pos.unsqueeze(-3)
-        uav_dist = uav_rel.norm(dim=-1)  # [B, n, n]
-        hz_dist = self._hazard_distance(pos)
-        uav_link = self._not_self.expand(B, n, n)
+        # obstacles of UAV i: the UAVs (itself masked out), then the hazard slots
+        rel = torch.cat(
+            [pos.unsqueeze(-2) - pos.unsqueeze(-3), pos.unsqueeze(-2) - self._hz_pos.unsqueeze(-3)], -2
+        )  # [B, n, n + K, 3]
+        dist = rel.norm(dim=-1)
+        uav_dist, hz_dist = dist[..., :n], dist[..., n:]
+        uav_link = self._not_self
         if self.mode == "ctfde":
             uav_link = uav_link & (uav_dist < cfg.d_nei)
         elif self.planner_dropout > 0:
             dropped = torch.rand(B, n, 1, generator=self._gen, device=self.device) < self.planner_dropout
             uav_link = uav_link & (~dropped | (uav_dist < cfg.d_nei))
         hz_link = self._hz_mask.unsqueeze(-2) & (hz_dist < cfg.d_nei)
-        obs_pos = torch.cat([pos.unsqueeze(-3).expand(B, n, n, 3), self._hz_pos.unsqueeze(-3).expand(B, n, K, 3)], -2)
-        obs_vel = torch.cat([vel.unsqueeze(-3).expand(B, n, n, 3), torch.zeros(B, n, K, 3, device=self.device)], -2)
-        ubar = ifds_velocity(
-            pos,
-            self._goal,
-            action,
-            obs_pos,
-            self._obstacle_radius,
-            torch.cat([uav_link, hz_link], -1),
-            obs_vel,
-            v0=cfg.v0,
-            arrival_radius=cfg.v0 * cfg.dt,
-            u_max=cfg.u_max,
-            velocity_decay=cfg.velocity_decay,
-            surface_floor=cfg.surface_floor,
+        mask = torch.cat([uav_link.expand(B, n, n), hz_link], -1)
+        # neighbours move: (p_i - p_j) . v_j; hazards are static between redraws
+        rel_v = torch.cat([(rel[..., :n, :] * vel.unsqueeze(-3)).sum(-1), torch.zeros_like(hz_dist)], -1)
+        r_goal = pos - self._goal
+        d_goal = r_goal.norm(dim=-1, keepdim=True)
+        u = r_goal * (-cfg.v0 / d_goal.clamp(min=cfg.v0 * cfg.dt))
+        ubar = ifds_flow(
+            u, d_goal, action, rel, dist, self._obstacle_radius, mask, rel_v,
+            u_max=cfg.u_max, velocity_decay=cfg.velocity_decay, surface_floor=cfg.surface_floor,
         )
         # parked UAVs (arrived at their target area) hold their position
         ubar = torch.where(self._arrived.unsqueeze(-1), torch.zeros_like(ubar), ubar)

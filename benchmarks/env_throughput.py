@@ -1,0 +1,139 @@
+"""Throughput of a full ``UAVPathfindingEnv.step`` beside VMAS ``navigation`` and the bare IFDS kernel.
+
+    python benchmarks/env_throughput.py                  # 1, 1024, 4096 envs, 8 UAVs, 5 hazards
+    python benchmarks/env_throughput.py --envs 1 256 --repeats 3
+
+Each row times ``env.step`` through TorchRL's ``EnvBase.step`` (observation, IFDS, reward,
+hazard schedule, TensorDict packing) for ours and for ``VmasEnv("navigation", n_agents=8)`` in the
+same process, and the bare batched kernel ``ifds_velocity`` (8 UAVs x 12 obstacles). Medians of
+``--repeats`` timed blocks after a warm-up. Writes ``benchmarks/results/env_throughput.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_ctfde.envs import UAVPathfindingEnv, ifds_velocity
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def _time(fn, steps: int, repeats: int, warmup: int = 3) -> float:
+    """Median seconds per call of ``fn`` over ``repeats`` blocks of ``steps`` calls."""
+    for _ in range(warmup):
+        fn()
+    blocks = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            fn()
+        blocks.append((time.perf_counter() - t0) / steps)
+    return statistics.median(blocks)
+
+
+def _steps_for(num_envs: int) -> int:
+    return max(5, min(300, 40_000 // max(num_envs, 1)))
+
+
+def bench_ours(num_envs: int, n_uavs: int, n_hazards: int, repeats: int, device: str) -> dict:
+    env = UAVPathfindingEnv(
+        num_envs=num_envs, n_uavs=n_uavs, n_targets=4, n_hazards=(n_hazards, n_hazards),
+        change_interval=15, max_steps=10**9, device=device, seed=0,
+    )
+    td = env.reset()
+    gen = torch.Generator(device=device).manual_seed(0)
+    td.set(("agents", "action"), 0.1 + 2.9 * torch.rand(num_envs, n_uavs, 3, generator=gen, device=device))
+    sec = _time(lambda: env.step(td), _steps_for(num_envs), repeats)
+    inner = _time(lambda: env._step(td), _steps_for(num_envs), repeats)
+    return {"step_s": sec, "inner_step_s": inner}
+
+
+def bench_vmas(num_envs: int, n_agents: int, repeats: int, device: str) -> dict | None:
+    try:
+        from torchrl.envs.libs.vmas import VmasEnv
+    except ImportError:  # pragma: no cover - vmas is in the benchmarks extra
+        return None
+    env = VmasEnv("navigation", num_envs=num_envs, n_agents=n_agents, device=device, continuous_actions=True, seed=0)
+    td = env.reset()
+    td = env.rand_action(td)
+    sec = _time(lambda: env.step(td), _steps_for(num_envs), repeats)
+    return {"step_s": sec}
+
+
+def bench_kernel(num_envs: int, n_uavs: int, n_obstacles: int, repeats: int, device: str) -> dict:
+    gen = torch.Generator(device=device).manual_seed(0)
+    B = (num_envs, n_uavs)
+    rand = lambda *s: torch.rand(*s, generator=gen, device=device)  # noqa: E731
+    p, goal = rand(*B, 3) * 8 - 4, rand(*B, 3) * 8 - 4
+    action = 0.1 + 2.9 * rand(*B, 3)
+    centres = rand(*B, n_obstacles, 3) * 8 - 4
+    radius = torch.full((n_obstacles,), 0.7, device=device)
+    mask = rand(*B, n_obstacles) < 0.8
+    vel = rand(*B, n_obstacles, 3) - 0.5
+    args = (p, goal, action, centres, radius, mask, vel)
+    sec = _time(lambda: ifds_velocity(*args), _steps_for(num_envs), repeats)
+    return {"step_s": sec}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--envs", type=int, nargs="+", default=[1, 1024, 4096])
+    parser.add_argument("--n-uavs", type=int, default=8)
+    parser.add_argument("--n-hazards", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--no-vmas", action="store_true")
+    parser.add_argument("--out", default=str(RESULTS / "env_throughput.json"))
+    args = parser.parse_args(argv)
+    if any(b < 1 for b in args.envs):
+        parser.error("--envs: every value must be >= 1")
+    torch.set_num_threads(args.threads)
+    rows = []
+    header = (
+        f"{'envs':>6} | {'ours env-steps/s':>16} {'agent-steps/s':>14} {'ms/step':>8} {'_step ms':>8} | "
+        f"{'VMAS env-steps/s':>16} {'ours/VMAS':>9} | {'kernel env-steps/s':>18}"
+    )
+    print(f"UAVPathfindingEnv vs VMAS navigation, {args.n_uavs} agents, {args.n_hazards} hazards, "
+          f"{args.threads} threads, {platform.processor() or platform.machine()}")
+    print(header)
+    print("-" * len(header))
+    for num_envs in args.envs:
+        ours = bench_ours(num_envs, args.n_uavs, args.n_hazards, args.repeats, args.device)
+        vmas = None if args.no_vmas else bench_vmas(num_envs, args.n_uavs, args.repeats, args.device)
+        kernel = bench_kernel(num_envs, args.n_uavs, args.n_uavs - 1 + args.n_hazards, args.repeats, args.device)
+        row = {
+            "num_envs": num_envs,
+            "ours_env_steps_per_s": num_envs / ours["step_s"],
+            "ours_agent_steps_per_s": num_envs * args.n_uavs / ours["step_s"],
+            "ours_ms_per_step": ours["step_s"] * 1e3,
+            "ours_inner_ms_per_step": ours["inner_step_s"] * 1e3,
+            "vmas_env_steps_per_s": None if vmas is None else num_envs / vmas["step_s"],
+            "ours_over_vmas": None if vmas is None else vmas["step_s"] / ours["step_s"],
+            "kernel_env_steps_per_s": num_envs / kernel["step_s"],
+        }
+        rows.append(row)
+        v = "n/a" if vmas is None else f"{row['vmas_env_steps_per_s']:16.0f} {row['ours_over_vmas']:9.2f}"
+        print(
+            f"{num_envs:>6} | {row['ours_env_steps_per_s']:16.0f} {row['ours_agent_steps_per_s']:14.0f} "
+            f"{row['ours_ms_per_step']:8.3f} {row['ours_inner_ms_per_step']:8.3f} | {v} | "
+            f"{row['kernel_env_steps_per_s']:18.0f}"
+        )
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {
+        "n_uavs": args.n_uavs, "n_hazards": args.n_hazards, "threads": args.threads, "device": args.device,
+        "torch": torch.__version__, "repeats": args.repeats,
+    }
+    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,96 @@
+"""Factory wiring the CTFDE extended observation onto :class:`UAVPathfindingEnv`."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from torchrl.envs import TransformedEnv
+
+__all__ = ["make_uav_env"]
+
+
+def make_uav_env(
+    mode: str = "ctfde",
+    mean_field: bool = True,
+    weighting: str = "inverse_distance",
+    radius: float | str | None = None,
+    concat: bool = True,
+    *,
+    mean_field_kwargs: dict[str, Any] | None = None,
+    **env_kwargs: Any,
+) -> TransformedEnv:
+    """Builds a :class:`~torchrl_ctfde.envs.UAVPathfindingEnv`, with the CTFDE mean field if asked.
+
+    With ``mean_field=True`` the env is wrapped in a
+    :class:`~torchrl.envs.TransformedEnv` carrying a
+    :class:`~torchrl_ctfde.transforms.MeanFieldTransform` that reads
+    ``("agents", "observation")`` and ``("agents", "position")`` and writes
+    ``("agents", "mean_field_observation")`` (:math:`\\tilde z^i` plus the
+    normalised neighbour count); with ``concat=True`` (default) the observation
+    itself becomes the extended observation :math:`z^i_{ext} = (z^i, \\tilde z^i)`
+    of eq. ``equ71``, so an actor reading ``("agents", "observation")`` gets the
+    CTFDE input. With ``mean_field=False`` the env is wrapped in a
+    ``TransformedEnv`` without transforms (same return type, so more transforms
+    can be appended either way).
+
+    Args:
+        mode (str, optional): ``"ctfde"`` (default) or ``"ctpde"``, passed to the env.
+        mean_field (bool, optional): append the mean-field transform. Defaults to ``True``.
+        weighting (str, optional): ``"inverse_distance"`` (the paper, default) or
+            ``"uniform"`` (plain mean field, for the ablation).
+        radius (float or str, optional): neighbourhood radius of the mean field;
+            ``None`` (default) uses every other UAV; ``"d_nei"`` uses the env's
+            neighbourhood radius ``env.scenario.d_nei`` (the UAVs a UAV
+            communicates with).
+        concat (bool, optional): replace the observation by the extended one.
+            Defaults to ``True``.
+
+    Keyword Args:
+        mean_field_kwargs (dict, optional): further
+            :class:`~torchrl_ctfde.transforms.MeanFieldTransform` arguments
+            (``eps``, ``normalize_count``, ``count_feature``, keys...).
+        **env_kwargs: passed to :class:`~torchrl_ctfde.envs.UAVPathfindingEnv`
+            (``num_envs``, ``n_uavs``, ``n_targets``, ``seed``, ``device``...).
+
+    Returns:
+        TransformedEnv: the wrapped env.
+
+    Examples:
+        >>> from torchrl.envs import check_env_specs
+        >>> from torchrl_ctfde.envs.make import make_uav_env
+        >>> env = make_uav_env(num_envs=4, n_uavs=6, n_targets=4, seed=0)
+        >>> check_env_specs(env)
+        >>> base_dim = env.base_env.observation_spec["agents", "observation"].shape[-1]
+        >>> env.observation_spec["agents", "observation"].shape[-1] == 2 * base_dim + 1
+        True
+        >>> local = make_uav_env(radius="d_nei", num_envs=4, n_uavs=6, n_targets=4)
+        >>> local.transform.radius == local.base_env.scenario.d_nei
+        True
+        >>> ablation = make_uav_env(weighting="uniform", num_envs=4, n_uavs=6, n_targets=4)
+        >>> ctpde = make_uav_env(mode="ctpde", mean_field=False, num_envs=4, n_uavs=6, n_targets=4)
+    """
+    # imported here: torchrl_ctfde.envs re-exports this module
+    from torchrl_ctfde.envs import UAVPathfindingEnv
+    from torchrl_ctfde.transforms import MeanFieldTransform
+
+    if isinstance(radius, str) and radius != "d_nei":
+        raise ValueError(
+            f"make_uav_env: radius must be a positive float, None or 'd_nei', got {radius!r}."
+        )
+    if mean_field_kwargs and not mean_field:
+        raise ValueError("make_uav_env: mean_field_kwargs were given but mean_field=False.")
+    base = UAVPathfindingEnv(mode=mode, **env_kwargs)
+    if not mean_field:
+        return TransformedEnv(base)
+    if radius == "d_nei":
+        radius = float(base.scenario.d_nei)
+    kwargs = dict(
+        in_keys=[("agents", "observation")],
+        out_keys=[("agents", "mean_field_observation")],
+        position_key=("agents", "position"),
+        weighting=weighting,
+        radius=radius,
+        concat=concat,
+    )
+    kwargs.update(mean_field_kwargs or {})
+    return TransformedEnv(base, MeanFieldTransform(**kwargs))
