@@ -1,6 +1,7 @@
 """Environments: the batched stochastic multi-UAV pathfinding env and its parts."""
 from torchrl_ctfde.envs.dynamics import PointMassConfig, PointMassDynamics
-from torchrl_ctfde.envs.ifds import ifds_next_position, ifds_velocity
+from torchrl_ctfde.envs.ifds import ifds_flow, ifds_next_position, ifds_velocity
+from torchrl_ctfde.envs.observation import build_observation, observation_dim
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW, UAVPathfindingEnv
 
@@ -11,6 +12,9 @@ __all__ = [
     "PointMassDynamics",
     "ScenarioConfig",
     "UAVPathfindingEnv",
+    "build_observation",
+    "ifds_flow",
     "ifds_next_position",
     "ifds_velocity",
+    "observation_dim",
 ]

@@ -1,7 +1,6 @@
 """The batched stochastic multi-UAV pathfinding environment of the paper (section III-C, IV-A, V-A)."""
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import torch
@@ -11,6 +10,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_ctfde.envs.dynamics import PointMassConfig, PointMassDynamics
 from torchrl_ctfde.envs.ifds import ifds_flow
+from torchrl_ctfde.envs.observation import build_observation, observation_dim
 from torchrl_ctfde.envs.reward import path_reward
 from torchrl_ctfde.envs.scenario import ScenarioConfig, sample_goals, sample_hazards, sample_starts
 
@@ -177,7 +177,7 @@ class UAVPathfindingEnv(EnvBase):
     @property
     def observation_dim(self) -> int:
         """Size of ``("agents", "observation")``'s last dim."""
-        return 12 + 4 * self.n_observed_hazards
+        return observation_dim(self.n_observed_hazards)
 
     def _make_specs(self) -> None:
         B, n, K, D = self.num_envs, self.n_uavs, self.n_hazards[1], self.n_targets
@@ -508,24 +508,10 @@ class UAVPathfindingEnv(EnvBase):
 
     # ------------------------------------------------------------------ output
     def _observe(self, hz_dist: torch.Tensor) -> torch.Tensor:
-        B, n = self.num_envs, self.n_uavs
-        parts = [self._pos, self._start, self._goal, self._vel]
-        slots = self.n_observed_hazards
-        if slots:
-            near = self._hz_mask.unsqueeze(-2) & (hz_dist < self.scenario.d_nei)
-            key = torch.where(near, hz_dist, torch.full_like(hz_dist, math.inf))
-            order = key.argsort(-1)[..., :slots]  # [B, n, slots]
-            present = torch.gather(near, -1, order)
-            if order.shape[-1] < slots:  # fewer hazard slots than observed slots
-                pad = slots - order.shape[-1]
-                order = torch.cat([order, order.new_zeros(B, n, pad)], -1)
-                present = torch.cat([present, present.new_zeros(B, n, pad)], -1)
-            hz = torch.gather(
-                self._hz_pos.unsqueeze(1).expand(B, n, -1, 3), 2, order.unsqueeze(-1).expand(B, n, slots, 3)
-            )
-            rel = (hz - self._pos.unsqueeze(-2)) * present.unsqueeze(-1)
-            parts += [rel.reshape(B, n, 3 * slots), present.to(torch.float32)]
-        return torch.cat(parts, -1)
+        return build_observation(
+            self._pos, self._start, self._goal, self._vel, self._hz_pos, self._hz_mask,
+            self.scenario.d_nei, self.n_observed_hazards, hazard_distance=hz_dist,
+        )
 
     def _output(self, hz_dist, reached, events, violation, reward, terminated, truncated) -> TensorDictBase:
         B, n, K = self.num_envs, self.n_uavs, self.n_hazards[1]
