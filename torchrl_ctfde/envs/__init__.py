@@ -2,6 +2,7 @@
 from torchrl_ctfde.envs.dynamics import PointMassConfig, PointMassDynamics
 from torchrl_ctfde.envs.ifds import ifds_flow, ifds_next_position, ifds_velocity
 from torchrl_ctfde.envs.observation import build_observation, observation_dim
+from torchrl_ctfde.envs.planning import swarm_ifds_command
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW, UAVPathfindingEnv
 
@@ -17,4 +18,5 @@ __all__ = [
     "ifds_next_position",
     "ifds_velocity",
     "observation_dim",
+    "swarm_ifds_command",
 ]

@@ -9,8 +9,8 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_ctfde.envs.dynamics import PointMassConfig, PointMassDynamics
-from torchrl_ctfde.envs.ifds import ifds_flow
 from torchrl_ctfde.envs.observation import build_observation, observation_dim
+from torchrl_ctfde.envs.planning import swarm_ifds_command
 from torchrl_ctfde.envs.reward import path_reward
 from torchrl_ctfde.envs.scenario import ScenarioConfig, sample_goals, sample_hazards, sample_starts
 
@@ -240,9 +240,6 @@ class UAVPathfindingEnv(EnvBase):
             shape=(B,),
             device=dev,
         )
-        cfg = self.scenario
-        radii = torch.cat([torch.full((n,), cfg.rho_ij), torch.full((K,), cfg.rho_ik)]).to(dev)
-        self._obstacle_radius = radii
         self._not_self = ~torch.eye(n, dtype=torch.bool, device=dev)
 
     def _init_state(self) -> None:
@@ -431,32 +428,15 @@ class UAVPathfindingEnv(EnvBase):
         pos, vel = self._pos, self._vel
         B, K = self.num_envs, self.n_hazards[1]
 
-        # obstacles of UAV i: the UAVs (itself masked out), then the hazard slots
-        rel = torch.cat(
-            [pos.unsqueeze(-2) - pos.unsqueeze(-3), pos.unsqueeze(-2) - self._hz_pos.unsqueeze(-3)], -2
-        )  # [B, n, n + K, 3]
-        dist = rel.norm(dim=-1)
-        uav_dist, hz_dist = dist[..., :n], dist[..., n:]
-        uav_link = self._not_self
         if self.mode == "ctfde":
-            uav_link = uav_link & (uav_dist < cfg.d_nei)
-        elif self.planner_dropout > 0:
-            dropped = torch.rand(B, n, 1, generator=self._gen, device=self.device) < self.planner_dropout
-            uav_link = uav_link & (~dropped | (uav_dist < cfg.d_nei))
-        hz_link = self._hz_mask.unsqueeze(-2) & (hz_dist < cfg.d_nei)
-        mask = torch.cat([uav_link.expand(B, n, n), hz_link], -1)
-        # neighbours move: (p_i - p_j) . v_j; hazards are static between redraws
-        rel_v = torch.cat([(rel[..., :n, :] * vel.unsqueeze(-3)).sum(-1), torch.zeros_like(hz_dist)], -1)
-        r_goal = pos - self._goal
-        d_goal = r_goal.norm(dim=-1, keepdim=True)
-        u = r_goal * (-cfg.v0 / d_goal.clamp(min=cfg.v0 * cfg.dt))
-        ubar = ifds_flow(
-            u, d_goal, action, rel, dist, self._obstacle_radius, mask, rel_v,
-            u_max=cfg.u_max, velocity_decay=cfg.velocity_decay, surface_floor=cfg.surface_floor,
+            local = True
+        elif self.planner_dropout > 0:  # a UAV cut off from the planner senses its neighbours only
+            local = torch.rand(B, n, 1, generator=self._gen, device=self.device) < self.planner_dropout
+        else:
+            local = False
+        command, ubar, _ = swarm_ifds_command(
+            cfg, pos, vel, self._goal, action, self._hz_pos, self._hz_mask, local=local, parked=self._arrived
         )
-        # parked UAVs (arrived at their target area) hold their position
-        ubar = torch.where(self._arrived.unsqueeze(-1), torch.zeros_like(ubar), ubar)
-        command = pos + ubar * cfg.dt
         if self._dynamics is None:
             new_pos, new_vel = command, ubar
         else:

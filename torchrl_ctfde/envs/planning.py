@@ -1,0 +1,83 @@
+"""One IFDS planning step for a swarm: the obstacle set of every UAV and its next position command.
+
+Shared by :class:`UAVPathfindingEnv` and the deployment runtime, so that a UAV in the field plans
+exactly what it was trained on.
+"""
+from __future__ import annotations
+
+import torch
+
+from torchrl_ctfde.envs.ifds import ifds_flow
+from torchrl_ctfde.envs.scenario import ScenarioConfig
+
+__all__ = ["swarm_ifds_command"]
+
+
+def swarm_ifds_command(
+    cfg: ScenarioConfig,
+    position: torch.Tensor,
+    velocity: torch.Tensor,
+    goal: torch.Tensor,
+    action: torch.Tensor,
+    hazard_position: torch.Tensor,
+    hazard_mask: torch.Tensor,
+    *,
+    local: bool | torch.Tensor = True,
+    parked: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Next position command of every UAV of every swarm (eq. 9.2).
+
+    UAV ``i``'s obstacles are the other UAVs (collision radius ``2 rho_u``, moving with their
+    velocity) and the hazards within ``d_nei`` (radius ``rho_u + rho_o``, static). With
+    ``local=True`` (CTFDE, or a CTPDE UAV cut off from the planner) only the UAVs within ``d_nei``
+    count; with ``local=False`` (the CTPDE centralised planner) every other UAV does.
+
+    Args:
+        cfg: scenario constants.
+        position, velocity, goal, action: ``[*B, n, 3]``.
+        hazard_position: ``[*B, K, 3]``; hazard_mask: ``[*B, K]`` bool.
+        local: bool, or ``[*B, n, 1]`` bool per UAV.
+        parked: ``[*B, n]`` bool, UAVs that hold their position (arrived).
+
+    Returns:
+        ``(command [*B, n, 3], ubar [*B, n, 3], dist [*B, n, n + K])`` where ``dist`` holds the
+        UAV-UAV then UAV-hazard centre distances at ``position``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_ctfde.envs import ScenarioConfig
+        >>> from torchrl_ctfde.envs.planning import swarm_ifds_command
+        >>> p = torch.tensor([[[0.0, 0.0, 2.0], [0.0, 5.0, 2.0]]])
+        >>> cmd, ubar, _ = swarm_ifds_command(ScenarioConfig(), p, torch.zeros_like(p), p + 1.0,
+        ...                                   torch.ones(1, 2, 3), torch.zeros(1, 0, 3), torch.zeros(1, 0, dtype=torch.bool))
+        >>> (cmd - p).norm(dim=-1)  # free flight: V0 dt = 0.1 per step
+        tensor([[0.1000, 0.1000]])
+    """
+    n = position.shape[-2]
+    rel = torch.cat(
+        [position.unsqueeze(-2) - position.unsqueeze(-3), position.unsqueeze(-2) - hazard_position.unsqueeze(-3)], -2
+    )  # [*B, n, n + K, 3]
+    dist = rel.norm(dim=-1)
+    uav_dist, hz_dist = dist[..., :n], dist[..., n:]
+    not_self = ~torch.eye(n, dtype=torch.bool, device=position.device)
+    if isinstance(local, bool):
+        uav_link = not_self & (uav_dist < cfg.d_nei) if local else not_self.expand_as(uav_dist)
+    else:
+        uav_link = not_self & (~local | (uav_dist < cfg.d_nei))
+    hz_link = hazard_mask.unsqueeze(-2) & (hz_dist < cfg.d_nei)
+    mask = torch.cat([uav_link, hz_link], -1)
+    # neighbours move: (p_i - p_j) . v_j; hazards are static between redraws
+    rel_v = torch.cat([(rel[..., :n, :] * velocity.unsqueeze(-3)).sum(-1), torch.zeros_like(hz_dist)], -1)
+    radius = torch.cat(
+        [dist.new_full((n,), cfg.rho_ij), dist.new_full((hazard_position.shape[-2],), cfg.rho_ik)]
+    )
+    r_goal = position - goal
+    d_goal = r_goal.norm(dim=-1, keepdim=True)
+    u = r_goal * (-cfg.v0 / d_goal.clamp(min=cfg.v0 * cfg.dt))
+    ubar = ifds_flow(
+        u, d_goal, action, rel, dist, radius, mask, rel_v,
+        u_max=cfg.u_max, velocity_decay=cfg.velocity_decay, surface_floor=cfg.surface_floor,
+    )
+    if parked is not None:
+        ubar = torch.where(parked.unsqueeze(-1), torch.zeros_like(ubar), ubar)
+    return position + ubar * cfg.dt, ubar, dist
