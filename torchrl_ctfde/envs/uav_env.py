@@ -14,7 +14,7 @@ from torchrl_ctfde.envs.planning import swarm_ifds_command
 from torchrl_ctfde.envs.reward import path_reward
 from torchrl_ctfde.envs.scenario import ScenarioConfig, sample_goals, sample_hazards, sample_starts
 
-__all__ = ["UAVPathfindingEnv", "ACTION_LOW", "ACTION_HIGH"]
+__all__ = ["UAVPathfindingEnv", "ACTION_LOW", "ACTION_HIGH", "transition"]
 
 #: Action box of the authors' code for ``(psi, theta, phi)``.
 ACTION_LOW, ACTION_HIGH = 0.1, 3.0
@@ -31,6 +31,57 @@ def _positive_int(name: str, value, minimum: int = 1) -> int:
     if value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
     return value
+
+
+def transition(
+    cfg: ScenarioConfig,
+    dynamics: PointMassDynamics | None,
+    pos: torch.Tensor,
+    vel: torch.Tensor,
+    start: torch.Tensor,
+    goal: torch.Tensor,
+    action: torch.Tensor,
+    hz_pos: torch.Tensor,
+    hz_mask: torch.Tensor,
+    arrived: torch.Tensor,
+    path_len: torch.Tensor,
+    contact_h: torch.Tensor,
+    contact_u: torch.Tensor,
+    collisions: torch.Tensor,
+    local: bool | torch.Tensor,
+    n_slots: int,
+):
+    """One env transition on raw tensors (no hazard redraw): plan, move, reward, contacts.
+
+    A pure function of its inputs, so :class:`UAVPathfindingEnv` can run it eagerly or compiled.
+
+    Returns:
+        ``(pos, vel, path_len, arrived, contact_h, contact_u, collisions, reward, events,
+        violation, observation)`` after the step.
+    """
+    n = pos.shape[-2]
+    command, ubar, _ = swarm_ifds_command(cfg, pos, vel, goal, action, hz_pos, hz_mask, local=local, parked=arrived)
+    if dynamics is None:
+        new_pos, new_vel = command, ubar
+    else:
+        new_pos, new_vel = dynamics.step(pos, vel, command, ubar)
+    segment = (new_pos - pos).norm(dim=-1)
+    path_len = path_len + segment
+    uav_dist = (new_pos.unsqueeze(-2) - new_pos.unsqueeze(-3)).norm(dim=-1)
+    hz_dist = (new_pos.unsqueeze(-2) - hz_pos.unsqueeze(-3)).norm(dim=-1)
+    not_self = ~torch.eye(n, dtype=torch.bool, device=pos.device)
+    hz_present = hz_mask.unsqueeze(-2).expand_as(hz_dist)
+    reward, reached, violation = path_reward(
+        cfg, new_pos, start, goal, hz_dist, hz_present, uav_dist, not_self, segment, path_len, arrived
+    )
+    new_contact_h = hz_present & (hz_dist < cfg.rho_ik)
+    new_contact_u = not_self & (uav_dist < cfg.rho_ij)
+    events = (new_contact_h & ~contact_h).sum(-1) + (new_contact_u & ~contact_u).sum(-1)
+    obs = build_observation(new_pos, start, goal, new_vel, hz_pos, hz_mask, cfg.d_nei, n_slots, hazard_distance=hz_dist)
+    return (
+        new_pos, new_vel, path_len, reached, new_contact_h, new_contact_u, collisions + events,
+        reward, events, violation, obs,
+    )
 
 
 class UAVPathfindingEnv(EnvBase):
@@ -92,6 +143,8 @@ class UAVPathfindingEnv(EnvBase):
             centralised planner link is down.
         n_observed_hazards: hazard slots in the observation (default ``k_max``).
         validate_actions: check every action for shape, NaN and box (one host sync per step).
+        compile_transition: run the transition through ``torch.compile`` (inductor fuses the whole step into
+            a few kernels: much faster steps after a compile of tens of seconds on first use).
         device: torch device.
         seed: seed of the env's own generator (scenarios, hazards); ``None`` draws one.
 
@@ -124,6 +177,7 @@ class UAVPathfindingEnv(EnvBase):
         planner_dropout: float = 0.0,
         n_observed_hazards: int | None = None,
         validate_actions: bool = True,
+        compile_transition: bool = False,
         device: torch.device | str = "cpu",
         seed: int | None = None,
     ):
@@ -168,6 +222,7 @@ class UAVPathfindingEnv(EnvBase):
             if dynamics == "point_mass"
             else None
         )
+        self._transition = torch.compile(transition, dynamic=False) if compile_transition else transition
         self._gen = torch.Generator(device=self.device)
         self._set_seed(seed)
         self._make_specs()
@@ -258,6 +313,7 @@ class UAVPathfindingEnv(EnvBase):
         self._contact_u = torch.zeros(B, n, n, dtype=torch.bool, device=self.device)
         self._collisions = torch.zeros(B, n, dtype=torch.int64, device=self.device)
         self._arrived = torch.zeros(B, n, dtype=torch.bool, device=self.device)
+        self._hz_radius = torch.full((B, K, 1), self.scenario.rho_o, **z)
 
     def _set_seed(self, seed: int | None):
         if seed is None:
@@ -287,7 +343,7 @@ class UAVPathfindingEnv(EnvBase):
         hz_dist = self._hazard_distance(self._pos)
         zeros_b = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
         reached = self._arrived
-        return self._output(hz_dist, reached, torch.zeros_like(self._collisions),
+        return self._output(self._observe(hz_dist), reached, torch.zeros_like(self._collisions),
                             torch.zeros_like(reached), None, zeros_b, zeros_b)
 
     def _draw_instances(self, idx: torch.Tensor | None, m: int) -> None:
@@ -303,17 +359,10 @@ class UAVPathfindingEnv(EnvBase):
             "_hz_pos": hz_pos,
             "_hz_mask": hz_mask,
         }
-        for name, value in fresh.items():
-            if idx is None:
-                setattr(self, name, value.clone())
-            else:
-                getattr(self, name)[idx] = value
         for name in ("_vel", "_path_len", "_steps", "_contact_h", "_contact_u", "_collisions", "_arrived"):
-            buf = getattr(self, name)
-            if idx is None:
-                buf.zero_()
-            else:
-                buf[idx] = 0
+            fresh[name] = torch.zeros_like(getattr(self, name)[:m])
+        for name, value in fresh.items():
+            setattr(self, name, value if idx is None else getattr(self, name).index_put((idx,), value))
 
     def set_instance(
         self,
@@ -387,16 +436,16 @@ class UAVPathfindingEnv(EnvBase):
                 if hazard_mask is None
                 else torch.as_tensor(hazard_mask, dtype=torch.bool, device=dev).expand(B, k)
             )
-            self._hz_pos[:, :k] = torch.where(hm.unsqueeze(-1), hp, torch.zeros_like(hp))
+            self._hz_pos[:, :k] = torch.where(hm.unsqueeze(-1), hp, torch.zeros_like(hp))  # fresh tensors
             self._hz_mask[:, :k] = hm
         for name in ("_path_len", "_steps", "_contact_h", "_contact_u", "_collisions", "_arrived"):
-            getattr(self, name).zero_()
+            setattr(self, name, torch.zeros_like(getattr(self, name)))
         self._contact_h = self._hz_mask.unsqueeze(-2) & (self._hazard_distance(self._pos) < self.scenario.rho_ik)
         dist = (self._pos.unsqueeze(-2) - self._pos.unsqueeze(-3)).norm(dim=-1)
         self._contact_u = self._not_self & (dist < self.scenario.rho_ij)
         zeros_b = torch.zeros(B, 1, dtype=torch.bool, device=dev)
         return self._output(
-            self._hazard_distance(self._pos), self._arrived, torch.zeros_like(self._collisions),
+            self._observe(self._hazard_distance(self._pos)), self._arrived, torch.zeros_like(self._collisions),
             torch.zeros_like(self._arrived), None, zeros_b, zeros_b,
         )
 
@@ -424,52 +473,29 @@ class UAVPathfindingEnv(EnvBase):
         action = tensordict.get(("agents", "action"))
         if self.validate_actions:
             self._check_action(action)
-        cfg, n = self.scenario, self.n_uavs
-        pos, vel = self._pos, self._vel
-        B, K = self.num_envs, self.n_hazards[1]
-
         if self.mode == "ctfde":
             local = True
         elif self.planner_dropout > 0:  # a UAV cut off from the planner senses its neighbours only
-            local = torch.rand(B, n, 1, generator=self._gen, device=self.device) < self.planner_dropout
+            local = torch.rand(self.num_envs, self.n_uavs, 1, generator=self._gen, device=self.device)
+            local = local < self.planner_dropout
         else:
             local = False
-        command, ubar, _ = swarm_ifds_command(
-            cfg, pos, vel, self._goal, action, self._hz_pos, self._hz_mask, local=local, parked=self._arrived
+        (
+            self._pos, self._vel, self._path_len, self._arrived, self._contact_h, self._contact_u,
+            self._collisions, reward, events, violation, obs,
+        ) = self._transition(
+            self.scenario, self._dynamics, self._pos, self._vel, self._start, self._goal, action,
+            self._hz_pos, self._hz_mask, self._arrived, self._path_len, self._contact_h, self._contact_u,
+            self._collisions, local, self.n_observed_hazards,
         )
-        if self._dynamics is None:
-            new_pos, new_vel = command, ubar
-        else:
-            new_pos, new_vel = self._dynamics.step(pos, vel, command, ubar)
-
-        segment = (new_pos - pos).norm(dim=-1)
-        self._path_len = self._path_len + segment
         self._steps = self._steps + 1
-        self._pos, self._vel = new_pos, new_vel
-
-        uav_dist = (new_pos.unsqueeze(-2) - new_pos.unsqueeze(-3)).norm(dim=-1)
-        hz_dist = self._hazard_distance(new_pos)
-        not_self = self._not_self.expand(B, n, n)
-        hz_present = self._hz_mask.unsqueeze(-2).expand(B, n, K)
-        reward, reached, violation = path_reward(
-            cfg, new_pos, self._start, self._goal, hz_dist, hz_present, uav_dist, not_self, segment, self._path_len,
-            self._arrived,
-        )
-        self._arrived = reached
-        contact_h = hz_present & (hz_dist < cfg.rho_ik)
-        contact_u = not_self & (uav_dist < cfg.rho_ij)
-        events = (contact_h & ~self._contact_h).sum(-1) + (contact_u & ~self._contact_u).sum(-1)
-        self._collisions = self._collisions + events
-        self._contact_h, self._contact_u = contact_h, contact_u
-
         redraw = (self._steps % self.change_interval) == 0
         if bool(redraw.any()):
             self._redraw_hazards(redraw)
-            hz_dist = self._hazard_distance(new_pos)
-
-        terminated = reached.all(-1, keepdim=True)
+            obs = self._observe(self._hazard_distance(self._pos))
+        terminated = self._arrived.all(-1, keepdim=True)
         truncated = (self._steps >= self.max_steps).unsqueeze(-1)
-        return self._output(hz_dist, reached, events, violation, reward, terminated, truncated)
+        return self._output(obs, self._arrived, events, violation, reward, terminated, truncated)
 
     def _redraw_hazards(self, redraw: torch.Tensor) -> None:
         if bool(redraw.all()):
@@ -493,45 +519,45 @@ class UAVPathfindingEnv(EnvBase):
             self.scenario.d_nei, self.n_observed_hazards, hazard_distance=hz_dist,
         )
 
-    def _output(self, hz_dist, reached, events, violation, reward, terminated, truncated) -> TensorDictBase:
-        B, n, K = self.num_envs, self.n_uavs, self.n_hazards[1]
+    def _output(self, obs, reached, events, violation, reward, terminated, truncated) -> TensorDictBase:
+        # The state tensors are handed out as they are: the env never writes into them in place
+        # (every update rebinds), so a stored rollout is never changed by later steps or resets.
+        B, n, K, dev = self.num_envs, self.n_uavs, self.n_hazards[1], self.device
         done = terminated | truncated
-        agent_flags = (B, n, 1)
-        info = {
-            "collision": events.unsqueeze(-1),
-            "collisions": self._collisions.unsqueeze(-1),
-            "reached": reached.unsqueeze(-1),
-            "violation": violation.unsqueeze(-1),
-            "path_length": self._path_len.unsqueeze(-1),
-            "distance_to_goal": (self._pos - self._goal).norm(dim=-1, keepdim=True),
-        }
+        flags = (B, n, 1)
+        new = TensorDict._new_unsafe
+        info = new(
+            {
+                "collision": events.unsqueeze(-1),
+                "collisions": self._collisions.unsqueeze(-1),
+                "reached": reached.unsqueeze(-1),
+                "violation": violation.unsqueeze(-1),
+                "path_length": self._path_len.unsqueeze(-1),
+                "distance_to_goal": (self._pos - self._goal).norm(dim=-1, keepdim=True),
+            },
+            batch_size=(B, n),
+            device=dev,
+        )
         agents = {
-            "observation": self._observe(hz_dist),
+            "observation": obs,
             "position": self._pos,
             "velocity": self._vel,
             "start": self._start,
             "goal": self._goal,
-            "info": TensorDict(info, batch_size=(B, n), device=self.device),
-            "done": done.unsqueeze(-1).expand(agent_flags),
-            "terminated": terminated.unsqueeze(-1).expand(agent_flags),
-            "truncated": truncated.unsqueeze(-1).expand(agent_flags),
+            "info": info,
+            "done": done.unsqueeze(-1).expand(flags),
+            "terminated": terminated.unsqueeze(-1).expand(flags),
+            "truncated": truncated.unsqueeze(-1).expand(flags),
         }
         if reward is not None:
             agents["reward"] = reward.unsqueeze(-1)
+        hazards = {"position": self._hz_pos, "radius": self._hz_radius, "mask": self._hz_mask.unsqueeze(-1)}
         out = {
-            "agents": TensorDict(agents, batch_size=(B, n), device=self.device),
-            "hazards": TensorDict(
-                {
-                    "position": self._hz_pos,
-                    "radius": torch.full((B, K, 1), self.scenario.rho_o, device=self.device),
-                    "mask": self._hz_mask.unsqueeze(-1),
-                },
-                batch_size=(B, K),
-                device=self.device,
-            ),
-            "targets": TensorDict({"position": self._targets}, batch_size=(B, self.n_targets), device=self.device),
+            "agents": new(agents, batch_size=(B, n), device=dev),
+            "hazards": new(hazards, batch_size=(B, K), device=dev),
+            "targets": new({"position": self._targets}, batch_size=(B, self.n_targets), device=dev),
             "done": done,
             "terminated": terminated,
             "truncated": truncated,
         }
-        return TensorDict(out, batch_size=(B,), device=self.device)
+        return new(out, batch_size=(B,), device=dev)
