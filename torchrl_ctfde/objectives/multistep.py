@@ -1,0 +1,697 @@
+"""Model-based multi-step value targets of the MPC-based MARL method (paper section IV-C).
+
+* :class:`AdaptiveHorizon`: the per-sample prediction step ``N`` of eq. ``equ23``.
+* :class:`MultiStepModelValueEstimator`: a TorchRL value estimator building the targets of
+  eq. ``equ20`` from imagined rollouts of a world model; plugs into a stock
+  :class:`~torchrl.objectives.DDPGLoss` (first term of eq. ``equ19``).
+* :class:`MultiStepDDPGLoss`: the smallest :class:`~torchrl.objectives.DDPGLoss` subclass whose
+  critic loss is the full sum of eq. ``equ19`` over the imagined steps.
+"""
+from __future__ import annotations
+
+import math
+from contextlib import nullcontext
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey, unravel_key
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import DDPGLoss
+from torchrl.objectives.utils import distance_loss
+from torchrl.objectives.value import ValueEstimatorBase
+
+from torchrl_ctfde.modules.world_model import world_model_keys
+from torchrl_ctfde.objectives.world_model_loss import (
+    check_eps1,
+    get_entry,
+    model_prediction,
+    per_sample_model_error,
+)
+
+__all__ = ["AdaptiveHorizon", "MultiStepDDPGLoss", "MultiStepModelValueEstimator"]
+
+
+class AdaptiveHorizon:
+    """Adaptive prediction step ``N`` of eq. ``equ23``.
+
+    ``N(z_c, a_c) = clamp(floor(n_base - eps2 * F(z_c, a_c)), 1, n_max)`` where
+    ``F = eps1 L_lambda + (1 - eps1) L_mu`` is the per-sample model error of eq. ``equ22``.
+    A non-finite error (a diverged model) gives ``N = 1``.
+
+    Keyword Args:
+        n_base (float): ``N_base``, at least 1. Defaults to ``6`` (the paper).
+        n_max (int): ``N_max``, at least 1. Defaults to ``5`` (the paper).
+        eps1 (float): weight of ``L_lambda`` in ``F``, in ``[0, 1]``. Defaults to ``0.25``.
+        eps2 (float): slope of ``N`` in ``F``, non-negative. Defaults to ``0.66``.
+
+    Examples:
+        >>> import torch
+        >>> horizon = AdaptiveHorizon(n_base=6, n_max=5, eps1=0.25, eps2=0.66)
+        >>> horizon(torch.tensor([0.0, 2.0, 4.0, 100.0]))
+        tensor([5, 4, 3, 1])
+    """
+
+    def __init__(
+        self, *, n_base: float = 6, n_max: int = 5, eps1: float = 0.25, eps2: float = 0.66
+    ) -> None:
+        if isinstance(n_max, bool) or not isinstance(n_max, int):
+            raise TypeError(f"n_max must be an int, got {n_max!r}.")
+        if n_max < 1:
+            raise ValueError(f"n_max must be >= 1, got {n_max}.")
+        if isinstance(n_base, bool) or not isinstance(n_base, (int, float)):
+            raise TypeError(f"n_base must be a number, got {n_base!r}.")
+        if not (math.isfinite(n_base) and n_base >= 1):
+            raise ValueError(f"n_base must be a finite number >= 1, got {n_base}.")
+        if isinstance(eps2, bool) or not isinstance(eps2, (int, float)):
+            raise TypeError(f"eps2 must be a number, got {eps2!r}.")
+        if not (math.isfinite(eps2) and eps2 >= 0):
+            raise ValueError(f"eps2 must be a finite number >= 0, got {eps2}.")
+        self.n_base = n_base
+        self.n_max = n_max
+        self.eps1 = check_eps1(eps1)
+        self.eps2 = float(eps2)
+
+    @property
+    def max_horizon(self) -> int:
+        """The largest horizon this rule can return, ``min(n_max, floor(n_base))``."""
+        return min(self.n_max, int(math.floor(self.n_base)))
+
+    def model_error(self, observation_error: torch.Tensor, reward_error: torch.Tensor) -> torch.Tensor:
+        """``F = eps1 * L_lambda + (1 - eps1) * L_mu`` (eq. ``equ22``)."""
+        return self.eps1 * observation_error + (1.0 - self.eps1) * reward_error
+
+    def __call__(self, model_error: torch.Tensor) -> torch.Tensor:
+        """Returns the integer horizon (``torch.long``) for each entry of ``model_error``."""
+        model_error = torch.as_tensor(model_error)
+        error = torch.where(
+            torch.isfinite(model_error), model_error, torch.full_like(model_error, math.inf)
+        )
+        n = torch.floor(self.n_base - self.eps2 * error)
+        return n.clamp(1, self.n_max).to(torch.long)
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(n_base={self.n_base}, n_max={self.n_max}, "
+            f"eps1={self.eps1}, eps2={self.eps2})"
+        )
+
+
+def _lift(t: torch.Tensor, ndim: int) -> torch.Tensor:
+    """Appends singleton dims so that ``t`` broadcasts against a tensor with ``ndim`` dims."""
+    return t.reshape(t.shape + (1,) * (ndim - t.ndim))
+
+
+def _take_step(x: torch.Tensor, index: torch.Tensor, dim: int) -> torch.Tensor:
+    """``x[b..., index[b...], ...]``: picks one step per sample along ``dim``."""
+    index = _lift(index, x.ndim).expand(*index.shape, 1, *x.shape[dim + 1 :])
+    return x.gather(dim, index).squeeze(dim)
+
+
+class MultiStepModelValueEstimator(ValueEstimatorBase):
+    r"""Model-based ``N``-step value target (eqs. ``equ20``, ``equ22``, ``equ23``).
+
+    From replay samples ``(z_c, a_c, r_c, z_{c+1})`` the estimator rolls the world model forward
+    with the (target) policy, under :func:`torch.no_grad`, and returns for every sample
+
+    .. math::
+        y_{c+n} = \sum_{m=n}^{N-1} \gamma^{m-n} \hat r_{c+m}
+                  + \gamma^{N-n} Q'(\hat z_{c+N}, \pi'(\hat z_{c+N})),
+
+    :meth:`value_estimate` returning ``y_c`` (``n = 0``), :meth:`imagine` all of
+    ``y_c, ..., y_{c+N-1}`` with the imagined states and actions they belong to.
+
+    Choices where the paper is silent:
+
+    * **First step is real.** ``r_c`` and ``z_{c+1}`` come from the sample (``\hat r_c = r_c``,
+      ``\hat z_{c+1} = z_{c+1}``); the model only imagines steps ``c+1, ...``. Hence ``N = 1`` is
+      exactly TD(0) on the real transition whatever the model.
+    * **Terminal states.** The real ``("next", terminated)`` of the sample stops bootstrapping
+      and imagination: a terminated sample's target is ``r_c`` (per agent for per-agent flags;
+      the joint rollout goes on for the other agents, and :meth:`imagine`'s ``mask`` drops the
+      terminated agents' imagined steps). A truncation (``done`` without
+      ``terminated``) is not an MDP termination, so it bootstraps as in TD(0). Imagined steps are
+      non-terminal (the world model has no done head). If the sample holds
+      ``steps_to_next_obs`` (TorchRL's ``MultiStep`` transform), the first discount is
+      ``gamma ** steps_to_next_obs``, as in :class:`~torchrl.objectives.value.TD0Estimator`.
+    * **Policy in imagination.** Imagined actions and the bootstrap use the actor and critic of
+      ``value_network`` with the parameters the loss passes (``target_params``: DDPG's target
+      actor, which is the detached current actor when ``delay_actor=False``, and target critic).
+    * **Model error.** For an adaptive horizon, ``F`` is computed per sample from the world
+      model's prediction of the real step ``(z_c, a_c) -> (z_{c+1}, r_c)`` (eq. ``equ22``, errors
+      averaged over agents and features, see
+      :func:`~torchrl_ctfde.objectives.per_sample_model_error`).
+    * **Vectorised.** The whole batch is rolled ``max(N)`` steps (at most ``N_max``) and the
+      per-sample horizon is applied by masking; the only Python loop is over the imagined steps.
+      The critic is called once, on each sample's ``z_{c+N}``.
+
+    The per-sample horizon is written into the input tensordict under the ``horizon`` key
+    (``torch.long``, shape ``batch_size``; the mean is the paper's Fig. 6) and, for an adaptive
+    horizon, the per-sample model error ``F`` under ``model_error``, much like
+    :class:`~torchrl.objectives.DDPGLoss` writes ``td_error``; no other entry is modified.
+
+    The world model is held by reference, not registered as a sub-module: it is trained by
+    :class:`~torchrl_ctfde.objectives.WorldModelLoss` and does not appear in the parameters or the
+    ``state_dict`` of a loss that owns this estimator.
+
+    Keyword Args:
+        gamma (float): discount factor in ``[0, 1]``.
+        value_network (TensorDictSequential): the loss's actor-critic, i.e. a two-module
+            sequence ``(actor, critic)`` such as :attr:`DDPGLoss.actor_critic
+            <torchrl.objectives.DDPGLoss>`: the actor reads the observation and writes the action,
+            the critic reads both and writes the value key.
+        world_model (TensorDictModuleBase): a :class:`~torchrl_ctfde.modules.WorldModel` or any
+            module with ``in_keys == [observation, action]`` and
+            ``out_keys == [next_observation, reward]``.
+        horizon (int or AdaptiveHorizon): a fixed ``N >= 1``, or the adaptive rule of
+            eq. ``equ23``. Defaults to ``AdaptiveHorizon()`` (the paper's constants).
+        device (torch.device, optional): device of the ``gamma`` buffer.
+
+    The default keys are the TorchRL multi-agent ones of the group ``"agents"`` (those TorchRL's
+    MADDPG example sets on :class:`~torchrl.objectives.DDPGLoss`), so the estimator works whether
+    :meth:`DDPGLoss.set_keys` is called before or after ``make_value_estimator``; a
+    ``set_keys`` on the loss after ``make_value_estimator`` forwards ``value``, ``reward``,
+    ``done`` and ``terminated`` here.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.modules import MultiAgentMLP
+        >>> from torchrl.objectives import DDPGLoss
+        >>> from torchrl_ctfde.modules import WorldModel
+        >>> n, d, k = 3, 4, 2
+        >>> actor = TensorDictModule(
+        ...     MultiAgentMLP(d, k, n, centralized=False, share_params=True, depth=1, num_cells=8),
+        ...     in_keys=[("agents", "observation")], out_keys=[("agents", "action")])
+        >>> critic = TensorDictModule(
+        ...     MultiAgentMLP(d + k, 1, n, centralized=True, share_params=True, depth=1, num_cells=8),
+        ...     in_keys=[("agents", "observation"), ("agents", "action")],
+        ...     out_keys=[("agents", "state_action_value")])
+        >>> loss = DDPGLoss(actor, critic, delay_value=True)
+        >>> loss.set_keys(state_action_value=("agents", "state_action_value"),
+        ...     reward=("agents", "reward"), done=("agents", "done"),
+        ...     terminated=("agents", "terminated"))
+        >>> world_model = WorldModel(n, d, k, num_cells=(16,))
+        >>> estimator = MultiStepModelValueEstimator(
+        ...     gamma=0.99, value_network=loss.actor_critic, world_model=world_model,
+        ...     horizon=AdaptiveHorizon(n_base=6, n_max=5, eps1=0.25, eps2=0.66))
+        >>> _ = loss.make_value_estimator(estimator)
+        >>> B = 8
+        >>> data = TensorDict({
+        ...     "agents": {"observation": torch.randn(B, n, d), "action": torch.randn(B, n, k)},
+        ...     "next": {"agents": {"observation": torch.randn(B, n, d),
+        ...         "reward": torch.randn(B, n, 1), "done": torch.zeros(B, n, 1, dtype=torch.bool),
+        ...         "terminated": torch.zeros(B, n, 1, dtype=torch.bool)}},
+        ... }, batch_size=[B])
+        >>> out = loss(data)
+        >>> data["horizon"].shape
+        torch.Size([8])
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys (every key is redeclared so :meth:`set_keys` accepts it).
+
+        Attributes:
+            advantage (NestedKey): advantage written by :meth:`forward`. Defaults to ``"advantage"``.
+            value_target (NestedKey): target written by :meth:`forward` (and the target entry of
+                :meth:`imagine`). Defaults to ``"value_target"``.
+            value (NestedKey): the critic's output. Defaults to ``("agents", "state_action_value")``.
+            reward (NestedKey): reward, read under ``"next"``. Defaults to ``("agents", "reward")``.
+            done (NestedKey): done flag, read under ``"next"``. Defaults to ``("agents", "done")``.
+            terminated (NestedKey): termination flag, read under ``"next"``.
+                Defaults to ``("agents", "terminated")``.
+            steps_to_next_obs (NestedKey): optional number of env steps of the real transition.
+                Defaults to ``"steps_to_next_obs"``.
+            sample_log_prob (NestedKey): unused, kept for the ``ValueEstimatorBase`` contract.
+            observation (NestedKey): the observation (the actor's input, the world model's
+                ``z``); the real next one is read under ``"next"``.
+                Defaults to ``("agents", "observation")``.
+            action (NestedKey): the action (the actor's output). Defaults to ``("agents", "action")``.
+            horizon (NestedKey): where the per-sample horizon ``N`` is written.
+                Defaults to ``"horizon"``.
+            model_error (NestedKey): where the per-sample model error ``F`` is written (adaptive
+                horizon only). Defaults to ``"model_error"``.
+            mask (NestedKey): in :meth:`imagine`'s trajectory, whether step ``n`` counts
+                (``n < N`` and not past a real termination). Defaults to ``"mask"``.
+        """
+
+        advantage: NestedKey = "advantage"
+        value_target: NestedKey = "value_target"
+        value: NestedKey = ("agents", "state_action_value")
+        reward: NestedKey = ("agents", "reward")
+        done: NestedKey = ("agents", "done")
+        terminated: NestedKey = ("agents", "terminated")
+        steps_to_next_obs: NestedKey = "steps_to_next_obs"
+        sample_log_prob: NestedKey = "sample_log_prob"
+        observation: NestedKey = ("agents", "observation")
+        action: NestedKey = ("agents", "action")
+        horizon: NestedKey = "horizon"
+        model_error: NestedKey = "model_error"
+        mask: NestedKey = "mask"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        *,
+        gamma: float | torch.Tensor,
+        value_network: TensorDictSequential,
+        world_model: TensorDictModuleBase,
+        horizon: int | AdaptiveHorizon | None = None,
+        device: torch.device | None = None,
+    ) -> None:
+        if not isinstance(value_network, TensorDictSequential) or len(value_network.module) != 2:
+            raise TypeError(
+                "value_network must be an actor-critic TensorDictSequential(actor, critic), such "
+                "as DDPGLoss.actor_critic or torchrl.modules.ActorCriticWrapper(actor, critic), "
+                f"got {type(value_network).__name__}."
+            )
+        if not isinstance(world_model, TensorDictModuleBase):
+            raise TypeError(
+                f"world_model must be a TensorDict module, got {type(world_model).__name__}."
+            )
+        world_model_keys(world_model)
+        gamma_value = float(gamma)
+        if not 0.0 <= gamma_value <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma_value}.")
+        if horizon is None:
+            horizon = AdaptiveHorizon()
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, AdaptiveHorizon)):
+            raise TypeError(
+                f"horizon must be an int or an AdaptiveHorizon, got {type(horizon).__name__}."
+            )
+        if isinstance(horizon, int) and horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}.")
+        super().__init__(value_network=value_network, differentiable=False, device=device)
+        self.__dict__["world_model"] = world_model
+        self.horizon = horizon
+        self.register_buffer("gamma", torch.tensor(gamma_value, device=self._device))
+
+    @classmethod
+    def for_loss(cls, loss_module, **hyperparams):
+        """Builds the estimator on ``loss_module.actor_critic`` (DDPG-style losses)."""
+        if "value_network" not in hyperparams:
+            hyperparams["value_network"] = loss_module.actor_critic
+        return cls(**hyperparams)
+
+    @property
+    def max_horizon(self) -> int:
+        """The largest horizon that can be rolled out (``N`` or ``N_max``)."""
+        if isinstance(self.horizon, AdaptiveHorizon):
+            return self.horizon.max_horizon
+        return self.horizon
+
+    @property
+    def actor(self) -> TensorDictModuleBase:
+        return self.value_network.module[0]
+
+    @property
+    def critic(self) -> TensorDictModuleBase:
+        return self.value_network.module[1]
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        keys = self.tensor_keys
+        return [
+            unravel_key(keys.observation),
+            unravel_key(keys.action),
+            unravel_key(("next", keys.observation)),
+            unravel_key(("next", keys.reward)),
+            unravel_key(("next", keys.done)),
+            unravel_key(("next", keys.terminated)),
+        ]
+
+    @property
+    def out_keys(self) -> list[NestedKey]:
+        keys = self.tensor_keys
+        return [keys.advantage, keys.value_target, keys.horizon, keys.model_error]
+
+    def _check_value_network(self) -> None:
+        keys = self.tensor_keys
+        obs, action, value = (
+            unravel_key(keys.observation),
+            unravel_key(keys.action),
+            unravel_key(keys.value),
+        )
+        actor_in = {unravel_key(k) for k in self.actor.in_keys}
+        if obs not in actor_in or actor_in - {obs}:
+            raise KeyError(
+                f"value_network's actor must read exactly the observation key {obs!r} (the only "
+                f"input the world model predicts), got in_keys {sorted(actor_in, key=str)}."
+            )
+        if action not in {unravel_key(k) for k in self.actor.out_keys}:
+            raise KeyError(
+                f"value_network's actor must write the action key {action!r}, got out_keys "
+                f"{self.actor.out_keys}."
+            )
+        critic_in = {unravel_key(k) for k in self.critic.in_keys}
+        if critic_in - {obs, action}:
+            raise KeyError(
+                f"value_network's critic may read only {obs!r} and {action!r}, got in_keys "
+                f"{sorted(critic_in, key=str)}."
+            )
+        if value not in {unravel_key(k) for k in self.critic.out_keys}:
+            raise KeyError(
+                f"value_network's critic must write the value key {value!r}, got out_keys "
+                f"{self.critic.out_keys}."
+            )
+
+    def _act(self, observation: torch.Tensor, batch_size: torch.Size) -> torch.Tensor:
+        keys = self.tensor_keys
+        td = TensorDict({keys.observation: observation}, batch_size=batch_size)
+        return self.actor(td).get(keys.action)
+
+    def _get_terminated(self, tensordict: TensorDictBase, like: torch.Tensor) -> torch.Tensor:
+        keys = self.tensor_keys
+        done = tensordict.get(("next", keys.done), None)
+        terminated = tensordict.get(("next", keys.terminated), done)
+        if terminated is None:
+            raise KeyError(
+                f"the tensordict has neither {('next', keys.terminated)!r} nor "
+                f"{('next', keys.done)!r}."
+            )
+        batch_dims = tensordict.batch_dims
+        if terminated.shape != like.shape:
+            # e.g. a root [*B, 1] flag for per-agent [*B, n, 1] rewards
+            head, tail = terminated.shape[:batch_dims], terminated.shape[batch_dims:]
+            terminated = terminated.reshape(*head, *(1,) * (like.ndim - terminated.ndim), *tail)
+            terminated = terminated.expand_as(like)
+        return terminated.bool()
+
+    def imagine(
+        self, tensordict: TensorDictBase, target_params: TensorDictBase | None = None
+    ) -> TensorDictBase:
+        """Rolls the world model out and returns the targets of every imagined step.
+
+        Args:
+            tensordict (TensorDictBase): replay samples, batch size ``[*B]``.
+            target_params (TensorDictBase, optional): parameters for ``value_network``
+                (what :class:`~torchrl.objectives.DDPGLoss` passes). If ``None``, the module's own
+                parameters are used.
+
+        Returns:
+            a tensordict of batch size ``[*B]`` with the ``horizon`` entry ``N``, the
+            ``model_error`` entry ``F`` (adaptive horizon only) and, under ``"imagined"``, a
+            tensordict of batch size ``[*B, K]`` (``K = max(N)``) with, for step ``n``, the
+            observation ``z_{c+n}`` and action ``a_{c+n}`` (``n = 0``: the real ones), the target
+            ``y_{c+n}`` under ``value_target`` and the boolean ``mask`` (shaped like the
+            target): ``n < N``, and for ``n >= 1`` the real step not terminated. All tensors are
+            detached.
+        """
+        keys = self.tensor_keys
+        self._check_value_network()
+        batch_size = tensordict.batch_size
+        if len(batch_size) < 1:
+            raise RuntimeError(
+                f"expected a tensordict with at least one batch dimension, got {batch_size}."
+            )
+        bdims = len(batch_size)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            observation = get_entry(tensordict, keys.observation)
+            action = get_entry(tensordict, keys.action)
+            next_observation = get_entry(tensordict, ("next", keys.observation))
+            reward = get_entry(tensordict, ("next", keys.reward))
+            if next_observation.shape != observation.shape:
+                raise ValueError(
+                    f"{('next', keys.observation)!r} has shape {tuple(next_observation.shape)}, "
+                    f"expected the observation's {tuple(observation.shape)}."
+                )
+            not_terminated = (~self._get_terminated(tensordict, reward)).to(reward.dtype)
+            gamma = self.gamma.to(reward.device, reward.dtype)
+            steps = tensordict.get(keys.steps_to_next_obs, None)
+            gamma_first = gamma if steps is None else gamma ** _lift(
+                steps.reshape(batch_size).to(reward.dtype), reward.ndim
+            )
+
+            if isinstance(self.horizon, AdaptiveHorizon):
+                model_error, _, _ = per_sample_model_error(
+                    self.world_model,
+                    observation,
+                    action,
+                    next_observation,
+                    reward,
+                    batch_size,
+                    eps1=self.horizon.eps1,
+                )
+                horizon = self.horizon(model_error)
+            else:
+                model_error = None
+                horizon = torch.full(
+                    batch_size, self.horizon, dtype=torch.long, device=reward.device
+                )
+            n_steps = int(horizon.max()) if horizon.numel() else 1
+
+            params_ctx = (
+                target_params.to_module(self.value_network, preserve_module_state=False)
+                if target_params is not None
+                else nullcontext()
+            )
+            with params_ctx:
+                # states[j] = z_{c+j+1}, actions[j] = pi'(z_{c+j+1}), rewards[j] = r_{c+j}
+                states, actions, rewards = [next_observation], [], [reward]
+                for j in range(n_steps):
+                    actions.append(self._act(states[j], batch_size))
+                    if j + 1 < n_steps:
+                        z, r = model_prediction(
+                            self.world_model,
+                            states[j],
+                            actions[j],
+                            batch_size,
+                            reward_shape=reward.shape,
+                        )
+                        states.append(z)
+                        rewards.append(r)
+                traj_size = torch.Size([*batch_size, n_steps])
+                all_states = torch.stack(states, bdims)
+                all_actions = torch.stack(actions, bdims)
+                # only Q'(z_{c+N}, pi'(z_{c+N})) is needed: one critic call on [*B], not [*B, K]
+                last = horizon - 1
+                critic_td = TensorDict(
+                    {
+                        keys.observation: _take_step(all_states, last, bdims),
+                        keys.action: _take_step(all_actions, last, bdims),
+                    },
+                    batch_size=batch_size,
+                )
+                bootstrap = self.critic(critic_td).get(keys.value)
+
+            ndim = reward.ndim
+            horizon_b = _lift(horizon, ndim)
+            # backward recursion y_n = r_n + gamma * V_{n+1}, with V_{N} the bootstrap value and
+            # V_{n+1} = y_{n+1} below the horizon; entries at n >= N are masked out
+            value_next = bootstrap
+            targets = [None] * n_steps
+            for n in reversed(range(n_steps)):
+                if n == 0:
+                    targets[0] = rewards[0] + gamma_first * not_terminated * value_next
+                else:
+                    target = rewards[n] + gamma * value_next
+                    targets[n] = target
+                    value_next = torch.where(horizon_b == n, bootstrap, target)
+
+            steps_range = _lift(torch.arange(n_steps, device=horizon.device), ndim - bdims + 1)
+            # step n of sample b counts if n < N_b; imagined steps n >= 1 only for the agents
+            # whose real step did not terminate
+            mask = (steps_range < horizon_b.unsqueeze(bdims)) & (
+                (steps_range == 0) | not_terminated.bool().unsqueeze(bdims)
+            )
+            imagined = TensorDict(
+                {
+                    keys.observation: torch.cat(
+                        [observation.unsqueeze(bdims), all_states.narrow(bdims, 0, n_steps - 1)],
+                        bdims,
+                    ),
+                    keys.action: torch.cat(
+                        [
+                            action.to(all_actions.dtype).unsqueeze(bdims),
+                            all_actions.narrow(bdims, 0, n_steps - 1),
+                        ],
+                        bdims,
+                    ),
+                    keys.value_target: torch.stack(targets, bdims),
+                    keys.mask: mask,
+                },
+                batch_size=traj_size,
+            )
+            out = TensorDict({keys.horizon: horizon, "imagined": imagined}, batch_size=batch_size)
+            if model_error is not None:
+                out.set(keys.model_error, model_error)
+        return out
+
+    def _write_horizon(self, tensordict: TensorDictBase, imagined: TensorDictBase) -> None:
+        keys = self.tensor_keys
+        tensordict.set(keys.horizon, imagined.get(keys.horizon))
+        if keys.model_error in imagined.keys(True):
+            tensordict.set(keys.model_error, imagined.get(keys.model_error))
+
+    def value_estimate(
+        self,
+        tensordict: TensorDictBase,
+        target_params: TensorDictBase | None = None,
+        next_value: torch.Tensor | None = None,
+        **kwargs,
+    ) -> torch.Tensor:
+        """Returns the target ``y_c`` of every sample, shaped like the reward (e.g. ``[*B, n_agents, 1]``).
+
+        Also writes the per-sample ``horizon`` (and ``model_error``) into ``tensordict``.
+
+        Args:
+            tensordict (TensorDictBase): replay samples.
+            target_params (TensorDictBase, optional): parameters for ``value_network``.
+            next_value (torch.Tensor, optional): not supported: the bootstrap values come from the
+                imagined states.
+        """
+        if next_value is not None:
+            raise ValueError(
+                "next_value is not supported by MultiStepModelValueEstimator: it bootstraps from "
+                "imagined states, not from the real next state."
+            )
+        out = self.imagine(tensordict, target_params=target_params)
+        self._write_horizon(tensordict, out)
+        targets = out.get("imagined").get(self.tensor_keys.value_target)
+        return targets.select(tensordict.batch_dims, 0)
+
+    def forward(
+        self,
+        tensordict: TensorDictBase,
+        *,
+        params: TensorDictBase | None = None,
+        target_params: TensorDictBase | None = None,
+    ) -> TensorDictBase:
+        """Writes ``value_target``, ``advantage`` (target minus ``Q(z_c, a_c)``) and ``horizon``.
+
+        ``Q(z_c, a_c)`` is read from the value key if present, else computed with the critic of
+        ``value_network`` (with ``params`` if given).
+        """
+        keys = self.tensor_keys
+        if params is not None and target_params is None:
+            target_params = params.detach()
+        value = tensordict.get(keys.value, None)
+        if value is None:
+            td = tensordict.select(*self.critic.in_keys, strict=False).copy()
+            ctx = (
+                params.to_module(self.value_network, preserve_module_state=False)
+                if params is not None
+                else nullcontext()
+            )
+            with torch.no_grad(), ctx:
+                value = self.critic(td).get(keys.value)
+        value_target = self.value_estimate(tensordict, target_params=target_params)
+        tensordict.set(keys.advantage, value_target - value)
+        tensordict.set(keys.value_target, value_target)
+        return tensordict
+
+
+class MultiStepDDPGLoss(DDPGLoss):
+    """A :class:`~torchrl.objectives.DDPGLoss` whose critic loss sums eq. ``equ19`` over the imagined steps.
+
+    With a :class:`MultiStepModelValueEstimator` as value estimator, ``loss_value`` is
+
+    .. math::
+        L_\\omega = \\mathbb{E}_{(z_c, a_c) \\sim \\mathcal{B}}
+                    \\sum_{n=0}^{N-1} \\lVert Q_\\omega(z_{c+n}, a_{c+n}) - y_{c+n} \\rVert^2
+
+    per agent: the per-step distances are summed over ``n < N`` of each sample (not averaged,
+    as in the paper) and then reduced over the batch and agents with ``reduction``. Step 0 uses
+    the real ``(z_c, a_c)``; steps ``n >= 1`` the imagined states and the policy's actions, which
+    are detached, so only the critic receives gradients. An agent whose real step terminated
+    contributes its step-0 term only (nothing is imagined past a real termination). ``td_error`` (the replay priority),
+    ``pred_value`` and ``target_value`` refer to step 0, as in the stock loss; the output also has
+    ``horizon_mean``. With any other value estimator the loss is the stock
+    :class:`~torchrl.objectives.DDPGLoss`.
+
+    Unlike the stock loss, :meth:`make_value_estimator` forwards the loss's keys to an estimator
+    given as an instance, so ``set_keys`` and ``make_value_estimator`` can come in any order.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.modules import MultiAgentMLP
+        >>> from torchrl_ctfde.modules import WorldModel
+        >>> n, d, k, B = 3, 4, 2, 8
+        >>> actor = TensorDictModule(
+        ...     MultiAgentMLP(d, k, n, centralized=False, share_params=True, depth=1, num_cells=8),
+        ...     in_keys=[("agents", "observation")], out_keys=[("agents", "action")])
+        >>> critic = TensorDictModule(
+        ...     MultiAgentMLP(d + k, 1, n, centralized=True, share_params=True, depth=1, num_cells=8),
+        ...     in_keys=[("agents", "observation"), ("agents", "action")],
+        ...     out_keys=[("agents", "state_action_value")])
+        >>> loss = MultiStepDDPGLoss(actor, critic, delay_value=True)
+        >>> _ = loss.make_value_estimator(MultiStepModelValueEstimator(
+        ...     gamma=0.99, value_network=loss.actor_critic,
+        ...     world_model=WorldModel(n, d, k, num_cells=(16,)), horizon=3))
+        >>> loss.set_keys(state_action_value=("agents", "state_action_value"),
+        ...     reward=("agents", "reward"), done=("agents", "done"),
+        ...     terminated=("agents", "terminated"))
+        >>> data = TensorDict({
+        ...     "agents": {"observation": torch.randn(B, n, d), "action": torch.randn(B, n, k)},
+        ...     "next": {"agents": {"observation": torch.randn(B, n, d),
+        ...         "reward": torch.randn(B, n, 1), "done": torch.zeros(B, n, 1, dtype=torch.bool),
+        ...         "terminated": torch.zeros(B, n, 1, dtype=torch.bool)}},
+        ... }, batch_size=[B])
+        >>> out = loss(data)
+        >>> out["horizon_mean"]
+        tensor(3.)
+        >>> (out["loss_value"] + out["loss_actor"]).backward()
+    """
+
+    out_keys = [*DDPGLoss.out_keys, "horizon_mean"]
+
+    def make_value_estimator(self, value_type=None, **hyperparams):
+        super().make_value_estimator(value_type, **hyperparams)
+        estimator = self._value_estimator
+        if isinstance(estimator, MultiStepModelValueEstimator):
+            # forward only the keys set on this loss, so that the stock single-agent defaults
+            # never overwrite the estimator's multi-agent ones
+            defaults, current = self.default_keys(), self.tensor_keys
+            names = {"value": "state_action_value", "reward": "reward", "done": "done",
+                     "terminated": "terminated"}
+            changed = {
+                est_name: getattr(current, name)
+                for est_name, name in names.items()
+                if getattr(current, name) != getattr(defaults, name)
+            }
+            if changed:
+                estimator.set_keys(**changed)
+        return self
+
+    def loss_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        estimator = self.value_estimator
+        if not isinstance(estimator, MultiStepModelValueEstimator):
+            return super().loss_value(tensordict)
+        weights = self._maybe_get_priority_weight(tensordict)
+        keys = estimator.tensor_keys
+        out = estimator.imagine(tensordict, target_params=self._cached_target_params)
+        estimator._write_horizon(tensordict, out)
+        imagined = out.get("imagined")
+        bdims = tensordict.batch_dims
+        td_in = imagined.select(*self.value_network.in_keys, strict=False)
+        with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
+            self.value_network(td_in)
+        pred = td_in.get(self.tensor_keys.state_action_value).squeeze(-1)  # [*B, K, n_agents]
+        target = imagined.get(keys.value_target).squeeze(-1)
+        mask = imagined.get(keys.mask).squeeze(-1)
+        per_step = distance_loss(pred, target, loss_function=self.loss_function)
+        loss_value = torch.where(mask, per_step, torch.zeros_like(per_step)).sum(bdims)
+
+        pred_val, target_value = pred.select(bdims, 0), target.select(bdims, 0)
+        td_error = (pred_val - target_value).pow(2).detach()
+        if tensordict.device is not None:
+            td_error = td_error.to(tensordict.device)
+        tensordict.set(self.tensor_keys.priority, td_error, inplace=True)
+        with torch.no_grad():
+            metadata = {
+                "td_error": td_error,
+                "pred_value": pred_val.detach(),
+                "target_value": target_value,
+                "target_value_max": target_value.max(),
+                "pred_value_max": pred_val.detach().max(),
+                "horizon_mean": out.get(keys.horizon).float().mean(),
+            }
+        loss_value = self._reduce_loss(loss_value, tensordict=tensordict, weights=weights)
+        return loss_value, metadata
