@@ -5,14 +5,31 @@ allowed range fails when the env is built from it (:func:`make_env`), before any
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from typing import List
+from typing import List, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_ctfde.envs import PointMassConfig, ScenarioConfig, UAVPathfindingEnv
 
-__all__ = ["EnvConfig", "RolloutConfig", "make_env", "register_configs"]
+__all__ = [
+    "AlgoConfig",
+    "CollectorConfig",
+    "EnvConfig",
+    "LoggerConfig",
+    "RolloutConfig",
+    "TrainConfig",
+    "make_env",
+    "register_configs",
+]
+
+_VARIANTS = ("ctpde", "ctfde", "ctfde_mpc", "dec_ddpg")
+
+
+def _require(cond: bool, key: str, allowed: str, value) -> None:
+    if not cond:
+        raise ValueError(f"{key} must be {allowed}, got {value!r}.")
 
 
 @dataclass
@@ -43,6 +60,129 @@ class RolloutConfig:
     plot_env: int = 0
 
 
+@dataclass
+class AlgoConfig:
+    """One training variant: CTPDE, CTFDE, CTFDE-MPC or Dec-DDPG, and its hyper-parameters.
+
+    ``env_mode`` sets the env's planning mode, ``mean_field`` the CTFDE extended observation,
+    ``critic`` MADDPG's centralised critic or Dec-DDPG's local one, ``model_based`` the world model
+    with the multi-step estimator (``horizon: null`` = the adaptive horizon of eq. 23).
+    Defaults follow the paper (``gamma = 0.99``, ``zeta = 0.99`` i.e. ``tau = 0.01``,
+    ``lr = 1e-3``, batch 128) and the authors' widths.
+    """
+
+    name: str = "ctfde_mpc"
+    env_mode: str = "ctfde"
+    mean_field: bool = True
+    weighting: str = "inverse_distance"
+    mean_field_radius: Optional[float] = None  # None: the env's d_nei (the UAVs one talks to)
+    critic: str = "centralised"
+    model_based: bool = True
+    horizon: Optional[int] = None  # None: adaptive, eq. (23)
+    n_base: float = 6.0
+    n_max: int = 5
+    eps1: float = 0.25
+    eps2: float = 0.66
+    gamma: float = 0.99
+    tau: float = 0.01
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    world_model_lr: float = 1e-3
+    actor_cells: List[int] = field(default_factory=lambda: [256, 256])
+    critic_cells: List[int] = field(default_factory=lambda: [512, 512])
+    world_model_cells: List[int] = field(default_factory=lambda: [512, 512])
+    batch_size: int = 128
+    updates_per_iteration: int = 16
+    buffer_size: int = 200_000
+    noise_sigma_init: float = 1.0
+    noise_sigma_end: float = 0.05
+    noise_anneal_frames: int = 100_000
+    max_grad_norm: float = 10.0
+
+    def __post_init__(self):
+        _require(self.name in _VARIANTS, "algo.name", f"one of {_VARIANTS}", self.name)
+        _require(self.env_mode in ("ctpde", "ctfde"), "algo.env_mode", "'ctpde' or 'ctfde'", self.env_mode)
+        _require(self.weighting in ("inverse_distance", "uniform"), "algo.weighting",
+                 "'inverse_distance' or 'uniform'", self.weighting)
+        _require(self.critic in ("centralised", "local"), "algo.critic", "'centralised' or 'local'", self.critic)
+        _require(self.mean_field_radius is None or self.mean_field_radius > 0, "algo.mean_field_radius",
+                 "> 0 or null", self.mean_field_radius)
+        _require(self.horizon is None or self.horizon >= 1, "algo.horizon", ">= 1 or null (adaptive)", self.horizon)
+        _require(self.n_max >= 1, "algo.n_max", ">= 1", self.n_max)
+        _require(self.n_base >= 1, "algo.n_base", ">= 1", self.n_base)
+        _require(0 <= self.eps1 <= 1, "algo.eps1", "in [0, 1]", self.eps1)
+        _require(self.eps2 >= 0, "algo.eps2", ">= 0", self.eps2)
+        _require(0 < self.gamma <= 1, "algo.gamma", "in (0, 1]", self.gamma)
+        _require(0 < self.tau <= 1, "algo.tau", "in (0, 1]", self.tau)
+        for key in ("actor_lr", "critic_lr", "world_model_lr"):
+            v = getattr(self, key)
+            _require(math.isfinite(v) and v > 0, f"algo.{key}", "> 0", v)
+        for key in ("actor_cells", "critic_cells", "world_model_cells"):
+            v = list(getattr(self, key))
+            _require(len(v) >= 1 and all(c >= 1 for c in v), f"algo.{key}", "a non-empty list of widths >= 1", v)
+        for key in ("batch_size", "updates_per_iteration", "buffer_size", "noise_anneal_frames"):
+            _require(getattr(self, key) >= 1, f"algo.{key}", ">= 1", getattr(self, key))
+        _require(self.noise_sigma_init >= self.noise_sigma_end >= 0, "algo.noise_sigma_end",
+                 f"in [0, noise_sigma_init={self.noise_sigma_init}]", self.noise_sigma_end)
+        _require(self.max_grad_norm > 0, "algo.max_grad_norm", "> 0", self.max_grad_norm)
+
+
+@dataclass
+class CollectorConfig:
+    """Data collection: ``kind`` ``single`` (:class:`torchrl.collectors.Collector`) or ``multi``
+    (:class:`torchrl.collectors.MultiSyncCollector` over ``num_workers`` processes)."""
+
+    kind: str = "single"
+    num_workers: int = 2
+    frames_per_batch: int = 1600
+    total_frames: int = 400_000
+    init_random_frames: int = 3200
+
+    def __post_init__(self):
+        _require(self.kind in ("single", "multi"), "collector.kind", "'single' or 'multi'", self.kind)
+        _require(self.num_workers >= 1, "collector.num_workers", ">= 1", self.num_workers)
+        _require(self.frames_per_batch >= 1, "collector.frames_per_batch", ">= 1", self.frames_per_batch)
+        _require(self.total_frames >= self.frames_per_batch, "collector.total_frames",
+                 f">= collector.frames_per_batch ({self.frames_per_batch})", self.total_frames)
+        _require(self.init_random_frames >= 0, "collector.init_random_frames", ">= 0", self.init_random_frames)
+
+
+@dataclass
+class LoggerConfig:
+    """CSV logging, evaluation on fixed held-out instances, checkpoints and plots."""
+
+    exp_name: str = "train"
+    eval_every: int = 5
+    eval_instances: int = 32
+    eval_seed: int = 10_000
+    checkpoint_every: int = 5
+    progress: bool = True
+    plots: bool = True
+
+    def __post_init__(self):
+        for key in ("eval_every", "eval_instances", "checkpoint_every"):
+            _require(getattr(self, key) >= 1, f"logger.{key}", ">= 1", getattr(self, key))
+
+
+@dataclass
+class TrainConfig:
+    """``examples/ctfde_mpc.py``: train (and evaluate) one variant, for one or several seeds."""
+
+    env: EnvConfig = field(default_factory=lambda: EnvConfig(num_envs=16))
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    seed: int = 0
+    seeds: Optional[List[int]] = None  # several seeds: one run each, then mean +- std plots
+    resume: Optional[str] = None  # a previous run directory to continue
+    output_dir: Optional[str] = None  # default: hydra's run directory
+
+    def __post_init__(self):
+        _require(self.collector.frames_per_batch % self.env.num_envs == 0, "collector.frames_per_batch",
+                 f"a multiple of env.num_envs ({self.env.num_envs})", self.collector.frames_per_batch)
+        _require(self.seeds is None or len(self.seeds) >= 1, "seeds", "a non-empty list or null", self.seeds)
+
+
 def make_env(cfg: EnvConfig | DictConfig, **overrides) -> UAVPathfindingEnv:
     """Builds :class:`UAVPathfindingEnv` from an :class:`EnvConfig` (or its hydra node).
 
@@ -68,4 +208,4 @@ def register_configs() -> None:
 
     cs = ConfigStore.instance()
     cs.store(name="rollout_schema", node=RolloutConfig)
-    cs.store(group="env", name="schema", node=EnvConfig)
+    cs.store(name="train_schema", node=TrainConfig)

@@ -1,0 +1,4 @@
+# Fig. 5 ablation: CTFDE-MPC with a fixed prediction horizon instead of the adaptive one
+defaults:
+  - ctfde_mpc
+horizon: 5

@@ -1,0 +1,2 @@
+# torchrl.collectors.Collector in the training process
+kind: single

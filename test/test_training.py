@@ -1,0 +1,115 @@
+"""Tests of the training builders and of examples/ctfde_mpc.py (smoke runs, resume, bad overrides)."""
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_ctfde.config import EnvConfig, TrainConfig
+from torchrl_ctfde.training import CHECKPOINT, build_components, build_env, variant_defaults
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ["experiment=smoke"]
+
+
+def _run(*overrides, cwd, timeout=600):
+    return subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "ctfde_mpc.py"), f"hydra.run.dir={cwd}", *overrides],
+        capture_output=True, text=True, cwd=cwd, timeout=timeout,
+    )
+
+
+def _steps(csv_path):
+    return [int(float(r[0])) for r in csv.reader(open(csv_path)) if r]
+
+
+@pytest.mark.parametrize("variant", ["ctpde", "ctfde", "ctfde_mpc", "dec_ddpg"])
+def test_every_variant_smoke_run_writes_csvs_plot_checkpoint(tmp_path, variant):
+    res = _run(f"algo={variant}", *SMOKE, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    run = tmp_path / "seed_0"
+    for name in ["eval/return.csv", "eval/success.csv", "loss/value.csv", "loss/actor.csv", "train/sigma.csv"]:
+        assert (run / "scalars" / name).stat().st_size > 0, name
+    assert (run / "learning_curve.png").exists() and (run / CHECKPOINT).exists() and (run / "actor.pt").exists()
+    if variant == "ctfde_mpc":
+        assert (run / "world_model.png").exists()
+        assert _steps(run / "scalars" / "train" / "horizon_mean.csv")
+    state = torch.load(run / CHECKPOINT, weights_only=False)
+    assert state["frames"] == 480 and state["iteration"] == 6
+
+
+def test_resume_after_kill_continues_at_saved_iteration(tmp_path):
+    overrides = [*SMOKE, "collector.total_frames=1600", "logger.checkpoint_every=2"]
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "examples" / "ctfde_mpc.py"), f"hydra.run.dir={tmp_path}", *overrides],
+        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )
+    ckpt = tmp_path / "seed_0" / CHECKPOINT
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if ckpt.exists() and torch.load(ckpt, weights_only=False)["iteration"] >= 4:
+            break
+        time.sleep(0.5)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    saved = torch.load(ckpt, weights_only=False)
+    k, frames = saved["iteration"], saved["frames"]
+    assert 4 <= k < 20 and frames == 80 * k
+    buffer_len = len(saved["components"]["buffer"]["_storage"]["_storage"]["agents", "observation"][:frames])
+    assert buffer_len == frames
+    res = _run(*overrides, f"resume={tmp_path}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    final = torch.load(ckpt, weights_only=False)
+    assert final["iteration"] == 20 and final["frames"] == 1600
+    steps = _steps(tmp_path / "seed_0" / "scalars" / "loss" / "value.csv")
+    assert steps == sorted(set(steps)), "resumed run re-logged or lost iterations"
+    assert steps[-1] == 1600
+
+
+def test_components_state_dict_round_trip_keeps_buffer_and_networks():
+    cfg = TrainConfig(env=EnvConfig(num_envs=2, max_steps=20), algo=variant_defaults("ctfde_mpc"))
+    cfg.algo.actor_cells = cfg.algo.critic_cells = cfg.algo.world_model_cells = [16]
+    env = build_env(cfg.env, cfg.algo, seed=0)
+    a = build_components(cfg, env)
+    a.buffer.extend(env.rollout(10, a.policy).reshape(-1))
+    b = build_components(cfg, env)
+    b.load_state_dict(a.state_dict())
+    assert len(b.buffer) == len(a.buffer) == 20
+    torch.testing.assert_close(b.buffer[:]["agents", "observation"], a.buffer[:]["agents", "observation"])
+    for (ka, va), (kb, vb) in zip(a.loss.state_dict().items(), b.loss.state_dict().items()):
+        assert ka == kb
+        torch.testing.assert_close(va, vb)
+    td = env.reset()
+    torch.testing.assert_close(a.actor(td.clone())["agents", "action"], b.actor(td.clone())["agents", "action"])
+
+
+def test_multi_process_collector_with_two_workers(tmp_path):
+    res = _run("collector=multi", "collector.num_workers=2", *SMOKE, "collector.total_frames=240", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert torch.load(tmp_path / "seed_0" / CHECKPOINT, weights_only=False)["frames"] == 240
+
+
+@pytest.mark.parametrize(
+    "override,message",
+    [
+        ("algo.foo=1", "foo"),
+        ("algo.actor_lr=-0.001", "algo.actor_lr"),
+        ("env.n_uavs=0", "n_uavs"),
+        ("algo=qmix", "qmix"),
+        ("algo.eps1=1.5", "algo.eps1"),
+        ("collector.frames_per_batch=81", "collector.frames_per_batch"),
+    ],
+)
+def test_bad_override_fails_before_work_naming_it(tmp_path, override, message):
+    t0 = time.perf_counter()
+    res = _run(*SMOKE, override, cwd=tmp_path)
+    assert res.returncode != 0
+    assert message in res.stderr + res.stdout
+    assert not (tmp_path / "seed_0" / CHECKPOINT).exists()
+    assert time.perf_counter() - t0 < 60

@@ -1,0 +1,24 @@
+"""Training: builders of the CTPDE / CTFDE / CTFDE-MPC / Dec-DDPG variants and the training loop."""
+from torchrl_ctfde.training.builders import (
+    VARIANTS,
+    Components,
+    build_collector,
+    build_components,
+    build_env,
+    variant_defaults,
+)
+from torchrl_ctfde.training.trainer import ACTOR_FILE, CHECKPOINT, evaluate_policy, train, train_seeds
+
+__all__ = [
+    "ACTOR_FILE",
+    "CHECKPOINT",
+    "Components",
+    "VARIANTS",
+    "build_collector",
+    "build_components",
+    "build_env",
+    "evaluate_policy",
+    "train",
+    "train_seeds",
+    "variant_defaults",
+]

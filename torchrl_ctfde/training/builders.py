@@ -1,0 +1,257 @@
+"""Builders that assemble each training variant from TorchRL parts.
+
+The example script, the benchmarks and the tests all build through these functions, so a
+variant means the same thing everywhere:
+
+=============  ==========  ==========  ========  ======================================
+variant        env mode    mean field  critic    value target
+=============  ==========  ==========  ========  ======================================
+``ctpde``      ``ctpde``   no          central   TD(0)
+``ctfde``      ``ctfde``   yes         central   TD(0)
+``ctfde_mpc``  ``ctfde``   yes         central   world model, multi-step, adaptive ``N``
+``dec_ddpg``   ``ctfde``   no          local     TD(0)
+=============  ==========  ==========  ========  ======================================
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import RandomSampler
+from torchrl.envs import RewardSum, TransformedEnv
+from torchrl.modules import AdditiveGaussianModule
+from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+
+from torchrl_ctfde.config import AlgoConfig, CollectorConfig, EnvConfig, TrainConfig, make_env
+from torchrl_ctfde.modules import WorldModel, make_actor, make_critic
+from torchrl_ctfde.objectives import (
+    AdaptiveHorizon,
+    MultiStepDDPGLoss,
+    MultiStepModelValueEstimator,
+    WorldModelLoss,
+)
+from torchrl_ctfde.transforms import MeanFieldTransform
+
+__all__ = ["VARIANTS", "Components", "build_env", "build_components", "build_collector", "variant_defaults"]
+
+#: Per-variant settings of :class:`~torchrl_ctfde.config.AlgoConfig` (``conf/algo/*.yaml`` holds the same).
+VARIANTS = {
+    "ctpde": dict(env_mode="ctpde", mean_field=False, critic="centralised", model_based=False),
+    "ctfde": dict(env_mode="ctfde", mean_field=True, critic="centralised", model_based=False),
+    "ctfde_mpc": dict(env_mode="ctfde", mean_field=True, critic="centralised", model_based=True),
+    "dec_ddpg": dict(env_mode="ctfde", mean_field=False, critic="local", model_based=False),
+}
+
+_AGENT_KEYS = dict(
+    state_action_value=("agents", "state_action_value"),
+    reward=("agents", "reward"),
+    done=("agents", "done"),
+    terminated=("agents", "terminated"),
+)
+
+
+def variant_defaults(name: str) -> AlgoConfig:
+    """The :class:`AlgoConfig` of a named variant with the paper's hyper-parameters.
+
+    Examples:
+        >>> from torchrl_ctfde.training import variant_defaults
+        >>> cfg = variant_defaults("dec_ddpg")
+        >>> cfg.critic, cfg.mean_field, cfg.model_based
+        ('local', False, False)
+    """
+    if name not in VARIANTS:
+        raise ValueError(f"algo.name must be one of {tuple(VARIANTS)}, got {name!r}.")
+    return AlgoConfig(name=name, **VARIANTS[name])
+
+
+def build_env(env_cfg: EnvConfig, algo: AlgoConfig, *, num_envs: Optional[int] = None, seed: Optional[int] = None):
+    """The (transformed) training or evaluation env of a variant.
+
+    ``algo.env_mode`` decides the planning mode; with ``algo.mean_field`` the observation is the
+    CTFDE extended observation ``z_ext = (z^i, z~^i)`` (:class:`MeanFieldTransform`, concatenated,
+    over the UAVs within ``algo.mean_field_radius``, default the env's ``d_nei``). A
+    :class:`~torchrl.envs.RewardSum` keeps each UAV's episode return.
+    """
+    overrides = {"mode": algo.env_mode}
+    if num_envs is not None:
+        overrides["num_envs"] = num_envs
+    if seed is not None:
+        overrides["seed"] = seed
+    base = make_env(env_cfg, **overrides)
+    if algo.mean_field:
+        radius = algo.mean_field_radius if algo.mean_field_radius is not None else base.scenario.d_nei
+        env = TransformedEnv(
+            base,
+            MeanFieldTransform(
+                in_keys=[("agents", "observation")],
+                out_keys=[("agents", "mean_field_observation")],
+                position_key=("agents", "position"),
+                weighting=algo.weighting,
+                radius=radius,
+                concat=True,
+            ),
+        )
+    else:
+        env = TransformedEnv(base)
+    env.append_transform(RewardSum(in_keys=[("agents", "reward")], out_keys=[("agents", "episode_reward")]))
+    return env
+
+
+@dataclass
+class Components:
+    """Everything one training run updates: networks, losses, optimisers, buffer, exploration."""
+
+    actor: TensorDictSequential
+    exploration: AdditiveGaussianModule
+    policy: TensorDictSequential
+    critic: TensorDictSequential
+    loss: DDPGLoss
+    target_updater: SoftUpdate
+    actor_optim: torch.optim.Optimizer
+    critic_optim: torch.optim.Optimizer
+    buffer: TensorDictReplayBuffer
+    world_model: Optional[WorldModel] = None
+    world_model_loss: Optional[WorldModelLoss] = None
+    world_model_optim: Optional[torch.optim.Optimizer] = None
+
+    def state_dict(self) -> dict:
+        """Networks, targets, optimisers, exploration noise level and the replay buffer."""
+        out = {
+            "loss": self.loss.state_dict(),
+            "exploration": self.exploration.state_dict(),
+            "actor_optim": self.actor_optim.state_dict(),
+            "critic_optim": self.critic_optim.state_dict(),
+            "buffer": self.buffer.state_dict(),
+        }
+        if self.world_model is not None:
+            out["world_model"] = self.world_model.state_dict()
+            out["world_model_optim"] = self.world_model_optim.state_dict()
+        return out
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.exploration.load_state_dict(state["exploration"])
+        self.actor_optim.load_state_dict(state["actor_optim"])
+        self.critic_optim.load_state_dict(state["critic_optim"])
+        self.buffer.load_state_dict(state["buffer"])
+        if self.world_model is not None:
+            self.world_model.load_state_dict(state["world_model"])
+            self.world_model_optim.load_state_dict(state["world_model_optim"])
+
+
+def build_components(cfg: TrainConfig, env) -> Components:
+    """Actor, exploration, critic, loss (+ world model and multi-step estimator), optimisers, buffer.
+
+    Examples:
+        >>> from torchrl_ctfde.config import TrainConfig, EnvConfig
+        >>> from torchrl_ctfde.training import build_components, build_env, variant_defaults
+        >>> cfg = TrainConfig(env=EnvConfig(num_envs=2), algo=variant_defaults("ctfde_mpc"))
+        >>> cfg.algo.actor_cells = cfg.algo.critic_cells = cfg.algo.world_model_cells = [32]
+        >>> env = build_env(cfg.env, cfg.algo)
+        >>> parts = build_components(cfg, env)
+        >>> type(parts.loss).__name__, type(parts.loss._value_estimator).__name__
+        ('MultiStepDDPGLoss', 'MultiStepModelValueEstimator')
+    """
+    algo = cfg.algo
+    obs_dim = env.observation_spec["agents", "observation"].shape[-1]
+    n_agents = env.base_env.n_uavs
+    action_spec = env.full_action_spec["agents", "action"]
+    actor = make_actor(obs_dim, num_cells=algo.actor_cells)
+    exploration = AdditiveGaussianModule(
+        spec=action_spec,
+        sigma_init=float(algo.noise_sigma_init),
+        sigma_end=float(algo.noise_sigma_end),
+        annealing_num_steps=int(algo.noise_anneal_frames),
+        action_key=("agents", "action"),
+    )
+    policy = TensorDictSequential(actor, exploration)
+    critic = make_critic(
+        obs_dim, n_agents, centralised=algo.critic == "centralised", num_cells=algo.critic_cells
+    )
+    world_model = world_model_loss = world_model_optim = None
+    if algo.model_based:
+        world_model = WorldModel(n_agents, obs_dim, action_spec.shape[-1], num_cells=tuple(algo.world_model_cells))
+        world_model_loss = WorldModelLoss(world_model, eps1=algo.eps1)
+        world_model_optim = torch.optim.Adam(world_model.parameters(), lr=algo.world_model_lr)
+        loss = MultiStepDDPGLoss(actor_network=actor, value_network=critic, delay_value=True, delay_actor=False)
+        loss.set_keys(**_AGENT_KEYS)
+        horizon = (
+            AdaptiveHorizon(n_base=algo.n_base, n_max=algo.n_max, eps1=algo.eps1, eps2=algo.eps2)
+            if algo.horizon is None
+            else int(algo.horizon)
+        )
+        loss.make_value_estimator(
+            MultiStepModelValueEstimator(
+                gamma=algo.gamma, value_network=loss.actor_critic, world_model=world_model, horizon=horizon
+            )
+        )
+    else:
+        loss = DDPGLoss(actor_network=actor, value_network=critic, delay_value=True, delay_actor=False)
+        loss.set_keys(**_AGENT_KEYS)
+        loss.make_value_estimator(ValueEstimators.TD0, gamma=algo.gamma)
+    target_updater = SoftUpdate(loss, tau=algo.tau)
+    actor_optim = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=algo.actor_lr)
+    critic_optim = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=algo.critic_lr)
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(algo.buffer_size),
+        sampler=RandomSampler(),
+        batch_size=algo.batch_size,
+    )
+    return Components(
+        actor=actor,
+        exploration=exploration,
+        policy=policy,
+        critic=critic,
+        loss=loss,
+        target_updater=target_updater,
+        actor_optim=actor_optim,
+        critic_optim=critic_optim,
+        buffer=buffer,
+        world_model=world_model,
+        world_model_loss=world_model_loss,
+        world_model_optim=world_model_optim,
+    )
+
+
+def _env_factory(env_cfg: EnvConfig, algo: AlgoConfig, seed: int):
+    return build_env(env_cfg, algo, seed=seed)
+
+
+def build_collector(cfg: TrainConfig, env, policy, total_frames: int, seed: int):
+    """:class:`~torchrl.collectors.Collector` over ``env``, or a :class:`MultiSyncCollector`.
+
+    The multi-process collector runs ``collector.num_workers`` copies of the env, each with
+    ``env.num_envs / num_workers`` instances and its own seed, and gathers
+    ``collector.frames_per_batch`` frames per iteration across them.
+    """
+    col: CollectorConfig = cfg.collector
+    if col.kind == "single":
+        return Collector(
+            env,
+            policy,
+            frames_per_batch=col.frames_per_batch,
+            total_frames=total_frames,
+            init_random_frames=col.init_random_frames,
+            auto_register_policy_transforms=False,
+        )
+    per_worker = cfg.env.num_envs // col.num_workers
+    if per_worker < 1 or cfg.env.num_envs % col.num_workers:
+        raise ValueError(
+            f"collector.num_workers must divide env.num_envs ({cfg.env.num_envs}), got {col.num_workers}."
+        )
+    worker_env = EnvConfig(**{**vars(cfg.env), "num_envs": per_worker})
+    factories = [functools.partial(_env_factory, worker_env, cfg.algo, seed + 1000 * w) for w in range(col.num_workers)]
+    return MultiSyncCollector(
+        factories,
+        policy,
+        frames_per_batch=col.frames_per_batch,
+        total_frames=total_frames,
+        init_random_frames=col.init_random_frames,
+        cat_results="stack",
+        auto_register_policy_transforms=False,
+    )

@@ -1,0 +1,271 @@
+"""The training loop (Algorithm 2 of the paper) with logging, evaluation, checkpoints and plots.
+
+One iteration: collect ``frames_per_batch`` frames with the exploring policy, extend the replay
+buffer, then ``updates_per_iteration`` times sample a batch, update the world model (eq. 21; model
+variants), the critic (eq. 1 or 19 with the targets of eq. 20) and the actor (eq. 2), and
+soft-update the targets. Every ``logger.eval_every`` iterations the deterministic actor is
+evaluated on fixed held-out instances; every ``logger.checkpoint_every`` iterations everything
+needed to continue (networks, targets, optimisers, replay buffer, exploration noise, RNG states,
+counters) is written atomically to ``checkpoint.pt``.
+"""
+from __future__ import annotations
+
+import csv
+import os
+import random
+import signal
+import time
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.record.loggers.csv import CSVLogger
+
+from torchrl_ctfde.config import TrainConfig
+from torchrl_ctfde.evaluation import episode_metrics, rollout_episodes
+from torchrl_ctfde.planners import FixedIFDSPolicy
+from torchrl_ctfde.training.builders import build_collector, build_components, build_env
+from torchrl_ctfde.training.plots import plot_run, plot_seeds
+
+__all__ = ["train", "train_seeds", "evaluate_policy", "CHECKPOINT", "ACTOR_FILE"]
+
+CHECKPOINT = "checkpoint.pt"
+ACTOR_FILE = "actor.pt"
+
+
+def evaluate_policy(env, policy, seed: int) -> Dict[str, float]:
+    """Mean metrics of ``policy`` (deterministic) on the instances ``env`` draws after ``set_seed(seed)``."""
+    env.set_seed(seed)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        rows = episode_metrics(rollout_episodes(env, policy))
+    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+
+def _rng_state(env) -> dict:
+    return {
+        "torch": torch.get_rng_state(),
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "env": env.base_env._gen.get_state(),
+    }
+
+
+def _set_rng_state(state: dict, env) -> None:
+    torch.set_rng_state(state["torch"])
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    env.base_env._gen.set_state(state["env"])
+
+
+def _save_atomic(obj, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _truncate_scalars(log_dir: Path, max_step: int) -> None:
+    """Drops rows logged after the checkpoint a run resumes from (they will be logged again)."""
+    for f in (log_dir / "scalars").rglob("*.csv"):
+        rows = [r for r in csv.reader(open(f)) if r and int(float(r[0])) <= max_step]
+        with open(f, "w", newline="") as fd:
+            csv.writer(fd).writerows(rows)
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _install_sigterm():
+    """Turns SIGTERM into KeyboardInterrupt so a terminated run checkpoints first (main thread only)."""
+    try:
+        return signal.signal(signal.SIGTERM, _raise_interrupt)
+    except ValueError:  # not the main thread
+        return None
+
+
+def _episode_stats(batch) -> Dict[str, float]:
+    done = batch.get(("next", "done"))[..., 0]
+    if not bool(done.any()):
+        return {}
+    nxt = batch.get("next")
+    info = nxt.get(("agents", "info"))
+    return {
+        "train/episode_return": nxt.get(("agents", "episode_reward"))[done].mean().item(),
+        "train/success": nxt.get("terminated")[done].float().mean().item(),
+        "train/collisions": info.get("collisions")[done].sum(-2).float().mean().item(),
+        "train/path_length": info.get("path_length")[done].mean().item(),
+        "train/episodes": float(done.sum().item()),
+    }
+
+
+def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> Dict[str, float]:
+    """Trains one variant for one seed in ``run_dir``; resumes from ``run_dir/checkpoint.pt`` if present.
+
+    Returns:
+        the final evaluation metrics (``success``, ``return``, ``collisions``, ...), plus
+        ``frames``, ``iterations`` and ``wall_time``.
+    """
+    seed = cfg.seed if seed is None else seed
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    random.seed(seed)
+    np.random.seed(seed)
+    env = build_env(cfg.env, cfg.algo, seed=seed)
+    eval_env = build_env(cfg.env, cfg.algo, num_envs=cfg.logger.eval_instances, seed=cfg.logger.eval_seed)
+    parts = build_components(cfg, env)
+    logger = CSVLogger(exp_name=".", log_dir=str(run_dir))
+    log = logger.log_scalar
+
+    iteration, frames, wall_before, best = 0, 0, 0.0, None
+    ckpt_path = run_dir / CHECKPOINT
+    if ckpt_path.exists():
+        state = torch.load(ckpt_path, weights_only=False)
+        parts.load_state_dict(state["components"])
+        iteration, frames, wall_before = state["iteration"], state["frames"], state["wall_time"]
+        _set_rng_state(state["rng"], env)
+        _truncate_scalars(run_dir, frames)
+    else:
+        OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
+        baseline = evaluate_policy(eval_env, FixedIFDSPolicy(), cfg.logger.eval_seed)
+        for k in ("return", "success", "collisions"):
+            log(f"eval/fixed_ifds_{k}", baseline[k], step=0)
+
+    col = cfg.collector
+    remaining = col.total_frames - frames
+    t_start = time.perf_counter()
+
+    def checkpoint():
+        _save_atomic(
+            {
+                "iteration": iteration,
+                "frames": frames,
+                "wall_time": wall_before + time.perf_counter() - t_start,
+                "components": parts.state_dict(),
+                "rng": _rng_state(env),
+                "config": OmegaConf.to_container(OmegaConf.structured(cfg)),
+            },
+            ckpt_path,
+        )
+        _save_atomic({"actor": parts.actor.state_dict(), "config": actor_config(cfg, env)}, run_dir / ACTOR_FILE)
+
+    if remaining >= col.frames_per_batch:
+        cfg_run = cfg
+        if frames:
+            cfg_run = OmegaConf.to_object(OmegaConf.structured(cfg))
+            cfg_run.collector.init_random_frames = max(0, col.init_random_frames - frames)
+        collector = build_collector(cfg_run, env, parts.policy, remaining, seed)
+        bar = None
+        if cfg.logger.progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=col.total_frames, initial=frames, desc=f"{cfg.algo.name} seed {seed}", unit="frames")
+        previous = _install_sigterm()
+        try:
+            for batch in collector:
+                iteration += 1
+                frames += batch.numel()
+                parts.buffer.extend(batch.reshape(-1))
+                stats = _episode_stats(batch)
+                if frames > col.init_random_frames:
+                    stats.update(_update(cfg, parts))
+                    parts.exploration.step(batch.numel())
+                    if col.kind == "multi":
+                        collector.update_policy_weights_()
+                stats["train/sigma"] = float(parts.exploration.sigma)
+                stats["time/wall"] = wall_before + time.perf_counter() - t_start
+                for k, v in stats.items():
+                    log(k, v, step=frames)
+                if iteration % cfg.logger.eval_every == 0:
+                    metrics = evaluate_policy(eval_env, parts.actor, cfg.logger.eval_seed)
+                    for k in ("return", "success", "collisions", "path_length", "steps"):
+                        log(f"eval/{k}", metrics[k], step=frames)
+                if iteration % cfg.logger.checkpoint_every == 0:
+                    checkpoint()
+                if bar is not None:
+                    bar.update(batch.numel())
+                    bar.set_postfix(
+                        {k.split("/")[-1]: f"{v:.3g}" for k, v in stats.items() if k in ("train/episode_return", "loss/value")}
+                    )
+        except KeyboardInterrupt:
+            checkpoint()
+            raise
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
+            collector.shutdown()
+            if bar is not None:
+                bar.close()
+    final = evaluate_policy(eval_env, parts.actor, cfg.logger.eval_seed)
+    if iteration % cfg.logger.eval_every:  # else the loop has just logged this very evaluation
+        for k in ("return", "success", "collisions", "path_length", "steps"):
+            log(f"eval/{k}", final[k], step=frames)
+    checkpoint()
+    if cfg.logger.plots:
+        plot_run(run_dir, title=f"{cfg.algo.name}, seed {seed}")
+    final.update(frames=frames, iterations=iteration, wall_time=wall_before + time.perf_counter() - t_start)
+    return final
+
+
+def _update(cfg: TrainConfig, parts) -> Dict[str, float]:
+    """``updates_per_iteration`` gradient steps; returns the mean of the logged losses."""
+    algo = cfg.algo
+    logs: Dict[str, List[float]] = {}
+    for _ in range(algo.updates_per_iteration):
+        sample = parts.buffer.sample()
+        if parts.world_model is not None:
+            wm = parts.world_model_loss(sample)
+            (wm["loss_observation"] + wm["loss_reward"]).backward()
+            torch.nn.utils.clip_grad_norm_(parts.world_model.parameters(), algo.max_grad_norm)
+            parts.world_model_optim.step()
+            parts.world_model_optim.zero_grad(set_to_none=True)
+            logs.setdefault("loss/world_model_observation", []).append(wm["loss_observation"].item())
+            logs.setdefault("loss/world_model_reward", []).append(wm["loss_reward"].item())
+        out = parts.loss(sample)
+        (out["loss_actor"] + out["loss_value"]).backward()
+        for optim in (parts.actor_optim, parts.critic_optim):
+            params = [p for g in optim.param_groups for p in g["params"]]
+            torch.nn.utils.clip_grad_norm_(params, algo.max_grad_norm)
+            optim.step()
+            optim.zero_grad(set_to_none=True)
+        parts.target_updater.step()
+        logs.setdefault("loss/actor", []).append(out["loss_actor"].item())
+        logs.setdefault("loss/value", []).append(out["loss_value"].item())
+        if "horizon_mean" in out.keys():
+            logs.setdefault("train/horizon_mean", []).append(float(out["horizon_mean"]))
+    return {k: float(np.mean(v)) for k, v in logs.items()}
+
+
+def actor_config(cfg: TrainConfig, env) -> dict:
+    """What a runtime needs to rebuild the actor and its observation (saved next to the weights)."""
+    algo = cfg.algo
+    base = env.base_env
+    return {
+        "variant": algo.name,
+        "observation_dim": int(env.observation_spec["agents", "observation"].shape[-1]),
+        "num_cells": list(algo.actor_cells),
+        "env_mode": algo.env_mode,
+        "n_observed_hazards": int(base.n_observed_hazards),
+        "mean_field": (
+            {
+                "weighting": algo.weighting,
+                "radius": float(algo.mean_field_radius if algo.mean_field_radius is not None else base.scenario.d_nei),
+            }
+            if algo.mean_field
+            else None
+        ),
+        "scenario": OmegaConf.to_container(OmegaConf.structured(base.scenario)),
+    }
+
+
+def train_seeds(cfg: TrainConfig, output_dir: str | Path) -> List[Dict[str, float]]:
+    """Runs :func:`train` for ``cfg.seeds`` (or ``cfg.seed``) in ``output_dir/seed_<s>``; plots mean +- std."""
+    output_dir = Path(output_dir)
+    seeds = list(cfg.seeds) if cfg.seeds else [cfg.seed]
+    results = [train(cfg, output_dir / f"seed_{s}", seed=s) for s in seeds]
+    if cfg.logger.plots and len(seeds) > 1:
+        plot_seeds([output_dir / f"seed_{s}" for s in seeds], output_dir / "learning_curve.png", title=cfg.algo.name)
+    return results
