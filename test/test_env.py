@@ -195,8 +195,9 @@ def test_keys_and_shapes():
 def test_reward_matches_paper_formulas_hand_built():
     cfg = ScenarioConfig(surface_floor=0.4)
     env = UAVPathfindingEnv(num_envs=1, n_uavs=3, n_targets=2, n_hazards=(1, 2), scenario=cfg, seed=0)
-    start = torch.tensor([[-4.0, 0.0, 2.0], [-4.0, 0.5, 2.0], [3.8, 2.0, 2.0]])
-    goal = torch.tensor([[4.0, 0.0, 2.0], [4.0, 0.5, 2.0], [4.0, 2.0, 2.0]])
+    # UAVs 0 and 1 start 0.3 apart: in contact (< 2 rho_u = 0.4)
+    start = torch.tensor([[-4.0, 0.0, 2.0], [-4.0, 0.3, 2.0], [3.8, 2.0, 2.0]])
+    goal = torch.tensor([[4.0, 0.0, 2.0], [4.0, 0.3, 2.0], [4.0, 2.0, 2.0]])
     # hazard 0.9 ahead of UAV 0 (inside its threat zone 0.7 + 0.4), hazard 2 far away
     hazards = torch.tensor([[[-3.1, -0.2, 2.0], [0.0, -4.0, 2.0]]])
     td = env.set_instance(start=start, goal=goal, hazard_position=hazards)
@@ -215,19 +216,24 @@ def test_reward_matches_paper_formulas_hand_built():
             d = (pos[i] - hz[k]).norm().item()
             if d < cfg.rho_ik + cfg.d_thr:
                 r += (d - (cfg.rho_ik + cfg.d_thr)) / cfg.rho_ik - cfg.r_a
+            if d < cfg.rho_ik:  # in contact: the authors' in-obstacle term
+                r += (d - cfg.rho_ik) / cfg.rho_ik - cfg.r_in
         for j in range(3):  # eq. (11)
             if j != i:
                 d = (pos[i] - pos[j]).norm().item()
                 if d < cfg.rho_ij + cfg.d_thr:
                     r += (d - (cfg.rho_ij + cfg.d_thr)) / cfg.rho_ij - cfg.r_a
+                if d < cfg.rho_ij:
+                    r += (d - cfg.rho_ij) / cfg.rho_ij - cfg.r_in
         seg = (pos[i] - start[i].double()).norm().item()
         z = pos[i, 2].item()
         violated = (seg < cfg.le_min and d_goal >= cfg.d_com) or not (cfg.h_min <= z <= cfg.h_max) or seg > cfg.le_total
         r += -cfg.r_c if violated else 0.0  # r_con
         expected.append(r)
     torch.testing.assert_close(rew, torch.tensor(expected, dtype=torch.float64), rtol=1e-5, atol=1e-5)
-    # UAV 0 is in a hazard's threat zone and UAVs 0/1 in each other's: both penalties present
-    assert expected[0] < -(1 + cfg.r_a)
+    # UAV 0 is in a hazard's threat zone and in contact with UAV 1: all three terms present
+    assert (pos[0] - pos[1]).norm() < cfg.rho_ij
+    assert expected[0] < -(1 + 2 * cfg.r_a + cfg.r_in)
     # UAV 2 starts 0.2 from its goal: reached on step one, bonus paid once, then parked at 0
     assert nxt["agents", "info", "reached"][0, 2, 0]
     assert rew[2] > cfg.r_b - 1.0  # bonus minus d/d0 = 0.1/0.2

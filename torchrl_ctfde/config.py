@@ -176,11 +176,15 @@ class TrainConfig:
     seeds: Optional[List[int]] = None  # several seeds: one run each, then mean +- std plots
     resume: Optional[str] = None  # a previous run directory to continue
     output_dir: Optional[str] = None  # default: hydra's run directory
+    # torch intra-op threads: the nets and envs are small, so extra threads mostly spin (and on a
+    # loaded 2-core machine one thread was 5x faster than two)
+    threads: int = 1
 
     def __post_init__(self):
         _require(self.collector.frames_per_batch % self.env.num_envs == 0, "collector.frames_per_batch",
                  f"a multiple of env.num_envs ({self.env.num_envs})", self.collector.frames_per_batch)
         _require(self.seeds is None or len(self.seeds) >= 1, "seeds", "a non-empty list or null", self.seeds)
+        _require(self.threads >= 1, "threads", ">= 1", self.threads)
 
 
 def make_env(cfg: EnvConfig | DictConfig, **overrides) -> UAVPathfindingEnv:

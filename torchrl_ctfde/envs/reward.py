@@ -8,8 +8,11 @@ from torchrl_ctfde.envs.scenario import ScenarioConfig
 __all__ = ["threat_penalty", "path_reward"]
 
 
-def threat_penalty(dist: torch.Tensor, rho: float, d_thr: float, r_a: float, mask: torch.Tensor) -> torch.Tensor:
-    """Sum over obstacles of eq. (10)/(11): ``(d - (rho + d_thr)) / rho - r_a`` inside the threat zone.
+def threat_penalty(
+    dist: torch.Tensor, rho: float, d_thr: float, r_a: float, mask: torch.Tensor, r_in: float = 0.0
+) -> torch.Tensor:
+    """Sum over obstacles of eq. (10)/(11): ``(d - (rho + d_thr)) / rho - r_a`` inside the threat zone,
+    plus, in contact (``d < rho``), the authors' in-obstacle term ``(d - rho) / rho - r_in``.
 
     Args:
         dist: ``[..., C]`` centre distances to the obstacles.
@@ -17,13 +20,17 @@ def threat_penalty(dist: torch.Tensor, rho: float, d_thr: float, r_a: float, mas
         d_thr: threat distance.
         r_a: threat constant.
         mask: ``[..., C]`` bool, obstacles that count (present, not self).
+        r_in: in-contact constant (``0`` and no contact term when ``r_in`` is ``0``).
 
     Returns:
         ``[...]`` the (non-positive) avoidance reward.
     """
-    inside = mask & (dist < rho + d_thr)
-    value = (dist - (rho + d_thr)) / rho - r_a
-    return torch.where(inside, value, torch.zeros_like(value)).sum(-1)
+    threat = mask & (dist < rho + d_thr)
+    value = torch.where(threat, (dist - (rho + d_thr)) / rho - r_a, torch.zeros_like(dist))
+    if r_in:
+        contact = mask & (dist < rho)
+        value = value + torch.where(contact, (dist - rho) / rho - r_in, torch.zeros_like(dist))
+    return value.sum(-1)
 
 
 def path_reward(
@@ -62,8 +69,8 @@ def path_reward(
         arrived = torch.zeros_like(d_goal, dtype=torch.bool)
     reached = (d_goal < cfg.d_com) | arrived
     r_int = -d_goal / d0 + cfg.r_b * reached
-    r_avo = threat_penalty(hazard_dist, cfg.rho_ik, cfg.d_thr, cfg.r_a, hazard_mask) + threat_penalty(
-        uav_dist, cfg.rho_ij, cfg.d_thr, cfg.r_a, uav_mask
+    r_avo = threat_penalty(hazard_dist, cfg.rho_ik, cfg.d_thr, cfg.r_a, hazard_mask, cfg.r_in) + threat_penalty(
+        uav_dist, cfg.rho_ij, cfg.d_thr, cfg.r_a, uav_mask, cfg.r_in
     )
     z = position[..., 2]
     violation = (

@@ -41,6 +41,10 @@ class ScenarioConfig:
         d_thr: threat distance ``d_thr`` of eq. (10)-(11). Authors' code: 0.4.
         d_com: completion distance ``d_com`` of eq. (15). Authors' code: 0.5.
         r_a: threat-zone constant of eq. (10)-(11). Authors' code: 0.3.
+        r_in: in-contact constant of the authors' code: a UAV inside a hazard or touching another
+            UAV gets ``(d - rho) / rho - r_in`` on top of eq. (10)/(11) (the paper's threat term
+            alone makes a collision cheaper than a detour, and the learned policy flies through).
+            ``0`` drops the term. Authors' code: 1.0.
         r_b: completion bonus of eq. (15), paid once, on the step a UAV enters its target area
             (a UAV that has arrived is parked: it hovers on its goal and earns no further reward;
             paid on every step inside the area, as eq. (15) reads literally, the bonus would make
@@ -93,6 +97,7 @@ class ScenarioConfig:
     d_thr: float = 0.4
     d_com: float = 0.5
     r_a: float = 0.3
+    r_in: float = 1.0
     r_b: float = 3.0
     r_c: float = 0.5
     le_min: float = 0.02
@@ -124,7 +129,7 @@ class ScenarioConfig:
                 _check(math.isfinite(v), f.name, "finite", v)
         for name in ("rho_u", "rho_o", "d_nei", "d_com", "dt", "v0", "u_max", "velocity_decay", "le_total"):
             _check(getattr(self, name) > 0, name, "> 0", getattr(self, name))
-        for name in ("d_thr", "r_a", "r_b", "r_c", "le_min", "spawn_margin"):
+        for name in ("d_thr", "r_a", "r_in", "r_b", "r_c", "le_min", "spawn_margin"):
             _check(getattr(self, name) >= 0, name, ">= 0", getattr(self, name))
         _check(int(self.hazard_candidates) >= 1, "hazard_candidates", ">= 1", self.hazard_candidates)
         for name in ("world_low", "world_high"):

@@ -70,6 +70,11 @@ def make_actor(
         activation_class=nn.ReLU,
         device=device,
     )
+    # DDPG's small output layer: the untrained actor plans with the box mid-point (the fixed-IFDS
+    # baseline) and its tanh starts far from saturation
+    with torch.no_grad():
+        mlp[-1].weight.mul_(1e-2)
+        mlp[-1].bias.zero_()
     spec = Bounded(action_low, action_high, shape=(action_dim,), device=device)
     return TensorDictSequential(
         TensorDictModule(mlp, in_keys=[observation_key], out_keys=[head_key]),

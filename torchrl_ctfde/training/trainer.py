@@ -109,6 +109,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
         ``frames``, ``iterations`` and ``wall_time``.
     """
     seed = cfg.seed if seed is None else seed
+    torch.set_num_threads(cfg.threads)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
