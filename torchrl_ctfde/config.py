@@ -79,13 +79,18 @@ class AlgoConfig:
     critic: str = "centralised"
     model_based: bool = True
     horizon: Optional[int] = None  # None: adaptive, eq. (23)
+    # TD(0) targets until the world model has seen this many frames of training: an untrained
+    # model's 1-step error F is already small at this observation scale, so eq. (23) would grant
+    # N_max from the first update and the imagined returns of a random model drive the actor to a
+    # corner of the box
+    model_warmup_frames: int = 16_000
     n_base: float = 6.0
     n_max: int = 5
     eps1: float = 0.25
     eps2: float = 0.66
     gamma: float = 0.99
     tau: float = 0.01
-    actor_lr: float = 1e-3
+    actor_lr: float = 1e-4  # the paper's 1e-3 saturates the actor's tanh within ~100 updates
     critic_lr: float = 1e-3
     world_model_lr: float = 1e-3
     actor_cells: List[int] = field(default_factory=lambda: [256, 256])
@@ -120,6 +125,7 @@ class AlgoConfig:
         for key in ("actor_cells", "critic_cells", "world_model_cells"):
             v = list(getattr(self, key))
             _require(len(v) >= 1 and all(c >= 1 for c in v), f"algo.{key}", "a non-empty list of widths >= 1", v)
+        _require(self.model_warmup_frames >= 0, "algo.model_warmup_frames", ">= 0", self.model_warmup_frames)
         for key in ("batch_size", "updates_per_iteration", "buffer_size", "noise_anneal_frames"):
             _require(getattr(self, key) >= 1, f"algo.{key}", ">= 1", getattr(self, key))
         _require(self.noise_sigma_init >= self.noise_sigma_end >= 0, "algo.noise_sigma_end",

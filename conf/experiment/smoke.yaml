@@ -15,6 +15,7 @@ algo:
   critic_cells: [32, 32]
   world_model_cells: [32, 32]
   noise_anneal_frames: 400
+  model_warmup_frames: 240
 logger:
   eval_every: 2
   eval_instances: 2

@@ -118,6 +118,12 @@ class Components:
     world_model: Optional[WorldModel] = None
     world_model_loss: Optional[WorldModelLoss] = None
     world_model_optim: Optional[torch.optim.Optimizer] = None
+    model_estimator: Optional[MultiStepModelValueEstimator] = None  # plugged in after the warm-up
+
+    def use_model_targets(self) -> None:
+        """Switches the loss from TD(0) to the multi-step model-based targets (idempotent)."""
+        if self.model_estimator is not None and self.loss.value_estimator is not self.model_estimator:
+            self.loss.make_value_estimator(self.model_estimator)
 
     def state_dict(self) -> dict:
         """Networks, targets, optimisers, exploration noise level and the replay buffer."""
@@ -154,7 +160,8 @@ def build_components(cfg: TrainConfig, env) -> Components:
         >>> cfg.algo.actor_cells = cfg.algo.critic_cells = cfg.algo.world_model_cells = [32]
         >>> env = build_env(cfg.env, cfg.algo)
         >>> parts = build_components(cfg, env)
-        >>> type(parts.loss).__name__, type(parts.loss._value_estimator).__name__
+        >>> parts.use_model_targets()  # after algo.model_warmup_frames of training
+        >>> type(parts.loss).__name__, type(parts.loss.value_estimator).__name__
         ('MultiStepDDPGLoss', 'MultiStepModelValueEstimator')
     """
     algo = cfg.algo
@@ -173,7 +180,7 @@ def build_components(cfg: TrainConfig, env) -> Components:
     critic = make_critic(
         obs_dim, n_agents, centralised=algo.critic == "centralised", num_cells=algo.critic_cells
     )
-    world_model = world_model_loss = world_model_optim = None
+    world_model = world_model_loss = world_model_optim = model_estimator = None
     if algo.model_based:
         world_model = WorldModel(n_agents, obs_dim, action_spec.shape[-1], num_cells=tuple(algo.world_model_cells))
         world_model_loss = WorldModelLoss(world_model, eps1=algo.eps1)
@@ -185,11 +192,12 @@ def build_components(cfg: TrainConfig, env) -> Components:
             if algo.horizon is None
             else int(algo.horizon)
         )
-        loss.make_value_estimator(
-            MultiStepModelValueEstimator(
-                gamma=algo.gamma, value_network=loss.actor_critic, world_model=world_model, horizon=horizon
-            )
+        model_estimator = MultiStepModelValueEstimator(
+            gamma=algo.gamma, value_network=loss.actor_critic, world_model=world_model, horizon=horizon
         )
+        loss.make_value_estimator(ValueEstimators.TD0, gamma=algo.gamma)  # until the model warm-up ends
+        if algo.model_warmup_frames == 0:
+            loss.make_value_estimator(model_estimator)
     else:
         loss = DDPGLoss(actor_network=actor, value_network=critic, delay_value=True, delay_actor=False)
         loss.set_keys(**_AGENT_KEYS)
@@ -215,6 +223,7 @@ def build_components(cfg: TrainConfig, env) -> Components:
         world_model=world_model,
         world_model_loss=world_model_loss,
         world_model_optim=world_model_optim,
+        model_estimator=model_estimator,
     )
 
 

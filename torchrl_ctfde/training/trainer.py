@@ -172,6 +172,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
                 parts.buffer.extend(batch.reshape(-1))
                 stats = _episode_stats(batch)
                 if frames > col.init_random_frames:
+                    if frames >= cfg.algo.model_warmup_frames:
+                        parts.use_model_targets()
                     stats.update(_update(cfg, parts))
                     parts.exploration.step(batch.numel())
                     if col.kind == "multi":
@@ -235,8 +237,9 @@ def _update(cfg: TrainConfig, parts) -> Dict[str, float]:
         parts.target_updater.step()
         logs.setdefault("loss/actor", []).append(out["loss_actor"].item())
         logs.setdefault("loss/value", []).append(out["loss_value"].item())
-        if "horizon_mean" in out.keys():
-            logs.setdefault("train/horizon_mean", []).append(float(out["horizon_mean"]))
+        if parts.world_model is not None:  # 1 while the targets are still TD(0)
+            n = float(out["horizon_mean"]) if "horizon_mean" in out.keys() else 1.0
+            logs.setdefault("train/horizon_mean", []).append(n)
     return {k: float(np.mean(v)) for k, v in logs.items()}
 
 
