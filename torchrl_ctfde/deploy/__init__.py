@@ -1,1 +1,25 @@
-"""deploy of torchrl_ctfde."""
+"""Deployment of trained policies: per-UAV and swarm runtimes, policy export, ground-station loop."""
+from torchrl_ctfde.deploy.export import (
+    FORMAT_VERSION,
+    ExportedPolicy,
+    build_actor,
+    export_policy,
+    load_policy,
+    make_checkpoint,
+    policy_config,
+)
+from torchrl_ctfde.deploy.runtime import Decision, SwarmRuntime, UAVRuntime, compile_decision
+
+__all__ = [
+    "FORMAT_VERSION",
+    "Decision",
+    "ExportedPolicy",
+    "SwarmRuntime",
+    "UAVRuntime",
+    "build_actor",
+    "compile_decision",
+    "export_policy",
+    "load_policy",
+    "make_checkpoint",
+    "policy_config",
+]

@@ -1,0 +1,340 @@
+"""torchrl_ctfde.deploy: export, runtimes against the env, the serve loop, the closed loop."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_ctfde.deploy import (
+    SwarmRuntime,
+    UAVRuntime,
+    build_actor,
+    compile_decision,
+    export_policy,
+    load_policy,
+    make_checkpoint,
+    policy_config,
+)
+from torchrl_ctfde.deploy.closed_loop import run_closed_loop
+from torchrl_ctfde.deploy.serve import GroundStation
+from torchrl_ctfde.envs.uav_env import UAVPathfindingEnv
+from torchrl_ctfde.modules.actor_critic import make_actor
+from torchrl_ctfde.transforms.mean_field import MeanFieldTransform
+
+N_SLOTS = 5
+MEAN_FIELD = {"radius": 2.5}
+OBS_MF = 2 * (12 + 4 * N_SLOTS) + 1
+OBS_PLAIN = 12 + 4 * N_SLOTS
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # tiny matmuls: a second OpenMP thread only adds contention on a shared machine
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _checkpoint(mean_field, seed=0, num_cells=(64, 64), mode="ctfde", spread=2.0):
+    torch.manual_seed(seed)
+    dim = OBS_MF if mean_field is not None else OBS_PLAIN
+    actor = make_actor(dim, num_cells=num_cells)
+    if spread is not None:
+        # redraw the weights so that the actions cover the box, not only its mid-point (where
+        # make_actor's small output layer puts an untrained actor)
+        with torch.no_grad():
+            for layer in actor.modules():
+                if isinstance(layer, torch.nn.Linear):
+                    layer.weight.normal_(0.0, spread / layer.in_features ** 0.5)
+                    layer.bias.normal_(0.0, 0.1)
+    return make_checkpoint(actor, observation_dim=dim, num_cells=list(num_cells), mean_field=mean_field,
+                           scenario={}, mode=mode)
+
+
+@pytest.fixture(scope="module")
+def policy_file(tmp_path_factory):
+    torch.set_num_threads(1)
+    ckpt = _checkpoint(MEAN_FIELD)
+    path = tmp_path_factory.mktemp("policy") / "policy.pt2"
+    export_policy(ckpt, path)
+    return ckpt, path
+
+
+# ---------------------------------------------------------------------- export
+def test_exported_actions_equal_checkpoint(policy_file, tmp_path):
+    ckpt, path = policy_file
+    actor, _ = build_actor(ckpt)
+    policy = load_policy(path)
+    assert policy.config == policy_config(ckpt["config"])
+    g = torch.Generator().manual_seed(1)
+    for n in (1, 3, 12, 48):
+        obs = torch.randn(n, OBS_MF, generator=g) * 3
+        td = TensorDict({("agents", "observation"): obs}, batch_size=[n])
+        expected = actor(td)["agents", "action"]
+        got = policy.actor(obs)
+        assert torch.equal(got, expected)
+        assert bool((got >= 0.1).all() and (got <= 3.0).all())
+    assert float(got.std()) > 0.3  # the test actor's actions spread over the box
+    # a checkpoint file, as training writes it, exports the same program
+    ckpt_path = tmp_path / "ckpt.pt"
+    torch.save(ckpt, ckpt_path)
+    again = load_policy(export_policy(ckpt_path, tmp_path / "again.pt2"))
+    obs = torch.randn(5, OBS_MF, generator=g)
+    assert torch.equal(again.actor(obs), policy.actor(obs))
+
+
+def test_exported_file_loads_with_torch_alone(policy_file):
+    _, path = policy_file
+    code = (
+        "import sys, json\n"
+        "for name in ('torchrl', 'tensordict', 'torchrl_ctfde', 'hydra'):\n"
+        "    sys.modules[name] = None\n"  # any import of them now fails
+        "import torch\n"
+        "extra = {'ctfde_policy.json': ''}\n"
+        f"m = torch.export.load({str(path)!r}, extra_files=extra).module()\n"
+        "cfg = json.loads(extra['ctfde_policy.json'])\n"
+        "a = m(torch.zeros(4, cfg['observation_dim']))\n"
+        "print(tuple(a.shape), cfg['mean_field'])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "(4, 3) {'radius': 2.5}"
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda c: c.pop("actor"), "missing 'actor'"),
+        (lambda c: c["config"].pop("num_cells"), "missing 'num_cells'"),
+        (lambda c: c["config"].update(observation_dim=OBS_MF + 1), "observation_dim"),
+        (lambda c: c["config"].update(mean_field={"radius": 2.0, "bogus": 1}), "unknown keys"),
+        (lambda c: c["config"].update(num_cells=[32, 32]), "does not fit make_actor"),
+        (lambda c: c["config"].update(scenario={"rho_u": -1.0}), "rho_u"),
+    ],
+)
+def test_bad_checkpoint_names_the_field(change, match):
+    ckpt = _checkpoint(MEAN_FIELD)
+    change(ckpt)
+    with pytest.raises(ValueError, match=match):
+        export_policy(ckpt, "/nonexistent/never-written.pt2")
+
+
+# ---------------------------------------------------------------------- runtimes vs env
+@pytest.mark.parametrize("mode, mean_field", [("ctfde", MEAN_FIELD), ("ctpde", None)])
+def test_swarm_runtime_commands_equal_env_next_position(policy_file, tmp_path, mode, mean_field):
+    ckpt = policy_file[0] if mean_field is not None else _checkpoint(None, mode=mode)
+    path = policy_file[1] if mean_field is not None else export_policy(ckpt, tmp_path / "plain.pt2")
+    runtime = SwarmRuntime.load(path)  # the exported actor
+    actor, _ = build_actor(ckpt)  # the checkpoint's actor drives the env
+    transform = MeanFieldTransform(concat=True, **mean_field) if mean_field is not None else None
+    env = UAVPathfindingEnv(num_envs=3, n_uavs=6, n_targets=4, change_interval=5, mode=mode, seed=3)
+    td = env.reset()
+    moved = 0.0
+    for _ in range(25):
+        agents = td["agents"]
+        decision = runtime.act(
+            agents["position"], agents["velocity"], agents["start"], agents["goal"],
+            td["hazards", "position"], td["hazards", "mask"][..., 0], parked=agents["info", "reached"][..., 0],
+        )
+        if transform is not None:
+            td = transform(td)
+        torch.testing.assert_close(decision.observation, td["agents", "observation"], rtol=0, atol=0)
+        with torch.no_grad():
+            td = actor(td)
+        torch.testing.assert_close(decision.action, td["agents", "action"], rtol=0, atol=0)
+        out = env.step(td)
+        nxt = out["next", "agents", "position"]
+        torch.testing.assert_close(decision.command, nxt, rtol=0, atol=1e-6)
+        moved += float((nxt - agents["position"]).norm(dim=-1).sum())
+        td = out["next"]
+    assert moved > 1.0  # the swarms did fly
+
+
+def test_uav_runtime_equals_swarm_runtime(policy_file):
+    swarm = SwarmRuntime.load(policy_file[1])
+    uav = UAVRuntime(swarm)
+    g = torch.Generator().manual_seed(5)
+    n = 9
+    # a tight cluster and stragglers: some UAVs have neighbours, some none
+    p = torch.rand(n, 3, generator=g) * torch.tensor([6.0, 6.0, 2.0]) + torch.tensor([-3.0, -3.0, 1.0])
+    v = torch.randn(n, 3, generator=g) * 0.5
+    start = p - 0.5
+    goal = p + torch.tensor([4.0, 0.5, 0.0])
+    hz = torch.rand(4, 3, generator=g) * torch.tensor([6.0, 6.0, 2.0]) + torch.tensor([-3.0, -3.0, 1.0])
+    mask = torch.tensor([True, True, False, True])
+    ref = swarm.act(p, v, start, goal, hz, mask)
+    messages = torch.stack([uav.observe(p[j], start[j], goal[j], v[j], hz, mask) for j in range(n)])
+    had_neighbours = 0
+    for i in range(n):
+        others = torch.arange(n) != i
+        # every UAV's message is heard; the runtime keeps those within range, like the env
+        mine = uav.act(p[i], v[i], start[i], goal[i], p[others], v[others], messages[others], hz, mask, swarm_size=n)
+        torch.testing.assert_close(mine.observation, ref.observation[i], rtol=0, atol=1e-6)
+        torch.testing.assert_close(mine.command, ref.command[i], rtol=0, atol=1e-6)
+        had_neighbours += bool(((p[others] - p[i]).norm(dim=-1) < swarm.scenario.d_nei).any())
+    assert 0 < had_neighbours < n
+
+
+def test_runtime_errors_name_the_field(policy_file):
+    rt = SwarmRuntime.load(policy_file[1])
+    p = torch.zeros(2, 3)
+    bad = p.clone()
+    bad[1, 2] = float("nan")
+    with pytest.raises(ValueError, match="position must be finite"):
+        rt.act(bad, p, p, p + 1)
+    with pytest.raises(ValueError, match="velocity must have the shape of position"):
+        rt.act(p, torch.zeros(3, 3), p, p + 1)
+    with pytest.raises(ValueError, match="hazard_radius"):
+        rt.act(p, p, p, p + 1, torch.zeros(1, 3), hazard_radius=5.0)
+
+
+# ---------------------------------------------------------------------- serve
+def _frame(k, uavs, hazards=None, targets=None, **extra):
+    f = {"frame": k, "t": round(0.1 * k, 6), "uavs": uavs}
+    if hazards is not None:
+        f["hazards"] = hazards
+    if targets is not None:
+        f["targets"] = targets
+    f.update(extra)
+    return json.dumps(f)
+
+
+TARGETS = {"cf1": [4.0, -1.0, 2.0], "cf2": [4.0, 1.0, 2.0], "cf3": [4.0, 3.0, 2.0]}
+HAZARDS = [{"position": [0.0, 0.0, 2.0], "radius": 0.5}]
+
+
+def _script():
+    pos = {"cf1": [-4.0, -1.0, 2.0], "cf2": [-4.0, 1.0, 2.0], "cf3": [-4.0, 3.0, 2.0]}
+    lines = [
+        _frame(0, pos, HAZARDS, TARGETS),
+        _frame(1, pos),
+        "{this is not json",
+        _frame(3, {"cf1": pos["cf1"], "cf2": pos["cf2"]}),  # cf3 missing
+        _frame(4, {**pos, "cf2": [float("nan"), 1.0, 2.0]}),  # a NaN literal
+        _frame(5, {**pos, "cf3": [40.0, 3.0, 2.0]}),  # out of bounds
+        _frame(6, {**pos, "cf9": [-2.0, -4.0, 2.0]}),  # unknown id
+        _frame(7, pos, hazards=[{"position": [0.0, "x", 2.0]}]),  # malformed hazard
+        "",  # blank: not a frame
+        "[1, 2, 3]",  # not an object
+        _frame(10, {**pos, "cf1": {"position": [-4.0, -1.0]}}),  # short vector
+        _frame(11, pos),
+    ]
+    return lines
+
+
+def _check_replies(replies):
+    by_frame = {r["frame"]: r for r in replies if r["frame"] is not None}
+    assert by_frame[0]["ok"] and set(by_frame[0]["commands"]) == {"cf1", "cf2", "cf3"}
+    assert all(c["mode"] == "plan" for c in by_frame[0]["commands"].values())
+    assert replies[2]["frame"] is None and replies[2]["errors"][0].startswith("malformed JSON")
+    assert all(c["mode"] == "hold" for c in replies[2]["commands"].values()) and len(replies[2]["commands"]) == 3
+    r3 = by_frame[3]
+    assert not r3["ok"] and "uavs.cf3 missing" in r3["errors"][0]
+    hold = {"position": [-4.0, 3.0, 2.0], "velocity": [0.0, 0.0, 0.0], "yaw": 0.0, "mode": "hold"}
+    assert r3["commands"]["cf3"] == hold
+    assert r3["commands"]["cf1"]["mode"] == "plan"
+    assert "uavs.cf2 is not finite" in by_frame[4]["errors"][0] and by_frame[4]["commands"]["cf2"]["mode"] == "hold"
+    assert "uavs.cf3 position" in by_frame[5]["errors"][0] and "out of bounds" in by_frame[5]["errors"][0]
+    assert by_frame[5]["commands"]["cf3"]["mode"] == "hold"
+    assert "uavs.cf9 is an unknown id" in by_frame[6]["errors"][0] and "cf9" not in by_frame[6]["commands"]
+    assert "hazards[0].position" in by_frame[7]["errors"][0]
+    assert all(c["mode"] == "hold" for c in by_frame[7]["commands"].values())
+    assert replies[8]["frame"] is None and "JSON object" in replies[8]["errors"][0]
+    assert "uavs.cf1.position must be a list [x, y, z]" in by_frame[10]["errors"][0]
+    last = by_frame[11]
+    assert last["ok"] and all(c["mode"] == "plan" for c in last["commands"].values())
+
+
+def test_serve_subprocess_answers_every_frame(policy_file):
+    lines = _script()
+    proc = subprocess.run(
+        [sys.executable, "-m", "torchrl_ctfde.deploy.serve", "--policy", str(policy_file[1])],
+        input="\n".join(lines) + "\n", capture_output=True, text=True, timeout=120, cwd=REPO,
+    )
+    assert proc.returncode == 0, proc.stderr
+    replies = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert len(replies) == sum(1 for line in lines if line.strip())
+    _check_replies(replies)
+
+
+def test_station_commands_are_runtime_commands_and_hold_obstacles(policy_file):
+    rt = SwarmRuntime.load(policy_file[1])
+    station = GroundStation(rt)
+    pos = {"cf1": [-1.0, 0.0, 2.0], "cf2": [-1.0, 0.6, 2.0]}
+    targets = {"cf1": [3.0, 0.0, 2.0], "cf2": [3.0, 0.6, 2.0]}
+    first = station.handle_line(_frame(0, pos, HAZARDS, targets))
+    p = torch.tensor(list(pos.values()))
+    ref = rt.act(p, torch.zeros_like(p), p, torch.tensor(list(targets.values())), torch.tensor([[0.0, 0.0, 2.0]]))
+    for r, i in enumerate(pos):
+        assert first["commands"][i]["position"] == pytest.approx(ref.command[r].tolist(), abs=1e-6)
+    # cf2 vanishes: it holds, and cf1 still plans around its last position
+    lost = station.handle_line(_frame(1, {"cf1": pos["cf1"]}))
+    alone = GroundStation(rt).handle_line(_frame(0, {"cf1": pos["cf1"]}, HAZARDS, {"cf1": targets["cf1"]}))
+    assert lost["commands"]["cf2"]["position"] == pos["cf2"]
+    assert lost["commands"]["cf1"]["position"] != pytest.approx(alone["commands"]["cf1"]["position"], abs=1e-4)
+    # a UAV inside its target area parks there (latched), as in the env
+    station.handle_line(_frame(2, {"cf1": [2.8, 0.0, 2.0], "cf2": pos["cf2"]}))
+    parked = station.handle_line(_frame(3, {"cf1": [2.0, 0.0, 2.0], "cf2": pos["cf2"]}))
+    assert parked["commands"]["cf1"] == {"position": [2.0, 0.0, 2.0], "velocity": [0.0, 0.0, 0.0], "yaw": 0.0,
+                                         "mode": "arrived"}
+
+
+def test_station_in_process_matches_script(policy_file):
+    station = GroundStation(SwarmRuntime.load(policy_file[1]))
+    replies = [station.handle_line(line) for line in _script() if line.strip()]
+    _check_replies(replies)
+    for r in replies:  # every reply is valid JSON (no NaN leaks out)
+        json.loads(json.dumps(r, allow_nan=False))
+
+
+# ---------------------------------------------------------------------- closed loop
+@pytest.mark.parametrize("n_uavs, n_targets, seeds", [(3, 3, range(8)), (6, 4, range(4))])
+def test_closed_loop_point_mass_reaches_targets_without_collisions(tmp_path, n_uavs, n_targets, seeds):
+    # A random-weight actor (PyTorch's default init, the authors' 256-256 widths) acts close to
+    # the middle of the action box, where the IFDS step (surface floor 0.4) keeps the swarm safe by
+    # itself on these seeded instances: 3-5 hazards re-drawn every 15 steps, positions only in the
+    # frames (velocities estimated by the station). Trained actors are checked once training exists.
+    ckpt = _checkpoint(MEAN_FIELD, num_cells=(256, 256), spread=None)
+    rt = SwarmRuntime.load(export_policy(ckpt, tmp_path / "p.pt2"))
+    res = run_closed_loop(lambda: GroundStation(rt), seeds=seeds, n_uavs=n_uavs, n_targets=n_targets, max_steps=200)
+    assert res.summary()["frame_errors"] == 0
+    assert res.collisions == [0] * len(seeds)
+    assert all(res.reached), res.steps
+    assert max(res.steps) < 200
+
+
+def test_closed_loop_counts_collisions():
+    # the same loop with the hazard ignored (radius floor) must register contacts: the check can fail
+    class Blind(GroundStation):
+        def _decide(self, pos, vel, start, goal, parked, hazards):
+            return super()._decide(pos, vel, start, goal, parked, [])
+
+    rt = SwarmRuntime.from_checkpoint(_checkpoint(MEAN_FIELD))
+    res = run_closed_loop(lambda: Blind(rt), seeds=[0, 1, 2, 3], n_uavs=3, n_hazards=5, change_interval=200,
+                          max_steps=200)
+    assert sum(res.collisions) > 0
+
+
+@pytest.mark.slow  # compiles for ~2 min: python -m pytest -m slow
+def test_compiled_runtimes_match_eager(policy_file, tmp_path):
+    eager = SwarmRuntime.load(policy_file[1])
+    compiled = SwarmRuntime.load(policy_file[1], compile=True)
+    aot = SwarmRuntime.load(policy_file[1], decision=compile_decision(policy_file[1], tmp_path / "decision.pt2"))
+    g = torch.Generator().manual_seed(2)
+    for n, k in ((1, 1), (3, 2), (12, 5), (48, 9)):  # dynamic shapes: every size, one program
+        p = torch.rand(n, 3, generator=g) * 6 - 3
+        v = torch.randn(n, 3, generator=g) * 0.3
+        hz = torch.rand(k, 3, generator=g) * 6 - 3
+        a = eager.act(p, v, p - 1, p + 2, hz)
+        for rt in (compiled, aot):
+            b = rt.act(p, v, p - 1, p + 2, hz)
+            torch.testing.assert_close(b.command, a.command, rtol=0, atol=1e-5)
+            torch.testing.assert_close(b.action, a.action, rtol=0, atol=1e-5)
+    other = _checkpoint(MEAN_FIELD, seed=9)
+    with pytest.raises(ValueError, match="does not match this policy"):
+        SwarmRuntime.load(export_policy(other, tmp_path / "other.pt2"), decision=tmp_path / "decision.pt2")

@@ -1,0 +1,166 @@
+"""Closed-loop check in simulation: served position commands fly point-mass UAVs to their targets.
+
+Each seeded instance (starts, goals, hazards and their redraws) is drawn by
+:class:`~torchrl_ctfde.envs.UAVPathfindingEnv` with ``dynamics="point_mass"``. Every step the
+simulated motion capture sends the UAVs' positions (and, optionally, velocities) and the hazards
+as one JSON frame to a :class:`~torchrl_ctfde.deploy.serve.GroundStation`; the commanded
+positions, with their ``velocity`` feed-forward, drive the env's point-mass model
+(:class:`~torchrl_ctfde.envs.PointMassDynamics`: gravity, drag, thrust limit, position
+controller). Contacts are counted as the env counts them: a new contact with a hazard
+(``rho_u + rho_o``) or another UAV (``2 rho_u``) is one collision.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import torch
+
+from torchrl_ctfde.deploy.serve import GroundStation
+from torchrl_ctfde.envs.dynamics import PointMassConfig, PointMassDynamics
+from torchrl_ctfde.envs.scenario import sample_hazards
+from torchrl_ctfde.envs.uav_env import UAVPathfindingEnv
+
+__all__ = ["ClosedLoopResult", "run_closed_loop"]
+
+
+@dataclass
+class ClosedLoopResult:
+    """Outcome of :func:`run_closed_loop`, per instance and in total.
+
+    ``reached``: every UAV of the instance came within ``d_com`` of its goal;
+    ``collisions``: contact events; ``steps``: frames served; ``frame_errors``: replies with
+    ``ok: false``; ``success``: reached with no collision.
+    """
+
+    seeds: list = field(default_factory=list)
+    reached: list = field(default_factory=list)
+    collisions: list = field(default_factory=list)
+    steps: list = field(default_factory=list)
+    frame_errors: list = field(default_factory=list)
+
+    @property
+    def success(self) -> list:
+        return [r and c == 0 for r, c in zip(self.reached, self.collisions)]
+
+    @property
+    def success_rate(self) -> float:
+        return sum(self.success) / max(len(self.seeds), 1)
+
+    def summary(self) -> dict:
+        """Totals: instances, success rate, collisions, mean steps, frames with errors."""
+        return {
+            "instances": len(self.seeds),
+            "success_rate": self.success_rate,
+            "collisions": int(sum(self.collisions)),
+            "mean_steps": sum(self.steps) / max(len(self.steps), 1),
+            "frame_errors": int(sum(self.frame_errors)),
+        }
+
+
+def _frame(k, t, ids, pos, vel, hazards, radius, targets=None):
+    frame = {
+        "frame": k,
+        "t": t,
+        "uavs": {i: ({"position": p, "velocity": v} if v is not None else p) for i, p, v in zip(ids, pos, vel)},
+        "hazards": [{"position": h, "radius": radius} for h in hazards],
+    }
+    if targets is not None:
+        frame["targets"] = targets
+    return frame
+
+
+def run_closed_loop(
+    make_station: Callable[[], GroundStation],
+    seeds: Sequence[int],
+    *,
+    n_uavs: int = 3,
+    n_targets: int | None = None,
+    n_hazards=(3, 5),
+    change_interval: int = 15,
+    max_steps: int = 200,
+    point_mass: PointMassConfig | None = None,
+    send_velocity: bool = False,
+) -> ClosedLoopResult:
+    """Flies every seeded instance with the station's commands; see the module docstring.
+
+    Args:
+        make_station: builds a fresh :class:`GroundStation` (one per instance).
+        seeds: one instance per seed (the env's seed).
+        n_uavs, n_targets, n_hazards, change_interval: the instances (``UAVPathfindingEnv``'s).
+        max_steps: frames per instance at most; an instance stops early once every UAV arrived.
+        point_mass: the plant's :class:`PointMassConfig` (default: the env's default).
+        send_velocity: frames carry the true velocities; otherwise the station estimates them
+            from successive positions, as from motion capture alone.
+
+    Returns:
+        :class:`ClosedLoopResult`.
+
+    Examples:
+        >>> from torchrl_ctfde.deploy import SwarmRuntime, make_checkpoint
+        >>> from torchrl_ctfde.deploy.closed_loop import run_closed_loop
+        >>> from torchrl_ctfde.deploy.serve import GroundStation
+        >>> from torchrl_ctfde.modules.actor_critic import make_actor
+        >>> ckpt = make_checkpoint(make_actor(32, num_cells=[16]), observation_dim=32, num_cells=[16],
+        ...                        mean_field=None, scenario={})
+        >>> rt = SwarmRuntime.from_checkpoint(ckpt)
+        >>> res = run_closed_loop(lambda: GroundStation(rt), seeds=[0], n_uavs=2, n_hazards=1, max_steps=20)
+        >>> res.summary()["instances"], res.steps, res.collisions
+        (1, [20], [0])
+    """
+    result = ClosedLoopResult()
+    n_targets = n_uavs if n_targets is None else n_targets
+    for seed in seeds:
+        station = make_station()
+        cfg = station.runtime.scenario
+        env = UAVPathfindingEnv(
+            num_envs=1, n_uavs=n_uavs, n_targets=n_targets, n_hazards=n_hazards, change_interval=change_interval,
+            dynamics="point_mass", point_mass=point_mass, max_steps=max_steps, scenario=cfg, seed=int(seed),
+        )
+        td = env.reset()
+        plant = PointMassDynamics(point_mass if point_mass is not None else PointMassConfig(), cfg.dt)
+        gen = torch.Generator().manual_seed(int(seed))
+        pos = td["agents", "position"][0].clone()
+        vel = torch.zeros_like(pos)
+        goal = td["agents", "goal"][0]
+        hz_pos, hz_mask = td["hazards", "position"][0], td["hazards", "mask"][0, :, 0]
+        ids = [f"uav{i}" for i in range(n_uavs)]
+        targets = {i: g for i, g in zip(ids, goal.tolist())}
+        contact_u = torch.zeros(n_uavs, n_uavs, dtype=torch.bool)
+        contact_h = torch.zeros(n_uavs, hz_pos.shape[0], dtype=torch.bool)
+        not_self = ~torch.eye(n_uavs, dtype=torch.bool)
+        reached = torch.zeros(n_uavs, dtype=torch.bool)
+        collisions = errors = steps = 0
+        for k in range(max_steps):
+            frame = _frame(
+                k, round(k * cfg.dt, 9), ids, pos.tolist(), vel.tolist() if send_velocity else [None] * n_uavs,
+                hz_pos[hz_mask].tolist(), cfg.rho_o, targets if k == 0 else None,
+            )
+            reply = station.handle_line(json.dumps(frame))
+            errors += not reply["ok"]
+            commands = reply["commands"]
+            # a UAV the station never commanded (never seen) is left holding where it is
+            cmd = torch.tensor([commands[i]["position"] if i in commands else pos[r].tolist()
+                                for r, i in enumerate(ids)])
+            ubar = torch.tensor([commands[i]["velocity"] if i in commands else [0.0, 0.0, 0.0] for i in ids])
+            pos, vel = plant.step(pos, vel, cmd, ubar)
+            steps += 1
+            uav_d = torch.cdist(pos, pos)
+            hz_d = torch.cdist(pos, hz_pos)
+            new_u = not_self & (uav_d < cfg.rho_ij)
+            new_h = hz_mask & (hz_d < cfg.rho_ik)
+            collisions += int((new_u & ~contact_u).sum() + (new_h & ~contact_h).sum())
+            contact_u, contact_h = new_u, new_h
+            reached |= (pos - goal).norm(dim=-1) < cfg.d_com
+            if bool(reached.all()):
+                break
+            if (k + 1) % change_interval == 0:
+                hz_pos, hz_mask = (x[0] for x in sample_hazards(cfg, 1, env.n_hazards, pos[None], goal[None], gen))
+                contact_h = torch.zeros_like(contact_h)
+        result.seeds.append(int(seed))
+        result.reached.append(bool(reached.all()))
+        result.collisions.append(collisions)
+        result.steps.append(steps)
+        result.frame_errors.append(errors)
+    return result

@@ -1,0 +1,502 @@
+"""Decision runtimes: from what a UAV (or the ground station) knows to the next position command.
+
+One decision is the env's planning step without the env: the observation ``z^i`` of eq. (7)
+(:func:`~torchrl_ctfde.envs.observation.build_observation`), in CTFDE extended by the
+distance-weighted mean field of the neighbours' observations
+(:class:`~torchrl_ctfde.transforms.MeanFieldTransform`), the actor's ``(psi, theta, phi)``, and
+the IFDS step around the neighbouring UAVs and hazards
+(:func:`~torchrl_ctfde.envs.planning.swarm_ifds_command`), ``command = p + ubar dt``. No
+collector, buffer, loss or config system is involved.
+
+* :class:`SwarmRuntime` decides for a whole swarm (or a batch of swarms) at once, vectorised;
+  this is what a ground station runs.
+* :class:`UAVRuntime` decides for one UAV from its own state and its neighbours' messages
+  (position, velocity, observation): what a UAV computing on board runs. Its message to the
+  others is :meth:`UAVRuntime.observe`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Callable, Mapping, NamedTuple
+
+import torch
+from tensordict import TensorDict
+
+from torchrl_ctfde.deploy.export import ExportedPolicy, build_actor, load_policy
+from torchrl_ctfde.envs.observation import build_observation
+from torchrl_ctfde.envs.planning import swarm_ifds_command
+from torchrl_ctfde.envs.scenario import ScenarioConfig
+from torchrl_ctfde.transforms.mean_field import MeanFieldTransform
+
+__all__ = ["Decision", "SwarmRuntime", "UAVRuntime", "compile_decision"]
+
+_OBS, _POS, _MF = ("agents", "observation"), ("agents", "position"), ("agents", "mean_field_observation")
+
+
+class Decision(NamedTuple):
+    """One decision: ``command`` (next position), ``velocity`` (``ubar``, the command's
+    feed-forward velocity), ``action`` ``(psi, theta, phi)`` and the actor's ``observation``."""
+
+    command: torch.Tensor
+    velocity: torch.Tensor
+    action: torch.Tensor
+    observation: torch.Tensor
+
+
+def _as_tensor(name: str, x, shape_tail: tuple, dtype=torch.float32) -> torch.Tensor:
+    x = torch.as_tensor(x, dtype=dtype)
+    if tuple(x.shape[x.dim() - len(shape_tail):]) != shape_tail or x.dim() < len(shape_tail):
+        raise ValueError(f"{name} must have shape [..., {', '.join(map(str, shape_tail))}], got {tuple(x.shape)}.")
+    return x
+
+
+def _check_finite(**tensors: torch.Tensor) -> None:
+    for name, x in tensors.items():
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"{name} must be finite, got {int((~torch.isfinite(x)).sum())} non-finite entries.")
+
+
+class SwarmRuntime:
+    """Position commands of every UAV of a swarm, from positions, velocities, goals and hazards.
+
+    For the same state and actor the commands are the ``UAVPathfindingEnv``'s next positions
+    (kinematic dynamics): same observation builder, same mean field, same IFDS step.
+
+    Args:
+        actor: a callable ``[N, observation_dim] -> [N, 3]`` (the exported actor).
+        config: the policy config (:func:`~torchrl_ctfde.deploy.policy_config`).
+        local: UAVs see only the UAVs within ``d_nei`` (CTFDE, default when ``config["mode"]``
+            is ``"ctfde"``) or every other UAV (the CTPDE centralised planner).
+        compile: run the decision (observation, mean field, actor, IFDS) through
+            ``torch.compile`` with dynamic shapes (inductor fuses it into a few kernels, several
+            times faster on CPU), compiled on the first call or by :meth:`warmup` (tens of seconds;
+            call it before flying). Results agree with the eager ones to float32 rounding.
+        decision: a file of :func:`compile_decision`, the whole decision compiled ahead of time
+            (fastest; used for swarms of 2 or more UAVs among hazards of the trained radius, the
+            eager path serves the rest).
+
+    Use :meth:`load` for an exported file and :meth:`from_checkpoint` for a training checkpoint.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_ctfde.deploy import SwarmRuntime, make_checkpoint
+        >>> from torchrl_ctfde.modules.actor_critic import make_actor
+        >>> _ = torch.manual_seed(0)
+        >>> ckpt = make_checkpoint(make_actor(57, num_cells=[32]), observation_dim=57, num_cells=[32],
+        ...                        mean_field={"radius": 2.0}, scenario={})
+        >>> rt = SwarmRuntime.from_checkpoint(ckpt)
+        >>> p = torch.tensor([[-4.0, 0.0, 2.0], [-4.0, 1.0, 2.0], [-4.0, 2.0, 2.0]])
+        >>> d = rt.act(p, torch.zeros_like(p), p, p + torch.tensor([8.0, 0.0, 0.0]),
+        ...            hazard_position=torch.tensor([[0.0, 0.0, 2.0]]))
+        >>> d.command.shape, d.action.shape, d.observation.shape
+        (torch.Size([3, 3]), torch.Size([3, 3]), torch.Size([3, 57]))
+        >>> (d.command - p).norm(dim=-1)  # free flight, V0 dt
+        tensor([0.1000, 0.1000, 0.1000])
+    """
+
+    def __init__(
+        self,
+        actor: Callable[[torch.Tensor], torch.Tensor],
+        config: Mapping,
+        *,
+        local: bool | None = None,
+        compile: bool = False,
+        decision: str | os.PathLike | None = None,
+    ):
+        self.actor = actor
+        self.config = dict(config)
+        self.scenario = ScenarioConfig(**self.config["scenario"])
+        self.n_slots = int(self.config["n_observed_hazards"])
+        self.observation_dim = int(self.config["observation_dim"])
+        self.local = self.config.get("mode", "ctfde") == "ctfde" if local is None else bool(local)
+        mf = self.config.get("mean_field")
+        self.mean_field = (
+            None
+            if mf is None
+            else MeanFieldTransform(in_keys=[_OBS], out_keys=[_MF], position_key=_POS, concat=True, **mf)
+        )
+        self._scenarios = {self.scenario.rho_o: self.scenario}
+        self.compiled = bool(compile)
+        self._decide_fn = torch.compile(self._decide, dynamic=True) if self.compiled else self._decide
+        self._aot = None
+        if decision is not None:
+            from torch import _inductor
+
+            self._aot = _inductor.aoti_load_package(os.fspath(decision))
+            self._check_aot(decision)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def load(cls, path: str | os.PathLike, **kwargs) -> "SwarmRuntime":
+        """A runtime on a file written by :func:`~torchrl_ctfde.deploy.export_policy`."""
+        policy: ExportedPolicy = load_policy(path)
+        return cls(policy.actor, policy.config, **kwargs)
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint, **kwargs) -> "SwarmRuntime":
+        """A runtime on a training checkpoint (dict or file), running the TensorDict actor eagerly."""
+        actor, config = build_actor(checkpoint)
+        obs_key, act_key = actor[0].in_keys[0], actor.out_keys[-1]
+
+        def run(observation: torch.Tensor) -> torch.Tensor:
+            td = TensorDict(batch_size=observation.shape[:-1])
+            td.set(obs_key, observation)
+            return actor(td).get(act_key)
+
+        return cls(run, config, **kwargs)
+
+    def scenario_for(self, hazard_radius: float | None) -> ScenarioConfig:
+        """The scenario with hazard radius ``hazard_radius`` (cached; ``None``: the trained one)."""
+        if hazard_radius is None:
+            return self.scenario
+        r = float(hazard_radius)
+        cfg = self._scenarios.get(r)
+        if cfg is None:
+            try:
+                cfg = dataclasses.replace(self.scenario, rho_o=r)
+            except ValueError as err:
+                raise ValueError(f"hazard_radius={r} does not fit the trained scenario: {err}") from err
+            self._scenarios[r] = cfg
+        return cfg
+
+    # ------------------------------------------------------------------ decision
+    def observe(self, position, start, goal, velocity, hazard_position, hazard_mask) -> torch.Tensor:
+        """The actor's input for every UAV: ``z^i``, extended by the mean field in CTFDE."""
+        z = build_observation(position, start, goal, velocity, hazard_position, hazard_mask,
+                              self.scenario.d_nei, self.n_slots)
+        if self.mean_field is None:
+            return z
+        td = TensorDict({_OBS: z, _POS: position}, batch_size=position.shape[:-1])
+        return self.mean_field(td).get(_OBS)
+
+    def policy(self, observation: torch.Tensor) -> torch.Tensor:
+        """Actions ``[*B, n, 3]`` for observations ``[*B, n, observation_dim]``."""
+        if observation.shape[-1] != self.observation_dim:
+            raise ValueError(
+                f"observation has {observation.shape[-1]} features, the actor takes {self.observation_dim}."
+            )
+        lead = observation.shape[:-1]
+        if observation.numel() == 0:
+            return observation.new_zeros(*lead, 3)
+        return self.actor(observation.reshape(-1, self.observation_dim)).reshape(*lead, 3)
+
+    @torch.no_grad()
+    def act(
+        self,
+        position,
+        velocity,
+        start,
+        goal,
+        hazard_position=None,
+        hazard_mask=None,
+        *,
+        hazard_radius: float | None = None,
+        parked=None,
+        validate: bool = True,
+    ) -> Decision:
+        """Decides for every UAV.
+
+        Args:
+            position, velocity, start, goal: ``[*B, n, 3]`` (world frame, metres and m/s).
+            hazard_position: ``[*B, K, 3]`` hazard centres (default: none).
+            hazard_mask: ``[*B, K]`` bool, slots in use (default: all).
+            hazard_radius: radius of every hazard (default: the trained ``rho_o``).
+            parked: ``[*B, n]`` bool, UAVs that hold their position (arrived). Default: the UAVs
+                within ``d_com`` of their goal now; pass the latched flags to match an env.
+            validate: check shapes and finiteness (one host sync).
+
+        Returns:
+            :class:`Decision` with ``[*B, n, ...]`` tensors.
+        """
+        position = _as_tensor("position", position, (3,))
+        lead = position.shape[:-1]
+        velocity = _as_tensor("velocity", velocity, (3,))
+        start = _as_tensor("start", start, (3,))
+        goal = _as_tensor("goal", goal, (3,))
+        if hazard_position is None:
+            hazard_position = position.new_zeros(*lead[:-1], 0, 3)
+        hazard_position = _as_tensor("hazard_position", hazard_position, (3,))
+        if hazard_mask is None:
+            hazard_mask = torch.ones(hazard_position.shape[:-1], dtype=torch.bool)
+        hazard_mask = torch.as_tensor(hazard_mask, dtype=torch.bool)
+        if validate:
+            for name, x in (("velocity", velocity), ("start", start), ("goal", goal)):
+                if x.shape != position.shape:
+                    raise ValueError(
+                        f"{name} must have the shape of position {tuple(position.shape)}, got {tuple(x.shape)}."
+                    )
+            if hazard_position.shape[:-2] != lead[:-1] or hazard_mask.shape != hazard_position.shape[:-1]:
+                raise ValueError(
+                    f"hazard_position [*B, K, 3] and hazard_mask [*B, K] must share the batch dims {tuple(lead[:-1])}, "
+                    f"got {tuple(hazard_position.shape)} and {tuple(hazard_mask.shape)}."
+                )
+            hz = torch.where(hazard_mask.unsqueeze(-1), hazard_position, torch.zeros_like(hazard_position))
+            _check_finite(position=position, velocity=velocity, start=start, goal=goal, hazard_position=hz)
+            if hazard_radius is not None and not (float(hazard_radius) > 0):
+                raise ValueError(f"hazard_radius must be > 0, got {hazard_radius!r}.")
+        cfg = self.scenario_for(hazard_radius)
+        if parked is None:
+            parked = (position - goal).norm(dim=-1) < cfg.d_com
+        else:
+            parked = torch.as_tensor(parked, dtype=torch.bool).expand(lead)
+        if position.shape[-2] == 0:
+            return Decision(position.clone(), position.clone(), position.clone(),
+                            position.new_zeros(*lead, self.observation_dim))
+        if self._aot is not None and cfg is self.scenario and position.dim() == 2 and position.shape[0] >= 2:
+            hazard_position, hazard_mask = _pad_hazards(hazard_position, hazard_mask, self.n_slots + 1)
+            return Decision(*self._aot(position, velocity, start, goal, hazard_position, hazard_mask, parked))
+        return Decision(*self._decide_fn(cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked))
+
+    def _check_aot(self, path) -> None:
+        # a decision file is compiled for one policy, scenario and mode: refuse a mismatched one
+        x = torch.linspace(-1.0, 1.0, 5)
+        p = torch.stack([x, 0.5 * x, torch.full_like(x, 2.0)], -1)
+        hz = torch.tensor([[0.0, 0.6, 2.2], [1.0, -0.5, 1.8]])
+        args = (p, torch.full_like(p, 0.2), p - 1.0, p + 3.0)
+        aot, self._aot = self._aot, None
+        ref = self.act(*args, hz, parked=torch.zeros(5, dtype=torch.bool))
+        self._aot = aot
+        got = self.act(*args, hz, parked=torch.zeros(5, dtype=torch.bool))
+        if not torch.allclose(got.command, ref.command, atol=1e-4):
+            raise ValueError(
+                f"decision file {os.fspath(path)!r} does not match this policy (compiled for another policy, "
+                f"scenario or mode?): commands differ by {float((got.command - ref.command).abs().max()):.3g}."
+            )
+
+    def _decide(self, cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked):
+        observation = self.observe(position, start, goal, velocity, hazard_position, hazard_mask)
+        action = self.policy(observation)
+        command, ubar, _ = swarm_ifds_command(
+            cfg, position, velocity, goal, action, hazard_position, hazard_mask, local=self.local, parked=parked
+        )
+        return command, ubar, action, observation
+
+    def warmup(self, n_uavs: int = 4, n_hazards: int = 3) -> float:
+        """Runs one decision on a dummy swarm (compiling it when ``compile=True``); returns seconds."""
+        import time
+
+        t0 = time.perf_counter()
+        x = torch.linspace(-1.0, 1.0, n_uavs)
+        position = torch.stack([x, 2.0 * x, torch.full_like(x, 2.0)], -1)
+        hazards = torch.stack([torch.linspace(-2.0, 2.0, n_hazards), torch.zeros(n_hazards),
+                               torch.full((n_hazards,), 2.0)], -1)
+        self.act(position, torch.zeros_like(position), position, position + 3.0, hazards)
+        return time.perf_counter() - t0
+
+
+def _pad_hazards(position: torch.Tensor, mask: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pads the hazard slots to at least ``k`` with empty (masked) ones."""
+    missing = k - position.shape[-2]
+    if missing <= 0:
+        return position, mask
+    return (torch.cat([position, position.new_zeros(missing, 3)]),
+            torch.cat([mask, mask.new_zeros(missing)]))
+
+
+class _Decide(torch.nn.Module):
+    def __init__(self, runtime: "SwarmRuntime"):
+        super().__init__()
+        self.runtime = runtime
+        self.actor = runtime.actor if isinstance(runtime.actor, torch.nn.Module) else None
+
+    def forward(self, position, velocity, start, goal, hazard_position, hazard_mask, parked):
+        rt = self.runtime
+        return rt._decide(rt.scenario, position, velocity, start, goal, hazard_position, hazard_mask, parked)
+
+
+def compile_decision(policy: str | os.PathLike, path: str | os.PathLike, *, local: bool | None = None,
+                     max_uavs: int = 4096, max_hazards: int = 1024) -> str:
+    """Compiles a policy file's whole decision ahead of time (AOTInductor) for this machine.
+
+    The decision of :meth:`SwarmRuntime.act` (observation, mean field, actor, IFDS step) for a
+    swarm ``[n, 3]`` with ``2 <= n <= max_uavs`` among up to ``max_hazards`` hazards of the trained
+    radius is exported with dynamic sizes and compiled to native code, about a minute once; the
+    package loads with torch alone (``SwarmRuntime.load(policy, decision=path)``). It is built for
+    the CPU it was compiled on: compile it on the ground station.
+
+    Args:
+        policy: a file of :func:`~torchrl_ctfde.deploy.export_policy`.
+        path: where to write the package (``.pt2``).
+        local: as in :class:`SwarmRuntime` (default: the policy's mode); baked in.
+        max_uavs, max_hazards: the largest sizes the package accepts.
+
+    Returns:
+        the path written.
+
+    Examples:
+        >>> from torchrl_ctfde.deploy import SwarmRuntime, compile_decision
+        >>> compile_decision("policy.pt2", "decision.pt2")  # doctest: +SKIP
+        'decision.pt2'
+        >>> runtime = SwarmRuntime.load("policy.pt2", decision="decision.pt2")  # doctest: +SKIP
+    """
+    rt = SwarmRuntime.load(policy, local=local)
+    n = torch.export.Dim("n_uavs", min=2, max=max_uavs)
+    # hazard slots are padded past the observed ones (shorter sets take another code path)
+    k = torch.export.Dim("n_hazards", min=rt.n_slots + 1, max=max(max_hazards, rt.n_slots + 2))
+    x = torch.linspace(-1.0, 1.0, 6)
+    p = torch.stack([x, 0.5 * x, torch.full_like(x, 2.0)], -1)
+    hz, hm = _pad_hazards(torch.tensor([[0.0, 0.6, 2.2]]), torch.ones(1, dtype=torch.bool), rt.n_slots + 2)
+    # distinct tensors: an input passed twice would be traced as one (start "is" position)
+    example = (p, torch.full_like(p, 0.1), p - 1.0, p + 3.0, hz, hm, torch.zeros(6, dtype=torch.bool))
+    shapes = ({0: n}, {0: n}, {0: n}, {0: n}, {0: k}, {0: k}, {0: n})
+    from torch import _inductor
+
+    with torch.no_grad():
+        program = torch.export.export(_Decide(rt), example, dynamic_shapes=shapes, strict=False)
+        return _inductor.aoti_compile_and_package(program, package_path=os.fspath(path))
+
+
+class UAVRuntime:
+    """The decision of one UAV from its own state and its neighbours' messages.
+
+    A UAV knows its position, velocity, start and goal, senses the hazards around it and receives
+    from its neighbours their position, velocity and observation ``z^j``
+    (:meth:`observe`, what it broadcasts in turn). For the command to be the one the swarm-wide
+    runtime (and the env) gives, the messages must come from every UAV within ``d_nei`` and,
+    with a mean field, within its radius (every UAV when that radius is ``None``); messages from
+    farther UAVs are filtered out like the env does.
+
+    Args:
+        runtime: a :class:`SwarmRuntime` (its actor, config and scenario are shared).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_ctfde.deploy import SwarmRuntime, UAVRuntime, make_checkpoint
+        >>> from torchrl_ctfde.modules.actor_critic import make_actor
+        >>> ckpt = make_checkpoint(make_actor(57, num_cells=[32]), observation_dim=57, num_cells=[32],
+        ...                        mean_field={"radius": 2.0}, scenario={})
+        >>> swarm = SwarmRuntime.from_checkpoint(ckpt)
+        >>> uav = UAVRuntime(swarm)
+        >>> p = torch.tensor([[-4.0, 0.0, 2.0], [-4.0, 1.0, 2.0]]); v = torch.zeros(2, 3)
+        >>> goal = p + torch.tensor([8.0, 0.0, 0.0]); hz = torch.tensor([[-3.0, 0.5, 2.0]])
+        >>> z1 = uav.observe(p[1], p[1], goal[1], v[1], hz)  # UAV 1's message
+        >>> mine = uav.act(p[0], v[0], p[0], goal[0], p[1:], v[1:], z1[None], hz, swarm_size=2)
+        >>> torch.allclose(mine.command, swarm.act(p, v, p, goal, hz).command[0])
+        True
+    """
+
+    def __init__(self, runtime: SwarmRuntime):
+        self.runtime = runtime
+
+    def observe(self, position, start, goal, velocity, hazard_position=None, hazard_mask=None) -> torch.Tensor:
+        """This UAV's observation ``z^i`` (``[12 + 4 k]``): its message to its neighbours."""
+        rt = self.runtime
+        position = _as_tensor("position", position, (3,)).reshape(1, 3)
+        if hazard_position is None:
+            hazard_position = position.new_zeros(0, 3)
+        hazard_position = _as_tensor("hazard_position", hazard_position, (3,)).reshape(-1, 3)
+        if hazard_mask is None:
+            hazard_mask = torch.ones(hazard_position.shape[0], dtype=torch.bool)
+        z = build_observation(
+            position,
+            _as_tensor("start", start, (3,)).reshape(1, 3),
+            _as_tensor("goal", goal, (3,)).reshape(1, 3),
+            _as_tensor("velocity", velocity, (3,)).reshape(1, 3),
+            hazard_position,
+            torch.as_tensor(hazard_mask, dtype=torch.bool).reshape(-1),
+            rt.scenario.d_nei,
+            rt.n_slots,
+        )
+        return z[0]
+
+    @torch.no_grad()
+    def act(
+        self,
+        position,
+        velocity,
+        start,
+        goal,
+        neighbour_position=None,
+        neighbour_velocity=None,
+        neighbour_observation=None,
+        hazard_position=None,
+        hazard_mask=None,
+        *,
+        hazard_radius: float | None = None,
+        parked: bool | None = None,
+        swarm_size: int | None = None,
+    ) -> Decision:
+        """Decides for this UAV.
+
+        Args:
+            position, velocity, start, goal: ``[3]``, this UAV's state.
+            neighbour_position, neighbour_velocity: ``[m, 3]``, the neighbours' messages.
+            neighbour_observation: ``[m, 12 + 4 k]``, their observations (needed with a mean field).
+            hazard_position: ``[K, 3]``; hazard_mask: ``[K]`` bool (default: all).
+            hazard_radius: radius of every hazard (default: the trained ``rho_o``).
+            parked: hold position (arrived); default: within ``d_com`` of the goal now.
+            swarm_size: number of UAVs in the swarm, for the mean field's normalised neighbour
+                count (default: ``m + 1``, every UAV heard from).
+
+        Returns:
+            :class:`Decision` of ``[3]`` tensors (``observation``: ``[observation_dim]``).
+        """
+        rt = self.runtime
+        position = _as_tensor("position", position, (3,)).reshape(3)
+        velocity = _as_tensor("velocity", velocity, (3,)).reshape(3)
+        start = _as_tensor("start", start, (3,)).reshape(3)
+        goal = _as_tensor("goal", goal, (3,)).reshape(3)
+        if neighbour_position is None:
+            neighbour_position = position.new_zeros(0, 3)
+        nb_pos = _as_tensor("neighbour_position", neighbour_position, (3,)).reshape(-1, 3)
+        m = nb_pos.shape[0]
+        nb_vel = (
+            torch.zeros_like(nb_pos)
+            if neighbour_velocity is None
+            else _as_tensor("neighbour_velocity", neighbour_velocity, (3,)).reshape(-1, 3)
+        )
+        if nb_vel.shape[0] != m:
+            raise ValueError(f"neighbour_velocity must have {m} rows like neighbour_position, got {nb_vel.shape[0]}.")
+        if hazard_position is None:
+            hazard_position = position.new_zeros(0, 3)
+        hz = _as_tensor("hazard_position", hazard_position, (3,)).reshape(-1, 3)
+        hz_mask = (
+            torch.ones(hz.shape[0], dtype=torch.bool)
+            if hazard_mask is None
+            else torch.as_tensor(hazard_mask, dtype=torch.bool).reshape(-1)
+        )
+        _check_finite(position=position, velocity=velocity, start=start, goal=goal,
+                      neighbour_position=nb_pos, neighbour_velocity=nb_vel)
+        cfg = rt.scenario_for(hazard_radius)
+        z = self.observe(position, start, goal, velocity, hz, hz_mask)
+        if rt.mean_field is not None:
+            if m and neighbour_observation is None:
+                raise ValueError(
+                    "neighbour_observation is required: the policy extends its observation by a mean field."
+                )
+            base_dim = z.shape[-1]
+            nb_obs = (
+                z.new_zeros(0, base_dim)
+                if neighbour_observation is None
+                else _as_tensor("neighbour_observation", neighbour_observation, (base_dim,)).reshape(-1, base_dim)
+            )
+            if nb_obs.shape[0] != m:
+                raise ValueError(
+                    f"neighbour_observation must have {m} rows like neighbour_position, got {nb_obs.shape[0]}."
+                )
+            group_pos = torch.cat([position[None], nb_pos])
+            td = TensorDict({_OBS: torch.cat([z[None], nb_obs]), _POS: group_pos}, batch_size=[m + 1])
+            obs = rt.mean_field(td).get(_OBS)[0]
+            mf = rt.mean_field
+            if mf.count_feature and mf.normalize_count and m:
+                # the transform normalises by the group heard from (m); the policy by the swarm
+                size = m + 1 if swarm_size is None else int(swarm_size)
+                if size < m + 1:
+                    raise ValueError(f"swarm_size={swarm_size} is smaller than the {m + 1} UAVs heard from.")
+                obs = torch.cat([obs[:-1], obs[-1:] * (m / max(size - 1, 1))])
+        else:
+            obs = z
+        action = rt.policy(obs[None])
+        # row 0 is this UAV; the neighbours' rows are only there as its obstacles
+        group_goal = torch.cat([goal[None], nb_pos])
+        group_action = action.expand(m + 1, 3)
+        if parked is None:
+            parked = bool((position - goal).norm() < cfg.d_com)
+        parked_rows = torch.zeros(m + 1, dtype=torch.bool)
+        parked_rows[0] = bool(parked)
+        command, ubar, _ = swarm_ifds_command(
+            cfg, torch.cat([position[None], nb_pos]), torch.cat([velocity[None], nb_vel]), group_goal,
+            group_action, hz, hz_mask, local=rt.local, parked=parked_rows,
+        )
+        return Decision(command[0], ubar[0], action[0], obs)
