@@ -1,1 +1,5 @@
-"""transforms of torchrl_ctfde."""
+"""Transforms of torchrl_ctfde."""
+
+from torchrl_ctfde.transforms.mean_field import MeanFieldTransform
+
+__all__ = ["MeanFieldTransform"]
