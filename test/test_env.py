@@ -340,6 +340,8 @@ def test_starts_and_goals_are_separated(n_uavs, n_targets):
         same = (assign.unsqueeze(-1) == assign.unsqueeze(-2)) & off
         assert d[same].min() > cfg.goal_spacing - 1e-4 if same.any() else True
         assert d[:, off].min() > 2 * cfg.rho_u  # parked UAVs never touch
+    lo, hi = torch.tensor(cfg.world_low), torch.tensor(cfg.world_high)
+    assert ((goals >= lo) & (goals <= hi)).all() and ((s >= lo) & (s <= hi)).all()
     # every target area is used
     assert all(len(torch.unique(a)) == n_targets for a in assign)
 

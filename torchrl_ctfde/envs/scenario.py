@@ -248,7 +248,9 @@ def sample_goals(
     y_lo, y_hi = cfg.world_low[1] + 1.0, cfg.world_high[1] - 1.0
     z_lo, z_hi = cfg.flight_band
     max_z = 1 + int((z_hi - z_lo) // s)
-    max_x = 1 + int(max(cfg.world_high[0] - 0.5 - cfg.target_x[0], 0.0) // s)
+    # x layers are centred on the area: keep them inside the world and clear of the hazard band
+    room_x = min(cfg.target_x[0] - cfg.hazard_x[1], cfg.world_high[0] - cfg.target_x[1])
+    max_x = 1 + int(max(2 * room_x, 0.0) // s)
     area = torch.arange(n_targets, device=device)
     group = (n_uavs - 1 - area) // n_targets + 1  # UAVs per area
     nz = group.clamp(max=max_z)
@@ -271,7 +273,12 @@ def sample_goals(
     ix = torch.div(rank, nz_i, rounding_mode="floor") % nx_i
     iy = torch.div(rank, nz_i * nx_i, rounding_mode="floor")
     offset = torch.stack(
-        [ix.float() * s, (iy.float() - (ny_i - 1).float() / 2) * s, (iz.float() - (nz_i - 1).float() / 2) * s], -1
+        [
+            (ix.float() - (nx_i - 1).float() / 2) * s,
+            (iy.float() - (ny_i - 1).float() / 2) * s,
+            (iz.float() - (nz_i - 1).float() / 2) * s,
+        ],
+        -1,
     )
     goals = torch.gather(targets, 1, assignment.unsqueeze(-1).expand(-1, -1, 3)) + offset
     return targets, goals, assignment

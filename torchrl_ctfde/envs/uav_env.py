@@ -50,17 +50,29 @@ def transition(
     collisions: torch.Tensor,
     local: bool | torch.Tensor,
     n_slots: int,
+    position_command: torch.Tensor | None = None,
+    max_speed: float = 1.0,
 ):
     """One env transition on raw tensors (no hazard redraw): plan, move, reward, contacts.
 
     A pure function of its inputs, so :class:`UAVPathfindingEnv` can run it eagerly or compiled.
+    With ``position_command`` (``[*B, n, 3]``, from a non-IFDS planner) the IFDS step is replaced
+    by "fly toward the command, at most ``max_speed * dt`` per step"; ``action`` is then unused.
 
     Returns:
         ``(pos, vel, path_len, arrived, contact_h, contact_u, collisions, reward, events,
         violation, observation)`` after the step.
     """
     n = pos.shape[-2]
-    command, ubar, _ = swarm_ifds_command(cfg, pos, vel, goal, action, hz_pos, hz_mask, local=local, parked=arrived)
+    if position_command is None:
+        command, ubar, _ = swarm_ifds_command(
+            cfg, pos, vel, goal, action, hz_pos, hz_mask, local=local, parked=arrived
+        )
+    else:
+        delta = position_command - pos
+        delta = delta * (max_speed * cfg.dt / delta.norm(dim=-1, keepdim=True).clamp(min=1e-12)).clamp(max=1.0)
+        ubar = torch.where(arrived.unsqueeze(-1), torch.zeros_like(delta), delta / cfg.dt)
+        command = pos + ubar * cfg.dt
     if dynamics is None:
         new_pos, new_vel = command, ubar
     else:
@@ -469,10 +481,15 @@ class UAVPathfindingEnv(EnvBase):
     def _hazard_distance(self, pos: torch.Tensor) -> torch.Tensor:
         return (pos.unsqueeze(-2) - self._hz_pos.unsqueeze(-3)).norm(dim=-1)  # [B, n, K]
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _step_inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor | None, dict]:
+        """The action and the extra :func:`transition` inputs of a step (subclasses change the action)."""
         action = tensordict.get(("agents", "action"))
         if self.validate_actions:
             self._check_action(action)
+        return action, {}
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action, extra = self._step_inputs(tensordict)
         if self.mode == "ctfde":
             local = True
         elif self.planner_dropout > 0:  # a UAV cut off from the planner senses its neighbours only
@@ -486,7 +503,7 @@ class UAVPathfindingEnv(EnvBase):
         ) = self._transition(
             self.scenario, self._dynamics, self._pos, self._vel, self._start, self._goal, action,
             self._hz_pos, self._hz_mask, self._arrived, self._path_len, self._contact_h, self._contact_u,
-            self._collisions, local, self.n_observed_hazards,
+            self._collisions, local, self.n_observed_hazards, **extra,
         )
         self._steps = self._steps + 1
         redraw = (self._steps % self.change_interval) == 0

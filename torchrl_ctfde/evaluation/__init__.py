@@ -1,6 +1,45 @@
-"""Evaluation: the paper's metrics (Re., Co., success, path length) and plots."""
+"""Evaluation: the paper's metrics (Re., Co., success, path length), the table runner and plots."""
+from torchrl_ctfde.evaluation.instances import (
+    ROW_FIELDS,
+    InstanceSpec,
+    PolicyMethod,
+    evaluate,
+    evaluate_instance,
+    load_policy,
+    make_instances,
+)
 from torchrl_ctfde.evaluation.metrics import METRIC_NAMES, episode_metrics
 from torchrl_ctfde.evaluation.plots import plot_trajectories_3d
 from torchrl_ctfde.evaluation.runner import rollout_episodes
+from torchrl_ctfde.evaluation.tables import (
+    PAPER_TABLE1,
+    PAPER_TABLE2,
+    SUMMARY_FIELDS,
+    markdown_table,
+    not_trained_row,
+    read_csv,
+    summarize,
+    write_csv,
+)
 
-__all__ = ["METRIC_NAMES", "episode_metrics", "plot_trajectories_3d", "rollout_episodes"]
+__all__ = [
+    "InstanceSpec",
+    "METRIC_NAMES",
+    "PAPER_TABLE1",
+    "PAPER_TABLE2",
+    "PolicyMethod",
+    "ROW_FIELDS",
+    "SUMMARY_FIELDS",
+    "episode_metrics",
+    "evaluate",
+    "evaluate_instance",
+    "load_policy",
+    "make_instances",
+    "markdown_table",
+    "not_trained_row",
+    "plot_trajectories_3d",
+    "read_csv",
+    "rollout_episodes",
+    "summarize",
+    "write_csv",
+]

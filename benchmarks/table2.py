@@ -1,0 +1,46 @@
+"""Table II of the paper: generalisation to U8 / U10 / U12 (and U24 / U48) at V5 / V10 / V15.
+
+The learned rows use the policies trained on six UAVs (same checkpoints as Table I; the shared
+actor has no notion of the number of UAVs). Baselines as in Table I. Writes
+``table2_instances.csv``, ``table2.csv`` and ``table2.md`` under ``--out``.
+
+    python benchmarks/table2.py                      # default size, about 30 min on 2 cores
+    python benchmarks/table2.py --instances 1 --sizes 8 10 12
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from table1 import add_common_args, check_args, run_cells  # noqa: E402
+
+from torchrl_ctfde.evaluation import PAPER_TABLE2, ROW_FIELDS, SUMMARY_FIELDS, markdown_table, write_csv  # noqa: E402
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_common_args(p, instances=3, learned=["Dec-DDPG", "CTFDE", "CTFDE-MPC"])
+    p.add_argument("--sizes", type=int, nargs="+", default=[8, 10, 12, 24, 48], help="numbers of UAVs")
+    args = p.parse_args(argv)
+    check_args(args)
+    if any(n < 1 for n in args.sizes):
+        raise SystemExit(f"--sizes must be >= 1, got {args.sizes}")
+    rows, summary = run_cells(args, sizes=args.sizes)
+    write_csv(rows, args.out / "table2_instances.csv", ROW_FIELDS)
+    write_csv(summary, args.out / "table2.csv", SUMMARY_FIELDS)
+    cmd = "python benchmarks/table2.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    md = (
+        f"# Table II (generalisation)\n\nCommand: `{cmd.strip()}`\n\n"
+        + markdown_table(summary, PAPER_TABLE2, paper_key=("V", "method", "n_uavs"))
+        + "\n"
+    )
+    (args.out / "table2.md").write_text(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
