@@ -21,7 +21,7 @@ from typing import Optional
 import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.envs import RewardSum, TransformedEnv
 from torchrl.modules import AdditiveGaussianModule
@@ -169,8 +169,10 @@ def build_components(cfg: TrainConfig, env) -> Components:
     n_agents = env.base_env.n_uavs
     action_spec = env.full_action_spec["agents", "action"]
     actor = make_actor(obs_dim, num_cells=algo.actor_cells)
+    # the per-agent box, so the same exploring policy serves envs of any batch size (workers)
+    box = Bounded(action_spec.space.low.flatten(0, -2)[0], action_spec.space.high.flatten(0, -2)[0], shape=action_spec.shape[-1:])
     exploration = AdditiveGaussianModule(
-        spec=action_spec,
+        spec=box,
         sigma_init=float(algo.noise_sigma_init),
         sigma_end=float(algo.noise_sigma_end),
         annealing_num_steps=int(algo.noise_anneal_frames),
