@@ -61,8 +61,7 @@ def test_resume_after_kill_continues_at_saved_iteration(tmp_path):
     saved = torch.load(ckpt, weights_only=False)
     k, frames = saved["iteration"], saved["frames"]
     assert 4 <= k < 20 and frames == 80 * k
-    buffer_len = len(saved["components"]["buffer"]["_storage"]["_storage"]["agents", "observation"][:frames])
-    assert buffer_len == frames
+    assert saved["components"]["buffer"]["_storage"]["_len"] == frames  # the whole buffer is saved
     res = _run(*overrides, f"resume={tmp_path}", cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     final = torch.load(ckpt, weights_only=False)
