@@ -3,7 +3,8 @@
     python benchmarks/env_throughput.py                  # 1, 1024, 4096 envs, 8 UAVs, 5 hazards
     python benchmarks/env_throughput.py --envs 1 256 --repeats 3
 
-Each row times ``env.step`` through TorchRL's ``EnvBase.step`` (observation, IFDS, reward,
+Each row times ``env.step`` through TorchRL's ``EnvBase.step``, eager and with
+``compile_transition=True`` (inductor; compile time excluded), (observation, IFDS, reward,
 hazard schedule, TensorDict packing) for ours and for ``VmasEnv("navigation", n_agents=8)`` in the
 same process, and the bare batched kernel ``ifds_velocity`` (8 UAVs x 12 obstacles). Medians of
 ``--repeats`` timed blocks after a warm-up. Writes ``benchmarks/results/env_throughput.json``.
@@ -41,10 +42,10 @@ def _steps_for(num_envs: int) -> int:
     return max(5, min(300, 40_000 // max(num_envs, 1)))
 
 
-def bench_ours(num_envs: int, n_uavs: int, n_hazards: int, repeats: int, device: str) -> dict:
+def bench_ours(num_envs: int, n_uavs: int, n_hazards: int, repeats: int, device: str, compiled: bool = False) -> dict:
     env = UAVPathfindingEnv(
         num_envs=num_envs, n_uavs=n_uavs, n_targets=4, n_hazards=(n_hazards, n_hazards),
-        change_interval=15, max_steps=10**9, device=device, seed=0,
+        change_interval=15, max_steps=10**9, device=device, seed=0, compile_transition=compiled,
     )
     td = env.reset()
     gen = torch.Generator(device=device).manual_seed(0)
@@ -90,6 +91,7 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-vmas", action="store_true")
+    parser.add_argument("--no-compile", action="store_true", help="skip the compile_transition=True rows")
     parser.add_argument("--out", default=str(RESULTS / "env_throughput.json"))
     args = parser.parse_args(argv)
     if any(b < 1 for b in args.envs):
@@ -98,7 +100,8 @@ def main(argv=None):
     rows = []
     header = (
         f"{'envs':>6} | {'ours env-steps/s':>16} {'agent-steps/s':>14} {'ms/step':>8} {'_step ms':>8} | "
-        f"{'VMAS env-steps/s':>16} {'ours/VMAS':>9} | {'kernel env-steps/s':>18}"
+        f"{'compiled env-steps/s':>20} {'ms/step':>8} | {'VMAS env-steps/s':>16} {'ours/VMAS':>9} "
+        f"{'compiled/VMAS':>13} | {'kernel env-steps/s':>18}"
     )
     print(f"UAVPathfindingEnv vs VMAS navigation, {args.n_uavs} agents, {args.n_hazards} hazards, "
           f"{args.threads} threads, {platform.processor() or platform.machine()}")
@@ -106,6 +109,9 @@ def main(argv=None):
     print("-" * len(header))
     for num_envs in args.envs:
         ours = bench_ours(num_envs, args.n_uavs, args.n_hazards, args.repeats, args.device)
+        comp = None if args.no_compile else bench_ours(
+            num_envs, args.n_uavs, args.n_hazards, args.repeats, args.device, compiled=True
+        )
         vmas = None if args.no_vmas else bench_vmas(num_envs, args.n_uavs, args.repeats, args.device)
         kernel = bench_kernel(num_envs, args.n_uavs, args.n_uavs - 1 + args.n_hazards, args.repeats, args.device)
         row = {
@@ -114,16 +120,22 @@ def main(argv=None):
             "ours_agent_steps_per_s": num_envs * args.n_uavs / ours["step_s"],
             "ours_ms_per_step": ours["step_s"] * 1e3,
             "ours_inner_ms_per_step": ours["inner_step_s"] * 1e3,
+            "compiled_env_steps_per_s": None if comp is None else num_envs / comp["step_s"],
+            "compiled_ms_per_step": None if comp is None else comp["step_s"] * 1e3,
+            "compiled_inner_ms_per_step": None if comp is None else comp["inner_step_s"] * 1e3,
             "vmas_env_steps_per_s": None if vmas is None else num_envs / vmas["step_s"],
             "ours_over_vmas": None if vmas is None else vmas["step_s"] / ours["step_s"],
+            "compiled_over_vmas": None if vmas is None or comp is None else vmas["step_s"] / comp["step_s"],
             "kernel_env_steps_per_s": num_envs / kernel["step_s"],
         }
         rows.append(row)
-        v = "n/a" if vmas is None else f"{row['vmas_env_steps_per_s']:16.0f} {row['ours_over_vmas']:9.2f}"
+        fmt = lambda x, spec: "n/a".rjust(len(format(0.0, spec))) if x is None else format(x, spec)  # noqa: E731
         print(
             f"{num_envs:>6} | {row['ours_env_steps_per_s']:16.0f} {row['ours_agent_steps_per_s']:14.0f} "
-            f"{row['ours_ms_per_step']:8.3f} {row['ours_inner_ms_per_step']:8.3f} | {v} | "
-            f"{row['kernel_env_steps_per_s']:18.0f}"
+            f"{row['ours_ms_per_step']:8.3f} {row['ours_inner_ms_per_step']:8.3f} | "
+            f"{fmt(row['compiled_env_steps_per_s'], '20.0f')} {fmt(row['compiled_ms_per_step'], '8.3f')} | "
+            f"{fmt(row['vmas_env_steps_per_s'], '16.0f')} {fmt(row['ours_over_vmas'], '9.2f')} "
+            f"{fmt(row['compiled_over_vmas'], '13.2f')} | {row['kernel_env_steps_per_s']:18.0f}"
         )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
