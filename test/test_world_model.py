@@ -238,16 +238,8 @@ def test_training_smoke_synthetic():
     assert end["model_error"] < start["model_error"]
 
 
-def _uav_env_or_skip():
-    try:
-        from torchrl_ctfde.envs import UAVPathfindingEnv
-    except ImportError as err:  # the environment is optional for this file
-        pytest.skip(f"UAVPathfindingEnv not importable: {err}")
-    return UAVPathfindingEnv
-
-
 def test_training_smoke_uav_env():
-    env_cls = _uav_env_or_skip()
+    from torchrl_ctfde.envs import UAVPathfindingEnv as env_cls
     torch.manual_seed(0)
     env = env_cls(num_envs=16, n_uavs=4, n_targets=2, seed=0)
     data = env.rollout(32, break_when_any_done=False).reshape(-1)  # random actions
@@ -261,7 +253,7 @@ def test_training_smoke_uav_env():
 
 def test_ddpg_smoke_uav_env():
     """A few CTFDE-MPC updates on real env data: world model + MultiStepDDPGLoss (Algorithm alg2)."""
-    env_cls = _uav_env_or_skip()
+    from torchrl_ctfde.envs import UAVPathfindingEnv as env_cls
     torch.manual_seed(0)
     env = env_cls(num_envs=8, n_uavs=3, n_targets=2, seed=1)
     data = env.rollout(16, break_when_any_done=False).reshape(-1)
