@@ -145,7 +145,8 @@ def load_policy(path: str | Path, name: str | None = None) -> PolicyMethod:
     """Loads a trained actor saved as ``{"actor": state_dict, "config": {...}}``.
 
     ``config`` keys: ``observation_dim`` (required), ``num_cells`` (default ``(256, 256)``),
-    ``mode`` (``"ctpde"``/``"ctfde"``), ``mean_field`` (bool), ``env_kwargs`` (dict for
+    ``mode`` (``"ctpde"``/``"ctfde"``), ``mean_field`` (bool, or the ``MeanFieldTransform``
+    kwargs ``{"weighting", "radius"}`` as the training's ``actor.pt`` holds them), ``env_kwargs`` (dict for
     ``make_uav_env``, e.g. ``{"weighting": "inverse_distance", "radius": "d_nei"}``), ``name``.
     ``"actor_state_dict"`` or ``"state_dict"`` are accepted for ``"actor"``.
 
@@ -183,12 +184,15 @@ def load_policy(path: str | Path, name: str | None = None) -> PolicyMethod:
     actor = make_actor(int(cfg["observation_dim"]), num_cells=tuple(cfg.get("num_cells", (256, 256))))
     actor.load_state_dict(state)
     actor.eval()
+    mean_field, env_kwargs = cfg.get("mean_field", False), dict(cfg.get("env_kwargs", {}))
+    if isinstance(mean_field, dict):  # the training / deployment format: the transform's kwargs
+        env_kwargs.update({k: mean_field[k] for k in ("weighting", "radius") if k in mean_field})
     return PolicyMethod(
         policy=actor,
         name=name or cfg.get("name", path.stem),
         mode=cfg.get("mode", "ctpde"),
-        mean_field=bool(cfg.get("mean_field", False)),
-        env_kwargs=dict(cfg.get("env_kwargs", {})),
+        mean_field=bool(mean_field),
+        env_kwargs=env_kwargs,
     )
 
 

@@ -244,14 +244,20 @@ def _update(cfg: TrainConfig, parts) -> Dict[str, float]:
 
 
 def actor_config(cfg: TrainConfig, env) -> dict:
-    """What a runtime needs to rebuild the actor and its observation (saved next to the weights)."""
+    """What a runtime needs to rebuild the actor and its observation (saved next to the weights).
+
+    The format read by :func:`torchrl_ctfde.evaluation.load_policy` and
+    :func:`torchrl_ctfde.deploy.export_policy`: ``name``, ``observation_dim``, ``num_cells``,
+    ``mode``, ``n_observed_hazards``, ``mean_field`` (``MeanFieldTransform`` kwargs or ``None``) and
+    ``scenario``.
+    """
     algo = cfg.algo
     base = env.base_env
     return {
-        "variant": algo.name,
+        "name": algo.name,
         "observation_dim": int(env.observation_spec["agents", "observation"].shape[-1]),
         "num_cells": list(algo.actor_cells),
-        "env_mode": algo.env_mode,
+        "mode": algo.env_mode,
         "n_observed_hazards": int(base.n_observed_hazards),
         "mean_field": (
             {
