@@ -78,8 +78,14 @@ def main(argv=None):
             k: {"mean": float(np.mean([f[k] for f in finals])), "std": float(np.std([f[k] for f in finals]))}
             for k in ("success", "return", "collisions", "frames", "wall_time")
         }
-    any_run = out / args.variants[0] / f"seed_{args.seeds[0]}"
-    baseline = {k: float(_curve(any_run, f"eval/fixed_ifds_{k}")[1][-1]) for k in ("success", "return", "collisions")}
+    # the fixed planner is scored in each variant's own env (CTPDE plans with every UAV, the rest locally)
+    baselines = {
+        variant: {
+            k: float(_curve(out / variant / f"seed_{args.seeds[0]}", f"eval/fixed_ifds_{k}")[1][-1])
+            for k in ("success", "return", "collisions")
+        }
+        for variant in args.variants
+    }
 
     claims = {}
     if "ctfde" in summary and "ctfde_mpc" in summary:
@@ -115,23 +121,28 @@ def main(argv=None):
         vals = np.stack([np.interp(steps, c[0], c[1]) for c in curves])
         ax.plot(steps, vals.mean(0), label=variant)
         ax.fill_between(steps, vals.mean(0) - vals.std(0), vals.mean(0) + vals.std(0), alpha=0.2)
-    ax.axhline(baseline["return"], color="gray", linestyle="--", label="fixed IFDS")
+    for mode_variant, ls in (("ctpde", ":"), ("ctfde", "--")):
+        if mode_variant in baselines:
+            ax.axhline(baselines[mode_variant]["return"], color="gray", linestyle=ls,
+                       label=f"fixed IFDS ({mode_variant} planning)")
     ax.set_xlabel("env steps")
     ax.set_ylabel(f"evaluation return ({args.instances} held-out U6/V15 instances)")
     ax.legend()
     fig.tight_layout()
     fig.savefig(RESULTS / "learning_curves.png", dpi=110)
 
-    result = {"args": vars(args), "variants": summary, "fixed_ifds": baseline, "claims": claims}
+    result = {"args": vars(args), "variants": summary, "fixed_ifds": baselines, "claims": claims}
     (RESULTS / "learning.json").write_text(json.dumps(result, indent=2))
-    print(f"{'variant':>10} | {'success':>13} | {'return':>15} | {'collisions':>13} | {'wall s':>7}")
+    print(f"{'variant':>10} | {'success':>13} | {'return':>15} | {'collisions':>13} | {'wall s':>7} | "
+          "fixed IFDS in the same env: success / return / collisions")
     for variant, m in summary.items():
+        b = baselines[variant]
         print(
             f"{variant:>10} | {m['success']['mean']:6.2f} ± {m['success']['std']:4.2f} | "
             f"{m['return']['mean']:7.2f} ± {m['return']['std']:5.2f} | "
-            f"{m['collisions']['mean']:6.2f} ± {m['collisions']['std']:4.2f} | {m['wall_time']['mean']:7.0f}"
+            f"{m['collisions']['mean']:6.2f} ± {m['collisions']['std']:4.2f} | {m['wall_time']['mean']:7.0f} | "
+            f"{b['success']:.2f} / {b['return']:.2f} / {b['collisions']:.2f}"
         )
-    print(f"{'fixed IFDS':>10} | {baseline['success']:13.2f} | {baseline['return']:15.2f} | {baseline['collisions']:13.2f} |")
     print(json.dumps(claims, indent=2))
 
 
