@@ -121,7 +121,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
     logger = CSVLogger(exp_name=".", log_dir=str(run_dir))
     log = logger.log_scalar
 
-    iteration, frames, wall_before, best = 0, 0, 0.0, None
+    iteration, frames, wall_before = 0, 0, 0.0
     ckpt_path = run_dir / CHECKPOINT
     if ckpt_path.exists():
         state = torch.load(ckpt_path, weights_only=False)
