@@ -223,12 +223,12 @@ class ACOPlanner(Planner):
             if not in_box(p) or (hard_c.shape[0] and bool(((hard_c - p).norm(dim=-1) <= hard_r).any())):
                 statuses[r] = "start_invalid"
                 continue
-            if not in_box(g) or (centres.shape[0] and bool(((centres - g).norm(dim=-1) <= radii).any())):
+            oc, orad = state.obstacles_for(i, margin)
+            if not in_box(g) or (oc.shape[0] and bool(((oc - g).norm(dim=-1) <= orad).any())):
                 statuses[r] = "goal_invalid"
                 continue
-            oc, orad = state.obstacles_for(i, margin)
             sn = self._snap(lat, p, node_ok, oc, orad)
-            gn = self._snap(lat, g, node_ok, centres, radii)
+            gn = self._snap(lat, g, node_ok, oc, orad)
             if sn < 0 or gn < 0:
                 continue
             plan_rows.append(r)

@@ -172,14 +172,18 @@ class InstanceState:
 
         A UAV that is outside every collision radius but inside a ``clearance`` margin (a hazard
         appeared next to it) must still be able to leave: around such a UAV the radius shrinks to
-        just under its distance, never below the collision radius itself.
+        just under its distance, never below the collision radius itself. The same holds at its
+        goal: a UAV parked anywhere within ``d_com`` of its own goal may sit inside the margin of a
+        neighbour's goal, which stays reachable as long as it is outside the collision radius.
         """
         centres, radii = self.obstacles(clearance)
         if centres.shape[0] == 0:
             return centres, radii
         _, hard = self.obstacles(0.0)
-        dist = (centres - self.position[uav]).norm(dim=-1)
-        return centres, torch.where(dist <= radii, torch.maximum(hard, dist - 1e-3), radii)
+        for point in (self.position[uav], self.goal[uav]):
+            dist = (centres - point).norm(dim=-1)
+            radii = torch.where(dist <= radii, torch.maximum(hard, dist - 1e-3), radii)
+        return centres, radii
 
 
 @dataclass
