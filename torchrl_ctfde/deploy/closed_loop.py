@@ -1,13 +1,12 @@
 """Closed-loop check in simulation: served position commands fly point-mass UAVs to their targets.
 
-Each seeded instance (starts, goals, hazards and their redraws) is drawn by
-:class:`~torchrl_ctfde.envs.UAVPathfindingEnv` with ``dynamics="point_mass"``. Every step the
+Each seeded instance is a :class:`~torchrl_ctfde.envs.PositionCommandEnv` with
+``dynamics="point_mass"``: the env draws starts, goals and hazard redraws, and its point-mass
+model (gravity, drag, thrust limit, position controller) flies the commands. Every step the
 simulated motion capture sends the UAVs' positions (and, optionally, velocities) and the hazards
-as one JSON frame to a :class:`~torchrl_ctfde.deploy.serve.GroundStation`; the commanded
-positions, with their ``velocity`` feed-forward, drive the env's point-mass model
-(:class:`~torchrl_ctfde.envs.PointMassDynamics`: gravity, drag, thrust limit, position
-controller). Contacts are counted as the env counts them: a new contact with a hazard
-(``rho_u + rho_o``) or another UAV (``2 rho_u``) is one collision.
+as one JSON frame to a :class:`~torchrl_ctfde.deploy.serve.GroundStation`, whose commanded
+positions become the env's ``("agents", "position_command")``. Collisions are the env's count: a
+new contact with a hazard (``rho_u + rho_o``) or another UAV (``2 rho_u``) is one collision.
 """
 from __future__ import annotations
 
@@ -18,9 +17,8 @@ from typing import Callable, Sequence
 import torch
 
 from torchrl_ctfde.deploy.serve import GroundStation
-from torchrl_ctfde.envs.dynamics import PointMassConfig, PointMassDynamics
-from torchrl_ctfde.envs.scenario import sample_hazards
-from torchrl_ctfde.envs.uav_env import UAVPathfindingEnv
+from torchrl_ctfde.envs.dynamics import PointMassConfig
+from torchrl_ctfde.envs.position_command import PositionCommandEnv
 
 __all__ = ["ClosedLoopResult", "run_closed_loop"]
 
@@ -114,28 +112,23 @@ def run_closed_loop(
     for seed in seeds:
         station = make_station()
         cfg = station.runtime.scenario
-        env = UAVPathfindingEnv(
+        # the env flies the served commands: its point-mass plant, contact counting, arrival
+        # latch and seeded hazard redraws are the ones training and evaluation use
+        env = PositionCommandEnv(
             num_envs=1, n_uavs=n_uavs, n_targets=n_targets, n_hazards=n_hazards, change_interval=change_interval,
             dynamics="point_mass", point_mass=point_mass, max_steps=max_steps, scenario=cfg, seed=int(seed),
+            max_speed=cfg.u_max,
         )
         td = env.reset()
-        plant = PointMassDynamics(point_mass if point_mass is not None else PointMassConfig(), cfg.dt)
-        gen = torch.Generator().manual_seed(int(seed))
-        pos = td["agents", "position"][0].clone()
-        vel = torch.zeros_like(pos)
-        goal = td["agents", "goal"][0]
-        hz_pos, hz_mask = td["hazards", "position"][0], td["hazards", "mask"][0, :, 0]
         ids = [f"uav{i}" for i in range(n_uavs)]
-        targets = {i: g for i, g in zip(ids, goal.tolist())}
-        contact_u = torch.zeros(n_uavs, n_uavs, dtype=torch.bool)
-        contact_h = torch.zeros(n_uavs, hz_pos.shape[0], dtype=torch.bool)
-        not_self = ~torch.eye(n_uavs, dtype=torch.bool)
-        reached = torch.zeros(n_uavs, dtype=torch.bool)
-        collisions = errors = steps = 0
+        targets = {i: g for i, g in zip(ids, td["agents", "goal"][0].tolist())}
+        errors = steps = 0
         for k in range(max_steps):
+            pos, vel = td["agents", "position"][0], td["agents", "velocity"][0]
+            hz_mask = td["hazards", "mask"][0, :, 0]
             frame = _frame(
                 k, round(k * cfg.dt, 9), ids, pos.tolist(), vel.tolist() if send_velocity else [None] * n_uavs,
-                hz_pos[hz_mask].tolist(), cfg.rho_o, targets if k == 0 else None,
+                td["hazards", "position"][0][hz_mask].tolist(), cfg.rho_o, targets if k == 0 else None,
             )
             reply = station.handle_line(json.dumps(frame))
             errors += not reply["ok"]
@@ -143,24 +136,13 @@ def run_closed_loop(
             # a UAV the station never commanded (never seen) is left holding where it is
             cmd = torch.tensor([commands[i]["position"] if i in commands else pos[r].tolist()
                                 for r, i in enumerate(ids)])
-            ubar = torch.tensor([commands[i]["velocity"] if i in commands else [0.0, 0.0, 0.0] for i in ids])
-            pos, vel = plant.step(pos, vel, cmd, ubar)
+            td = env.step(td.set(("agents", "position_command"), cmd.unsqueeze(0)))["next"]
             steps += 1
-            uav_d = torch.cdist(pos, pos)
-            hz_d = torch.cdist(pos, hz_pos)
-            new_u = not_self & (uav_d < cfg.rho_ij)
-            new_h = hz_mask & (hz_d < cfg.rho_ik)
-            collisions += int((new_u & ~contact_u).sum() + (new_h & ~contact_h).sum())
-            contact_u, contact_h = new_u, new_h
-            reached |= (pos - goal).norm(dim=-1) < cfg.d_com
-            if bool(reached.all()):
+            if bool(td["done"].all()):
                 break
-            if (k + 1) % change_interval == 0:
-                hz_pos, hz_mask = (x[0] for x in sample_hazards(cfg, 1, env.n_hazards, pos[None], goal[None], gen))
-                contact_h = torch.zeros_like(contact_h)
         result.seeds.append(int(seed))
-        result.reached.append(bool(reached.all()))
-        result.collisions.append(collisions)
+        result.reached.append(bool(td["agents", "info", "reached"].all()))
+        result.collisions.append(int(td["agents", "info", "collisions"].sum()))
         result.steps.append(steps)
         result.frame_errors.append(errors)
     return result

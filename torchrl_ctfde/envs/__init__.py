@@ -5,6 +5,7 @@ from torchrl_ctfde.envs.observation import build_observation, observation_dim
 from torchrl_ctfde.envs.planning import swarm_ifds_command
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW, UAVPathfindingEnv
+from torchrl_ctfde.envs.position_command import PositionCommandEnv
 from torchrl_ctfde.envs.make import make_uav_env  # noqa: E402  (imports the transform lazily)
 
 __all__ = [
@@ -12,6 +13,7 @@ __all__ = [
     "ACTION_LOW",
     "PointMassConfig",
     "PointMassDynamics",
+    "PositionCommandEnv",
     "ScenarioConfig",
     "UAVPathfindingEnv",
     "build_observation",

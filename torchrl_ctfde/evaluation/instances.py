@@ -234,7 +234,7 @@ def evaluate_instance(
         ('FixedIFDSPolicy', 2, '', True)
     """
     from torchrl_ctfde.planners.base import Planner, PlannerController
-    from torchrl_ctfde.planners.follower import PositionCommandEnv
+    from torchrl_ctfde.envs.position_command import PositionCommandEnv
 
     method = _as_method(method)
     row: Dict[str, Any] = {

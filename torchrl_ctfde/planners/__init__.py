@@ -6,7 +6,7 @@ closed loop through :class:`PlannerController` on :class:`PositionCommandEnv`.
 from torchrl_ctfde.planners.aco import ACOPlanner
 from torchrl_ctfde.planners.base import PLAN_STATUSES, InstanceState, Planner, PlannerController, PlanResult
 from torchrl_ctfde.planners.fixed_ifds import FixedIFDSPolicy
-from torchrl_ctfde.planners.follower import PositionCommandEnv
+from torchrl_ctfde.envs.position_command import PositionCommandEnv
 from torchrl_ctfde.planners.orca import ORCAPlanner
 from torchrl_ctfde.planners.rrt_star import RRTStarPlanner
 

@@ -39,7 +39,7 @@ class PositionCommandEnv(UAVPathfindingEnv):
     Examples:
         >>> import torch
         >>> from torchrl.envs.utils import check_env_specs
-        >>> from torchrl_ctfde.planners import PositionCommandEnv
+        >>> from torchrl_ctfde.envs import PositionCommandEnv
         >>> env = PositionCommandEnv(num_envs=2, n_uavs=3, n_targets=2, seed=0)
         >>> check_env_specs(env)
         >>> td = env.reset()
