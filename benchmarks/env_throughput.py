@@ -38,6 +38,14 @@ def _time(fn, steps: int, repeats: int, warmup: int = 3) -> float:
     return statistics.median(blocks)
 
 
+def _step_fresh(env, td) -> None:
+    # a rollout steps the output of step_mdp, which has no "next" entry; re-stepping a
+    # tensordict that still holds one would also time TorchRL's merge of a preset "next"
+    if "next" in td.keys():
+        del td["next"]
+    env.step(td)
+
+
 def _steps_for(num_envs: int) -> int:
     return max(5, min(300, 40_000 // max(num_envs, 1)))
 
@@ -50,7 +58,7 @@ def bench_ours(num_envs: int, n_uavs: int, n_hazards: int, repeats: int, device:
     td = env.reset()
     gen = torch.Generator(device=device).manual_seed(0)
     td.set(("agents", "action"), 0.1 + 2.9 * torch.rand(num_envs, n_uavs, 3, generator=gen, device=device))
-    sec = _time(lambda: env.step(td), _steps_for(num_envs), repeats)
+    sec = _time(lambda: _step_fresh(env, td), _steps_for(num_envs), repeats)
     inner = _time(lambda: env._step(td), _steps_for(num_envs), repeats)
     return {"step_s": sec, "inner_step_s": inner}
 
@@ -63,7 +71,7 @@ def bench_vmas(num_envs: int, n_agents: int, repeats: int, device: str) -> dict 
     env = VmasEnv("navigation", num_envs=num_envs, n_agents=n_agents, device=device, continuous_actions=True, seed=0)
     td = env.reset()
     td = env.rand_action(td)
-    sec = _time(lambda: env.step(td), _steps_for(num_envs), repeats)
+    sec = _time(lambda: _step_fresh(env, td), _steps_for(num_envs), repeats)
     return {"step_s": sec}
 
 

@@ -297,6 +297,18 @@ def test_same_seed_same_trajectory_and_different_seed_differs():
     assert not torch.allclose(a["agents", "start"], c["agents", "start"])
 
 
+@pytest.mark.slow  # inductor + C++ wrapper compile, about a minute: python -m pytest -m slow
+def test_compiled_transition_matches_eager():
+    def run(compiled):
+        env = UAVPathfindingEnv(num_envs=3, change_interval=4, seed=5, compile_transition=compiled)
+        torch.manual_seed(0)
+        return env.rollout(12, break_when_any_done=False)
+
+    eager, compiled = run(False), run(True)
+    for key in (("agents", "position"), ("agents", "reward"), ("agents", "observation"), ("agents", "info", "collisions")):
+        torch.testing.assert_close(compiled["next", *key], eager["next", *key], rtol=1e-4, atol=1e-4)
+
+
 def test_hazards_redraw_every_interval_and_never_enclose_uavs():
     env = UAVPathfindingEnv(num_envs=32, n_uavs=8, n_targets=4, change_interval=2, seed=3)
     td = env.rollout(40, break_when_any_done=False)

@@ -18,6 +18,8 @@ __all__ = ["UAVPathfindingEnv", "ACTION_LOW", "ACTION_HIGH", "transition"]
 
 #: Action box of the authors' code for ``(psi, theta, phi)``.
 ACTION_LOW, ACTION_HIGH = 0.1, 3.0
+# on CPU a C++ wrapper around the fused kernels saves about 60 us of Python per step at 1 env
+_COMPILE_OPTIONS = {"cpu": {"cpp_wrapper": True}}
 _MODES = ("ctpde", "ctfde")
 _DYNAMICS = ("kinematic", "point_mass")
 
@@ -234,7 +236,10 @@ class UAVPathfindingEnv(EnvBase):
             if dynamics == "point_mass"
             else None
         )
-        self._transition = torch.compile(transition, dynamic=False) if compile_transition else transition
+        self._transition = (
+            torch.compile(transition, dynamic=False, options=_COMPILE_OPTIONS.get(self.device.type))
+            if compile_transition else transition
+        )
         self._gen = torch.Generator(device=self.device)
         self._set_seed(seed)
         self._make_specs()
@@ -470,8 +475,10 @@ class UAVPathfindingEnv(EnvBase):
                 f"got {tuple(action.shape)}."
             )
         tol = 1e-5
-        bad = ~torch.isfinite(action) | (action < ACTION_LOW - tol) | (action > ACTION_HIGH + tol)
-        if bool(bad.any()):
+        # one reduction on the fast path: a NaN propagates through aminmax and fails both comparisons
+        low, high = torch.aminmax(action)
+        if not (low.item() >= ACTION_LOW - tol and high.item() <= ACTION_HIGH + tol):
+            bad = ~torch.isfinite(action) | (action < ACTION_LOW - tol) | (action > ACTION_HIGH + tol)
             first = action[bad][0].item()
             raise ValueError(
                 f"('agents', 'action') must be finite and inside [{ACTION_LOW}, {ACTION_HIGH}] "
@@ -488,6 +495,8 @@ class UAVPathfindingEnv(EnvBase):
             self._check_action(action)
         return action, {}
 
+    _TRANSITION_STATE = ("_pos", "_vel", "_path_len", "_arrived", "_contact_h", "_contact_u", "_collisions")
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action, extra = self._step_inputs(tensordict)
         if self.mode == "ctfde":
@@ -497,15 +506,14 @@ class UAVPathfindingEnv(EnvBase):
             local = local < self.planner_dropout
         else:
             local = False
-        (
-            self._pos, self._vel, self._path_len, self._arrived, self._contact_h, self._contact_u,
-            self._collisions, reward, events, violation, obs,
-        ) = self._transition(
+        out = self._transition(
             self.scenario, self._dynamics, self._pos, self._vel, self._start, self._goal, action,
             self._hz_pos, self._hz_mask, self._arrived, self._path_len, self._contact_h, self._contact_u,
             self._collisions, local, self.n_observed_hazards, **extra,
         )
-        self._steps = self._steps + 1
+        reward, events, violation, obs = out[7:]
+        # plain tensors, not buffers: writing the instance dict skips nn.Module.__setattr__'s checks
+        self.__dict__.update(zip(self._TRANSITION_STATE, out[:7]), _steps=self._steps + 1)
         redraw = (self._steps % self.change_interval) == 0
         if bool(redraw.any()):
             self._redraw_hazards(redraw)
