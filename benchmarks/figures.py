@@ -3,7 +3,7 @@
 Fig. 3 flies one seeded six-UAV instance with each method (the learned CTFDE policy when its
 checkpoint exists, else fixed-parameter IFDS, plus RRT*, ACO and ORCA-3D) and draws each with
 ``plot_trajectories_3d`` (paths so far, the hazards of that moment, target areas, at three moments).
-Fig. 7 reads the per-instance CSVs of ``table1.py`` (U6) and ``table2.py`` (U8 and up) and plots
+Fig. 7 reads the per-instance CSVs of ``table1.py`` (U6) and ``table2.py`` (U8 and up, any ``--name``) and plots
 the mean episode return (Re.) against the number of UAVs, one line per change interval, one panel
 per method.
 
@@ -54,9 +54,8 @@ def fig7(args) -> Path | None:
     import matplotlib.pyplot as plt
 
     rows = []
-    for name in ("table1_instances.csv", "table2_instances.csv"):
-        if (args.out / name).is_file():
-            rows += read_csv(args.out / name)
+    for path in sorted(args.out.glob("table[12]*_instances.csv")):  # table2_large_*: the big swarms' run
+        rows += read_csv(path)
     rows = [r for r in rows if not r.get("error")]
     if not rows:
         print("fig7: no table1/table2 instance CSVs under", args.out, "- run benchmarks/table1.py and table2.py first")

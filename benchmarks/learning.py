@@ -1,6 +1,6 @@
 """Learning benchmark: the four variants, several seeds, one env-step budget, the same held-out instances.
 
-    python benchmarks/learning.py                                  # 4 variants x 3 seeds (about an hour)
+    python benchmarks/learning.py                                  # 4 variants x 3 seeds, 48,000 steps (about 35 min)
     python benchmarks/learning.py --variants ctfde ctfde_mpc --seeds 0 --frames 48000   # quicker
 
 Every run is ``torchrl_ctfde.training.train`` with ``experiment=default`` settings (U6, V15) and
@@ -60,8 +60,10 @@ def main(argv=None):
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--frames", type=int, default=48_000)
     parser.add_argument("--instances", type=int, default=100)
-    parser.add_argument("--eval-every", type=int, default=5)
-    parser.add_argument("--out", default=str(RESULTS / "learning"))
+    parser.add_argument("--eval-every", type=int, default=2, help="iterations (1,600 env steps each) between evaluations")
+    parser.add_argument("--out", default=str(RESULTS / "learning"), help="where the runs live")
+    parser.add_argument("--results", default=str(RESULTS),
+                        help="where learning.json and learning_curves.png go")
     parser.add_argument("overrides", nargs="*", help="extra hydra overrides, e.g. env.change_interval=15")
     args = parser.parse_args(argv)
     if args.frames < 1 or args.instances < 1:
@@ -129,10 +131,12 @@ def main(argv=None):
     ax.set_ylabel(f"evaluation return ({args.instances} held-out U6/V15 instances)")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(RESULTS / "learning_curves.png", dpi=110)
+    results = Path(args.results)
+    results.mkdir(parents=True, exist_ok=True)
+    fig.savefig(results / "learning_curves.png", dpi=110)
 
     result = {"args": vars(args), "variants": summary, "fixed_ifds": baselines, "claims": claims}
-    (RESULTS / "learning.json").write_text(json.dumps(result, indent=2))
+    (results / "learning.json").write_text(json.dumps(result, indent=2))
     print(f"{'variant':>10} | {'success':>13} | {'return':>15} | {'collisions':>13} | {'wall s':>7} | "
           "fixed IFDS in the same env: success / return / collisions")
     for variant, m in summary.items():

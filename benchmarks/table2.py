@@ -2,10 +2,11 @@
 
 The learned rows use the policies trained on six UAVs (same checkpoints as Table I; the shared
 actor has no notion of the number of UAVs). Baselines as in Table I. Writes
-``table2_instances.csv``, ``table2.csv`` and ``table2.md`` under ``--out``.
+``<name>_instances.csv``, ``<name>.csv`` and ``<name>.md`` under ``--out`` (``--name``, default ``table2``).
 
     python benchmarks/table2.py                      # default size, about 30 min on 2 cores
     python benchmarks/table2.py --instances 1 --sizes 8 10 12
+    python benchmarks/table2.py --instances 1 --sizes 24 48 --name table2_large
 """
 from __future__ import annotations
 
@@ -24,20 +25,22 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_common_args(p, instances=3, learned=["Dec-DDPG", "CTFDE", "CTFDE-MPC"])
     p.add_argument("--sizes", type=int, nargs="+", default=[8, 10, 12, 24, 48], help="numbers of UAVs")
+    p.add_argument("--name", default="table2",
+                   help="file stem under --out (e.g. table2_large for a separate run of the big swarms)")
     args = p.parse_args(argv)
     check_args(args)
     if any(n < 1 for n in args.sizes):
         raise SystemExit(f"--sizes must be >= 1, got {args.sizes}")
     rows, summary = run_cells(args, sizes=args.sizes)
-    write_csv(rows, args.out / "table2_instances.csv", ROW_FIELDS)
-    write_csv(summary, args.out / "table2.csv", SUMMARY_FIELDS)
+    write_csv(rows, args.out / f"{args.name}_instances.csv", ROW_FIELDS)
+    write_csv(summary, args.out / f"{args.name}.csv", SUMMARY_FIELDS)
     cmd = "python benchmarks/table2.py " + " ".join(argv if argv is not None else sys.argv[1:])
     md = (
         f"# Table II (generalisation)\n\nCommand: `{cmd.strip()}`\n\n"
         + markdown_table(summary, PAPER_TABLE2, paper_key=("V", "method", "n_uavs"))
         + "\n"
     )
-    (args.out / "table2.md").write_text(md)
+    (args.out / f"{args.name}.md").write_text(md)
     print(md)
     return 0
 

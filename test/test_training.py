@@ -88,6 +88,39 @@ def test_components_state_dict_round_trip_keeps_buffer_and_networks():
     torch.testing.assert_close(a.actor(td.clone())["agents", "action"], b.actor(td.clone())["agents", "action"])
 
 
+@pytest.mark.parametrize("penalty", [0.0, 1.0])
+def test_preactivation_penalty_pulls_a_saturated_actor_back(penalty):
+    from torchrl_ctfde.training.trainer import _update
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(env=EnvConfig(num_envs=2, max_steps=20), algo=variant_defaults("ctfde"))
+    cfg.algo.actor_cells = cfg.algo.critic_cells = [16]
+    cfg.algo.batch_size, cfg.algo.updates_per_iteration = 16, 40
+    cfg.algo.actor_lr, cfg.algo.critic_lr = 1e-2, 1e-9  # a frozen critic: only the penalty can move the actor off the corner
+    cfg.algo.preactivation_penalty = penalty
+    env = build_env(cfg.env, cfg.algo, seed=0)
+    parts = build_components(cfg, env)
+    with torch.no_grad():
+        parts.actor[0].module[-1].bias.fill_(6.0)  # tanh(6): every action in the box's top corner
+    with torch.no_grad():
+        parts.buffer.extend(env.rollout(10, parts.actor).reshape(-1))
+    head = parts.actor[0]
+
+    def mean_square():
+        with torch.no_grad():
+            return head(parts.buffer[:].select(*head.in_keys)).get(head.out_keys[0]).pow(2).mean().item()
+
+    before = mean_square()
+    logs = _update(cfg, parts)
+    after = mean_square()
+    if penalty:
+        assert logs["loss/actor_preactivation_sq"] > 0
+        assert after < 0.5 * before
+    else:
+        assert "loss/actor_preactivation_sq" not in logs
+        assert after > 0.8 * before  # the saturated tanh passes (almost) no gradient
+
+
 def test_multi_process_collector_with_two_workers(tmp_path):
     res = _run("collector=multi", "collector.num_workers=2", *SMOKE, "collector.total_frames=240", cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -102,6 +135,7 @@ def test_multi_process_collector_with_two_workers(tmp_path):
         ("env.n_uavs=0", "n_uavs"),
         ("algo=qmix", "qmix"),
         ("algo.eps1=1.5", "algo.eps1"),
+        ("algo.preactivation_penalty=-1", "algo.preactivation_penalty"),
         ("collector.frames_per_batch=81", "collector.frames_per_batch"),
     ],
 )

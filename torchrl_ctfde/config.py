@@ -103,6 +103,9 @@ class AlgoConfig:
     noise_sigma_end: float = 0.05
     noise_anneal_frames: int = 100_000
     max_grad_norm: float = 10.0
+    # L2 penalty on the actor's pre-tanh output, added to the actor loss: a saturated tanh has no
+    # gradient, so without it a DDPG actor that reaches a corner of the action box stays there
+    preactivation_penalty: float = 0.0
 
     def __post_init__(self):
         _require(self.name in _VARIANTS, "algo.name", f"one of {_VARIANTS}", self.name)
@@ -131,6 +134,8 @@ class AlgoConfig:
         _require(self.noise_sigma_init >= self.noise_sigma_end >= 0, "algo.noise_sigma_end",
                  f"in [0, noise_sigma_init={self.noise_sigma_init}]", self.noise_sigma_end)
         _require(self.max_grad_norm > 0, "algo.max_grad_norm", "> 0", self.max_grad_norm)
+        _require(math.isfinite(self.preactivation_penalty) and self.preactivation_penalty >= 0,
+                 "algo.preactivation_penalty", ">= 0", self.preactivation_penalty)
 
 
 @dataclass

@@ -228,7 +228,14 @@ def _update(cfg: TrainConfig, parts) -> Dict[str, float]:
             logs.setdefault("loss/world_model_observation", []).append(wm["loss_observation"].item())
             logs.setdefault("loss/world_model_reward", []).append(wm["loss_reward"].item())
         out = parts.loss(sample)
-        (out["loss_actor"] + out["loss_value"]).backward()
+        loss_actor = out["loss_actor"]
+        if algo.preactivation_penalty > 0:
+            head = parts.actor[0]  # the MLP before the TanhModule
+            pre = head(sample.select(*head.in_keys)).get(head.out_keys[0])
+            square = pre.pow(2).mean()
+            loss_actor = loss_actor + algo.preactivation_penalty * square
+            logs.setdefault("loss/actor_preactivation_sq", []).append(square.item())
+        (loss_actor + out["loss_value"]).backward()
         for optim in (parts.actor_optim, parts.critic_optim):
             params = [p for g in optim.param_groups for p in g["params"]]
             torch.nn.utils.clip_grad_norm_(params, algo.max_grad_norm)
