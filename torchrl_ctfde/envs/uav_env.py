@@ -158,7 +158,8 @@ class UAVPathfindingEnv(EnvBase):
         n_observed_hazards: hazard slots in the observation (default ``k_max``).
         validate_actions: check every action for shape, NaN and box (one host sync per step).
         compile_transition: run the transition through ``torch.compile`` (inductor fuses the whole step into
-            a few kernels: much faster steps after a compile of tens of seconds on first use).
+            a few kernels, called from a C++ wrapper on CPU: much faster steps after a compile of
+            tens of seconds on first use).
         device: torch device.
         seed: seed of the env's own generator (scenarios, hazards); ``None`` draws one.
 
