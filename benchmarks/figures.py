@@ -65,7 +65,8 @@ def fig7(args) -> Path | None:
         v = float(r["return_total"])
         if not math.isnan(v):
             cells.setdefault((r["method"], int(r["V"]), int(r["n_uavs"])), []).append(v)
-    methods = sorted({k[0] for k in cells})
+    # a method with one swarm size has no curve (CTPDE: not in Table II, as in the paper)
+    methods = sorted(m for m in {k[0] for k in cells} if len({k[2] for k in cells if k[0] == m}) > 1)
     cols = min(3, len(methods))
     nrows = math.ceil(len(methods) / cols)
     fig, axes = plt.subplots(nrows, cols, figsize=(5 * cols, 3.8 * nrows), squeeze=False)

@@ -8,7 +8,7 @@ checkpoints exist (``<checkpoint-dir>/{dec_ddpg,ctpde,ctfde,ctfde_mpc}.pt``, see
 Writes ``table1_instances.csv`` (one row per method and instance), ``table1.csv`` (means) and
 ``table1.md`` (with the paper's numbers alongside) under ``--out``.
 
-    python benchmarks/table1.py                      # default size, about 30 min on 2 cores
+    python benchmarks/table1.py                      # 30 instances per cell, about 30 min (10: 10 min)
     python benchmarks/table1.py --instances 5        # a quick look
 """
 from __future__ import annotations
@@ -109,7 +109,7 @@ def run_cells(args, sizes: List[int]) -> tuple[list, list]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_common_args(p, instances=40, learned=list(LEARNED))
+    add_common_args(p, instances=30, learned=list(LEARNED))
     args = p.parse_args(argv)
     check_args(args)
     rows, summary = run_cells(args, sizes=[6])

@@ -4,7 +4,7 @@ The learned rows use the policies trained on six UAVs (same checkpoints as Table
 actor has no notion of the number of UAVs). Baselines as in Table I. Writes
 ``<name>_instances.csv``, ``<name>.csv`` and ``<name>.md`` under ``--out`` (``--name``, default ``table2``).
 
-    python benchmarks/table2.py                      # default size, about 30 min on 2 cores
+    python benchmarks/table2.py                      # 1 instance per cell, about 17 min (U48 alone: 10 min)
     python benchmarks/table2.py --instances 1 --sizes 8 10 12
     python benchmarks/table2.py --instances 1 --sizes 24 48 --name table2_large
 """
@@ -23,7 +23,7 @@ from torchrl_ctfde.evaluation import PAPER_TABLE2, ROW_FIELDS, SUMMARY_FIELDS, m
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_common_args(p, instances=3, learned=["Dec-DDPG", "CTFDE", "CTFDE-MPC"])
+    add_common_args(p, instances=1, learned=["Dec-DDPG", "CTFDE", "CTFDE-MPC"])
     p.add_argument("--sizes", type=int, nargs="+", default=[8, 10, 12, 24, 48], help="numbers of UAVs")
     p.add_argument("--name", default="table2",
                    help="file stem under --out (e.g. table2_large for a separate run of the big swarms)")
