@@ -284,6 +284,33 @@ def test_station_commands_are_runtime_commands_and_hold_obstacles(policy_file):
                                          "mode": "arrived"}
 
 
+def test_per_hazard_radii_plan_each_hazard_at_its_own_size(policy_file):
+    rt = SwarmRuntime.load(policy_file[1])
+    # two UAVs 6 m apart, each next to its own hazard: a small one and a large one
+    p = torch.tensor([[-3.0, 0.0, 2.0], [3.0, 0.0, 2.0]])
+    goal = p + torch.tensor([3.0, 0.0, 0.0])
+    hz = torch.tensor([[-2.0, 0.1, 2.0], [4.0, 0.1, 2.0]])
+    mixed = rt.act(p, torch.zeros_like(p), p, goal, hz, hazard_radius=torch.tensor([0.3, 0.8]))
+    for i, r in enumerate((0.3, 0.8)):
+        same = rt.act(p, torch.zeros_like(p), p, goal, hz, hazard_radius=r)
+        torch.testing.assert_close(mixed.command[i], same.command[i], rtol=0, atol=1e-6)
+    assert not torch.allclose(mixed.command[0], rt.act(p, torch.zeros_like(p), p, goal, hz, hazard_radius=0.8).command[0])
+    with pytest.raises(ValueError, match="hazard_radius must be a number or shaped like hazard_mask"):
+        rt.act(p, torch.zeros_like(p), p, goal, hz, hazard_radius=torch.tensor([0.3, 0.4, 0.5]))
+    with pytest.raises(ValueError, match="hazard_radius must be finite and > 0"):
+        rt.act(p, torch.zeros_like(p), p, goal, hz, hazard_radius=torch.tensor([0.3, -1.0]))
+    with pytest.raises(ValueError, match="does not fit the trained scenario"):
+        rt.act(p, torch.zeros_like(p), p, goal, hz, hazard_radius=torch.tensor([0.3, 5.0]))
+    # the ground station passes each hazard's radius through
+    station = GroundStation(rt)
+    uavs = {"cf1": p[0].tolist(), "cf2": p[1].tolist()}
+    hazards = [{"position": hz[0].tolist(), "radius": 0.3}, {"position": hz[1].tolist(), "radius": 0.8}]
+    reply = station.handle_line(_frame(0, uavs, hazards, {"cf1": goal[0].tolist(), "cf2": goal[1].tolist()}))
+    assert reply["ok"], reply["errors"]
+    for r, i in enumerate(uavs):
+        assert reply["commands"][i]["position"] == pytest.approx(mixed.command[r].tolist(), abs=1e-6)
+
+
 def test_station_in_process_matches_script(policy_file):
     station = GroundStation(SwarmRuntime.load(policy_file[1]))
     replies = [station.handle_line(line) for line in _script() if line.strip()]

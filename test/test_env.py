@@ -106,6 +106,27 @@ def test_ifds_matches_bruteforce_reference(floor):
             np.testing.assert_allclose(out[b, i].numpy(), ref, rtol=1e-6, atol=1e-8)
 
 
+def test_swarm_command_per_hazard_radius():
+    from torchrl_ctfde.envs.planning import swarm_ifds_command
+
+    cfg = ScenarioConfig()
+    g = torch.Generator().manual_seed(4)
+    p = torch.rand(3, 5, 3, generator=g) * 4 - 2 + torch.tensor([0.0, 0.0, 2.0])
+    v = torch.rand(3, 5, 3, generator=g) - 0.5
+    a = 0.1 + 2.9 * torch.rand(3, 5, 3, generator=g)
+    hz = torch.rand(3, 4, 3, generator=g) * 4 - 2 + torch.tensor([0.0, 0.0, 2.0])
+    mask = torch.rand(3, 4, generator=g) > 0.2
+    default = swarm_ifds_command(cfg, p, v, p + 2, a, hz, mask)[0]
+    same = swarm_ifds_command(cfg, p, v, p + 2, a, hz, mask, hazard_radius=torch.full((3, 4), cfg.rho_o))[0]
+    torch.testing.assert_close(same, default, rtol=0, atol=0)
+    # every hazard at 0.6: the same as a scenario whose rho_o is 0.6
+    wide = ScenarioConfig(rho_o=0.6)
+    torch.testing.assert_close(
+        swarm_ifds_command(cfg, p, v, p + 2, a, hz, mask, hazard_radius=torch.full((3, 4), 0.6))[0],
+        swarm_ifds_command(wide, p, v, p + 2, a, hz, mask)[0],
+    )
+
+
 def test_ifds_float32_close_to_reference():
     rng = np.random.default_rng(1)
     p, goal, action, centres, rho, mask, vel = _random_scene(rng, 4, 3, 5)

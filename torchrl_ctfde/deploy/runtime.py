@@ -160,6 +160,32 @@ class SwarmRuntime:
             self._scenarios[r] = cfg
         return cfg
 
+    def hazard_radii(self, hazard_radius, hazard_mask: torch.Tensor) -> tuple[ScenarioConfig, torch.Tensor | None]:
+        """The scenario and per-hazard radii for ``hazard_radius``.
+
+        ``None`` or a number: one radius for every hazard (the scenario of :meth:`scenario_for`,
+        no per-hazard tensor). A tensor shaped like ``hazard_mask``: one radius per hazard slot,
+        with the trained scenario; the slots in use must hold positive, finite radii.
+        """
+        if hazard_radius is None or isinstance(hazard_radius, (int, float)):
+            if hazard_radius is not None and not (float(hazard_radius) > 0):
+                raise ValueError(f"hazard_radius must be > 0, got {hazard_radius!r}.")
+            return self.scenario_for(hazard_radius), None
+        r = torch.as_tensor(hazard_radius, dtype=torch.float32)
+        if r.dim() == 0:
+            return self.hazard_radii(float(r), hazard_mask)
+        if r.shape != hazard_mask.shape:
+            raise ValueError(
+                f"hazard_radius must be a number or shaped like hazard_mask {tuple(hazard_mask.shape)} "
+                f"(one radius per hazard), got {tuple(r.shape)}."
+            )
+        used = r[hazard_mask]
+        if not bool((torch.isfinite(used) & (used > 0)).all()):
+            raise ValueError(f"hazard_radius must be finite and > 0 for every hazard in use, got {used.tolist()}.")
+        if used.numel():
+            self.scenario_for(float(used.max()))  # the largest must fit the scenario (sensed within d_nei)
+        return self.scenario, torch.where(hazard_mask, r, torch.full_like(r, self.scenario.rho_o))
+
     # ------------------------------------------------------------------ decision
     def observe(self, position, start, goal, velocity, hazard_position, hazard_mask) -> torch.Tensor:
         """The actor's input for every UAV: ``z^i``, extended by the mean field in CTFDE."""
@@ -201,7 +227,8 @@ class SwarmRuntime:
             position, velocity, start, goal: ``[*B, n, 3]`` (world frame, metres and m/s).
             hazard_position: ``[*B, K, 3]`` hazard centres (default: none).
             hazard_mask: ``[*B, K]`` bool, slots in use (default: all).
-            hazard_radius: radius of every hazard (default: the trained ``rho_o``).
+            hazard_radius: radius of every hazard (a number; default: the trained ``rho_o``), or
+                ``[*B, K]``, one radius per hazard.
             parked: ``[*B, n]`` bool, UAVs that hold their position (arrived). Default: the UAVs
                 within ``d_com`` of their goal now; pass the latched flags to match an env.
             validate: check shapes and finiteness (one host sync).
@@ -233,9 +260,7 @@ class SwarmRuntime:
                 )
             hz = torch.where(hazard_mask.unsqueeze(-1), hazard_position, torch.zeros_like(hazard_position))
             _check_finite(position=position, velocity=velocity, start=start, goal=goal, hazard_position=hz)
-            if hazard_radius is not None and not (float(hazard_radius) > 0):
-                raise ValueError(f"hazard_radius must be > 0, got {hazard_radius!r}.")
-        cfg = self.scenario_for(hazard_radius)
+        cfg, radii = self.hazard_radii(hazard_radius, hazard_mask)
         if parked is None:
             parked = (position - goal).norm(dim=-1) < cfg.d_com
         else:
@@ -243,10 +268,12 @@ class SwarmRuntime:
         if position.shape[-2] == 0:
             return Decision(position.clone(), position.clone(), position.clone(),
                             position.new_zeros(*lead, self.observation_dim))
-        if self._aot is not None and cfg is self.scenario and position.dim() == 2 and position.shape[0] >= 2:
+        if (self._aot is not None and cfg is self.scenario and radii is None
+                and position.dim() == 2 and position.shape[0] >= 2):
             hazard_position, hazard_mask = _pad_hazards(hazard_position, hazard_mask, self.n_slots + 1)
             return Decision(*self._aot(position, velocity, start, goal, hazard_position, hazard_mask, parked))
-        return Decision(*self._decide_fn(cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked))
+        return Decision(*self._decide_fn(cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked,
+                                         radii))
 
     def _check_aot(self, path) -> None:
         # a decision file is compiled for one policy, scenario and mode: refuse a mismatched one
@@ -264,11 +291,12 @@ class SwarmRuntime:
                 f"scenario or mode?): commands differ by {float((got.command - ref.command).abs().max()):.3g}."
             )
 
-    def _decide(self, cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked):
+    def _decide(self, cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked, hazard_radius=None):
         observation = self.observe(position, start, goal, velocity, hazard_position, hazard_mask)
         action = self.policy(observation)
         command, ubar, _ = swarm_ifds_command(
-            cfg, position, velocity, goal, action, hazard_position, hazard_mask, local=self.local, parked=parked
+            cfg, position, velocity, goal, action, hazard_position, hazard_mask, local=self.local, parked=parked,
+            hazard_radius=hazard_radius,
         )
         return command, ubar, action, observation
 
@@ -424,7 +452,8 @@ class UAVRuntime:
             neighbour_position, neighbour_velocity: ``[m, 3]``, the neighbours' messages.
             neighbour_observation: ``[m, 12 + 4 k]``, their observations (needed with a mean field).
             hazard_position: ``[K, 3]``; hazard_mask: ``[K]`` bool (default: all).
-            hazard_radius: radius of every hazard (default: the trained ``rho_o``).
+            hazard_radius: radius of every hazard (a number; default: the trained ``rho_o``), or
+                ``[K]``, one radius per hazard.
             parked: hold position (arrived); default: within ``d_com`` of the goal now.
             swarm_size: number of UAVs in the swarm, for the mean field's normalised neighbour
                 count (default: ``m + 1``, every UAV heard from).
@@ -458,7 +487,7 @@ class UAVRuntime:
         )
         _check_finite(position=position, velocity=velocity, start=start, goal=goal,
                       neighbour_position=nb_pos, neighbour_velocity=nb_vel)
-        cfg = rt.scenario_for(hazard_radius)
+        cfg, radii = rt.hazard_radii(hazard_radius, hz_mask)
         z = self.observe(position, start, goal, velocity, hz, hz_mask)
         if rt.mean_field is not None:
             if m and neighbour_observation is None:
@@ -497,6 +526,6 @@ class UAVRuntime:
         parked_rows[0] = bool(parked)
         command, ubar, _ = swarm_ifds_command(
             cfg, torch.cat([position[None], nb_pos]), torch.cat([velocity[None], nb_vel]), group_goal,
-            group_action, hz, hz_mask, local=rt.local, parked=parked_rows,
+            group_action, hz, hz_mask, local=rt.local, parked=parked_rows, hazard_radius=radii,
         )
         return Decision(command[0], ubar[0], action[0], obs)

@@ -297,8 +297,9 @@ class GroundStation:
         rt = self.runtime
         if hazards:
             hz = torch.tensor([h[0] for h in hazards])
-            # one radius per scenario: the largest hazard sets it (conservative for the others)
-            radius = max(h[1] for h in hazards)
+            radii = [float(h[1]) for h in hazards]
+            # a single radius keeps the compiled decision of the trained scenario in use
+            radius = radii[0] if len(set(radii)) == 1 else torch.tensor(radii)
         else:
             hz, radius = torch.zeros(0, 3), None
         return rt.act(

@@ -24,6 +24,7 @@ def swarm_ifds_command(
     *,
     local: bool | torch.Tensor = True,
     parked: torch.Tensor | None = None,
+    hazard_radius: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Next position command of every UAV of every swarm (eq. 9.2).
 
@@ -38,6 +39,8 @@ def swarm_ifds_command(
         hazard_position: ``[*B, K, 3]``; hazard_mask: ``[*B, K]`` bool.
         local: bool, or ``[*B, n, 1]`` bool per UAV.
         parked: ``[*B, n]`` bool, UAVs that hold their position (arrived).
+        hazard_radius: ``[*B, K]`` radius of each hazard (its obstacle radius is then
+            ``rho_u + hazard_radius``); default ``cfg.rho_o`` for every hazard.
 
     Returns:
         ``(command [*B, n, 3], ubar [*B, n, 3], dist [*B, n, n + K])`` where ``dist`` holds the
@@ -68,9 +71,13 @@ def swarm_ifds_command(
     mask = torch.cat([uav_link, hz_link], -1)
     # neighbours move: (p_i - p_j) . v_j; hazards are static between redraws
     rel_v = torch.cat([(rel[..., :n, :] * velocity.unsqueeze(-3)).sum(-1), torch.zeros_like(hz_dist)], -1)
-    radius = torch.cat(
-        [dist.new_full((n,), cfg.rho_ij), dist.new_full((hazard_position.shape[-2],), cfg.rho_ik)]
-    )
+    if hazard_radius is None:
+        radius = torch.cat(
+            [dist.new_full((n,), cfg.rho_ij), dist.new_full((hazard_position.shape[-2],), cfg.rho_ik)]
+        )
+    else:  # [*B, 1, n + K]: one radius per hazard, broadcast over the UAVs
+        hz_radius = cfg.rho_u + hazard_radius.to(dist.dtype)
+        radius = torch.cat([hz_radius.new_full((*hz_radius.shape[:-1], n), cfg.rho_ij), hz_radius], -1).unsqueeze(-2)
     r_goal = position - goal
     d_goal = r_goal.norm(dim=-1, keepdim=True)
     u = r_goal * (-cfg.v0 / d_goal.clamp(min=cfg.v0 * cfg.dt))
