@@ -295,6 +295,10 @@ def test_per_hazard_radii_plan_each_hazard_at_its_own_size(policy_file):
         same = rt.act(p, torch.zeros_like(p), p, goal, hz, hazard_radius=r)
         torch.testing.assert_close(mixed.command[i], same.command[i], rtol=0, atol=1e-6)
     assert not torch.allclose(mixed.command[0], rt.act(p, torch.zeros_like(p), p, goal, hz, hazard_radius=0.8).command[0])
+    # one radius shared by every hazard is that number: the trained one keeps the compiled decision
+    mask = torch.ones(2, dtype=torch.bool)
+    assert rt.hazard_radii(torch.tensor([0.5, 0.5]), mask) == (rt.scenario_for(0.5), None)
+    assert rt.hazard_radii(torch.tensor([0.3, 0.3], dtype=torch.float64), mask) == (rt.scenario_for(0.3), None)
     with pytest.raises(ValueError, match="hazard_radius must be a number or shaped like hazard_mask"):
         rt.act(p, torch.zeros_like(p), p, goal, hz, hazard_radius=torch.tensor([0.3, 0.4, 0.5]))
     with pytest.raises(ValueError, match="hazard_radius must be finite and > 0"):

@@ -165,13 +165,15 @@ class SwarmRuntime:
 
         ``None`` or a number: one radius for every hazard (the scenario of :meth:`scenario_for`,
         no per-hazard tensor). A tensor shaped like ``hazard_mask``: one radius per hazard slot,
-        with the trained scenario; the slots in use must hold positive, finite radii.
+        with the trained scenario; the slots in use must hold positive, finite radii. A tensor
+        whose hazards in use all share one radius is treated as that number, so a swarm among
+        hazards of the trained size keeps the compiled decision.
         """
         if hazard_radius is None or isinstance(hazard_radius, (int, float)):
             if hazard_radius is not None and not (float(hazard_radius) > 0):
                 raise ValueError(f"hazard_radius must be > 0, got {hazard_radius!r}.")
             return self.scenario_for(hazard_radius), None
-        r = torch.as_tensor(hazard_radius, dtype=torch.float32)
+        r = torch.as_tensor(hazard_radius, dtype=torch.float64)  # so 0.3 stays the number 0.3
         if r.dim() == 0:
             return self.hazard_radii(float(r), hazard_mask)
         if r.shape != hazard_mask.shape:
@@ -182,8 +184,12 @@ class SwarmRuntime:
         used = r[hazard_mask]
         if not bool((torch.isfinite(used) & (used > 0)).all()):
             raise ValueError(f"hazard_radius must be finite and > 0 for every hazard in use, got {used.tolist()}.")
-        if used.numel():
-            self.scenario_for(float(used.max()))  # the largest must fit the scenario (sensed within d_nei)
+        if used.numel() == 0:
+            return self.scenario, None
+        low, high = float(used.min()), float(used.max())
+        if low == high:
+            return self.scenario_for(low), None
+        self.scenario_for(high)  # the largest must fit the scenario (sensed within d_nei)
         return self.scenario, torch.where(hazard_mask, r, torch.full_like(r, self.scenario.rho_o))
 
     # ------------------------------------------------------------------ decision

@@ -297,9 +297,7 @@ class GroundStation:
         rt = self.runtime
         if hazards:
             hz = torch.tensor([h[0] for h in hazards])
-            radii = [float(h[1]) for h in hazards]
-            # a single radius keeps the compiled decision of the trained scenario in use
-            radius = radii[0] if len(set(radii)) == 1 else torch.tensor(radii)
+            radius = torch.tensor([float(h[1]) for h in hazards], dtype=torch.float64)
         else:
             hz, radius = torch.zeros(0, 3), None
         return rt.act(
