@@ -7,7 +7,10 @@ Each row times ``env.step`` through TorchRL's ``EnvBase.step``, eager and with
 ``compile_transition=True`` (inductor; compile time excluded), (observation, IFDS, reward,
 hazard schedule, TensorDict packing) for ours and for ``VmasEnv("navigation", n_agents=8)`` in the
 same process, and the bare batched kernel ``ifds_velocity`` (8 UAVs x 12 obstacles). Medians of
-``--repeats`` timed blocks after a warm-up. Writes ``benchmarks/results/env_throughput.json``.
+``--repeats`` timed blocks after a warm-up. Where the time of a step goes is in the columns:
+``ms/step`` (``env.step``), ``_step ms`` (the env's own part, without TorchRL's ``EnvBase.step``)
+and, for the compiled env, ``trans. ms`` (the compiled transition alone, without the TensorDict
+packing, action check and hazard schedule). Writes ``benchmarks/results/env_throughput.json``.
 """
 from __future__ import annotations
 
@@ -60,7 +63,9 @@ def bench_ours(num_envs: int, n_uavs: int, n_hazards: int, repeats: int, device:
     td.set(("agents", "action"), 0.1 + 2.9 * torch.rand(num_envs, n_uavs, 3, generator=gen, device=device))
     sec = _time(lambda: _step_fresh(env, td), _steps_for(num_envs), repeats)
     inner = _time(lambda: env._step(td), _steps_for(num_envs), repeats)
-    return {"step_s": sec, "inner_step_s": inner}
+    action = td.get(("agents", "action"))
+    transition = _time(lambda: env._advance(action, {}), _steps_for(num_envs), repeats)
+    return {"step_s": sec, "inner_step_s": inner, "transition_s": transition}
 
 
 def bench_vmas(num_envs: int, n_agents: int, repeats: int, device: str) -> dict | None:
@@ -108,7 +113,8 @@ def main(argv=None):
     rows = []
     header = (
         f"{'envs':>6} | {'ours env-steps/s':>16} {'agent-steps/s':>14} {'ms/step':>8} {'_step ms':>8} | "
-        f"{'compiled env-steps/s':>20} {'ms/step':>8} | {'VMAS env-steps/s':>16} {'ours/VMAS':>9} "
+        f"{'compiled env-steps/s':>20} {'ms/step':>8} {'_step ms':>8} {'trans. ms':>9} | "
+        f"{'VMAS env-steps/s':>16} {'ours/VMAS':>9} "
         f"{'compiled/VMAS':>13} | {'kernel env-steps/s':>18}"
     )
     print(f"UAVPathfindingEnv vs VMAS navigation, {args.n_uavs} agents, {args.n_hazards} hazards, "
@@ -131,6 +137,8 @@ def main(argv=None):
             "compiled_env_steps_per_s": None if comp is None else num_envs / comp["step_s"],
             "compiled_ms_per_step": None if comp is None else comp["step_s"] * 1e3,
             "compiled_inner_ms_per_step": None if comp is None else comp["inner_step_s"] * 1e3,
+            "ours_transition_ms": ours["transition_s"] * 1e3,
+            "compiled_transition_ms": None if comp is None else comp["transition_s"] * 1e3,
             "vmas_env_steps_per_s": None if vmas is None else num_envs / vmas["step_s"],
             "ours_over_vmas": None if vmas is None else vmas["step_s"] / ours["step_s"],
             "compiled_over_vmas": None if vmas is None or comp is None else vmas["step_s"] / comp["step_s"],
@@ -141,7 +149,8 @@ def main(argv=None):
         print(
             f"{num_envs:>6} | {row['ours_env_steps_per_s']:16.0f} {row['ours_agent_steps_per_s']:14.0f} "
             f"{row['ours_ms_per_step']:8.3f} {row['ours_inner_ms_per_step']:8.3f} | "
-            f"{fmt(row['compiled_env_steps_per_s'], '20.0f')} {fmt(row['compiled_ms_per_step'], '8.3f')} | "
+            f"{fmt(row['compiled_env_steps_per_s'], '20.0f')} {fmt(row['compiled_ms_per_step'], '8.3f')} "
+            f"{fmt(row['compiled_inner_ms_per_step'], '8.3f')} {fmt(row['compiled_transition_ms'], '9.3f')} | "
             f"{fmt(row['vmas_env_steps_per_s'], '16.0f')} {fmt(row['ours_over_vmas'], '9.2f')} "
             f"{fmt(row['compiled_over_vmas'], '13.2f')} | {row['kernel_env_steps_per_s']:18.0f}"
         )

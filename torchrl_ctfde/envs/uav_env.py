@@ -498,8 +498,8 @@ class UAVPathfindingEnv(EnvBase):
 
     _TRANSITION_STATE = ("_pos", "_vel", "_path_len", "_arrived", "_contact_h", "_contact_u", "_collisions")
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action, extra = self._step_inputs(tensordict)
+    def _advance(self, action: torch.Tensor | None, extra: dict) -> tuple:
+        """:func:`transition` from the current state; returns its outputs and commits nothing."""
         if self.mode == "ctfde":
             local = True
         elif self.planner_dropout > 0:  # a UAV cut off from the planner senses its neighbours only
@@ -507,11 +507,14 @@ class UAVPathfindingEnv(EnvBase):
             local = local < self.planner_dropout
         else:
             local = False
-        out = self._transition(
+        return self._transition(
             self.scenario, self._dynamics, self._pos, self._vel, self._start, self._goal, action,
             self._hz_pos, self._hz_mask, self._arrived, self._path_len, self._contact_h, self._contact_u,
             self._collisions, local, self.n_observed_hazards, **extra,
         )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = self._advance(*self._step_inputs(tensordict))
         reward, events, violation, obs = out[7:]
         # plain tensors, not buffers: writing the instance dict skips nn.Module.__setattr__'s checks
         self.__dict__.update(zip(self._TRANSITION_STATE, out[:7]), _steps=self._steps + 1)
