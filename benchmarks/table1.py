@@ -8,7 +8,7 @@ checkpoints exist (``<checkpoint-dir>/{dec_ddpg,ctpde,ctfde,ctfde_mpc}.pt``, see
 Writes ``table1_instances.csv`` (one row per method and instance), ``table1.csv`` (means) and
 ``table1.md`` (with the paper's numbers alongside) under ``--out``.
 
-    python benchmarks/table1.py                      # 30 instances per cell, about 30 min (10: 10 min)
+    python benchmarks/table1.py                      # 30 instances per cell: about 30 min (10 took 10 min)
     python benchmarks/table1.py --instances 5        # a quick look
 """
 from __future__ import annotations

@@ -4,7 +4,7 @@ The learned rows use the policies trained on six UAVs (same checkpoints as Table
 actor has no notion of the number of UAVs). Baselines as in Table I. Writes
 ``<name>_instances.csv``, ``<name>.csv`` and ``<name>.md`` under ``--out`` (``--name``, default ``table2``).
 
-    python benchmarks/table2.py                      # 1 instance per cell, about 17 min (U48 alone: 10 min)
+    python benchmarks/table2.py                      # 1 instance per cell: about 17 min, the sum of the measured cells (U48: 10 min)
     python benchmarks/table2.py --instances 1 --sizes 8 10 12
     python benchmarks/table2.py --instances 1 --sizes 24 48 --name table2_large
 """
