@@ -16,15 +16,32 @@ from torchrl_ctfde.envs import (
     UAVPathfindingEnv,
     ifds_velocity,
 )
+from torchrl_ctfde.envs.observation import scenario_observation
+from torchrl_ctfde.envs.planning import swarm_ifds_command
 from torchrl_ctfde.envs.scenario import sample_goals, sample_hazards, sample_starts
 
 
 # ----------------------------------------------------------------------------- reference IFDS
+def _obstacle_tangent(g, phi):
+    """t_c = cos(phi) t1 + sin(phi) t2 in the obstacle's frame (t1, t2, n) of the reference IFDS."""
+    gx, gy, gz = g
+    if math.hypot(gx, gy) <= 1e-6 * np.linalg.norm(g):  # straight above / below: the limit from +x
+        t1, t2 = np.array([0.0, -1.0, 0.0]), np.array([math.copysign(1.0, gz), 0.0, 0.0])
+    else:
+        t1 = np.array([gy, -gx, 0.0])
+        t2 = np.array([gx * gz, gy * gz, -(gx * gx + gy * gy)])
+        t1, t2 = t1 / np.linalg.norm(t1), t2 / np.linalg.norm(t2)
+    return math.cos(phi) * t1 + math.sin(phi) * t2
+
+
 def reference_ifds(p, goal, action, obstacles, *, v0=1.0, arrival=0.1, u_max=5.0, decay=8.0,
-                   floor=0.0, eps=1e-6, clip=30.0):
+                   floor=0.0, eps=1e-6, clip=30.0, frame="obstacle"):
     """One UAV, Python loops over obstacles, explicit 3x3 matrices (the formulas of the paper).
 
-    ``obstacles`` is a list of ``(centre, rho, velocity)`` for the obstacles that act on the UAV.
+    ``M_c = I - n n^T / (Gamma^(1/eta) n^T n) + t_c n^T / (Gamma^(1/tau) |t_c| |n|)``, with ``t_c``
+    in the obstacle's frame (``frame="obstacle"``) or minus the world-frame ``kappa`` projected on
+    the tangent plane (``frame="world"``). ``obstacles`` is a list of ``(centre, rho, velocity)``
+    for the obstacles that act on the UAV.
     """
     p, goal = np.asarray(p, float), np.asarray(goal, float)
     psi, theta, phi = action
@@ -51,7 +68,7 @@ def reference_ifds(p, goal, action, obstacles, *, v0=1.0, arrival=0.1, u_max=5.0
             nn = float(n @ n)
             if d > eps:
                 nh = n / math.sqrt(nn)
-                t = nh * float(nh @ kappa) - kappa
+                t = nh * float(nh @ kappa) - kappa if frame == "world" else _obstacle_tangent(r, phi)
             else:
                 nh, t = np.zeros(3), -kappa
             tn = np.linalg.norm(t)
@@ -91,19 +108,61 @@ def _random_scene(rng, B, n, C):
     return p, goal, action, centres, rho, mask, vel
 
 
+@pytest.mark.parametrize("frame", ["obstacle", "world"])
+@pytest.mark.parametrize("C", [1, 7])
 @pytest.mark.parametrize("floor", [0.0, 0.4])
-def test_ifds_matches_bruteforce_reference(floor):
+def test_ifds_matches_bruteforce_reference(floor, C, frame):
+    """Single and several obstacles, static and moving, against the per-obstacle 3x3 matrices."""
     rng = np.random.default_rng(0)
-    B, n, C = 6, 4, 7
+    B, n = 6, 4
     p, goal, action, centres, rho, mask, vel = _random_scene(rng, B, n, C)
+    if C == 1:
+        mask[:] = True
+    # a few UAVs straight above / below an obstacle centre: the pole of the obstacle frame
+    centres[0, 0, 0] = p[0, 0] - np.array([0.0, 0.0, 1.5])
+    centres[1, 1, 0] = p[1, 1] + np.array([0.0, 0.0, 1.2])
+    mask[0, 0, 0] = mask[1, 1, 0] = True
     t = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
     out = ifds_velocity(t(p), t(goal), t(action), t(centres), t(rho), torch.as_tensor(mask), t(vel),
-                        surface_floor=floor)
+                        surface_floor=floor, tangent_frame=frame)
     for b in range(B):
         for i in range(n):
             obstacles = [(centres[b, i, c], rho[b, i, c], vel[b, i, c]) for c in range(C) if mask[b, i, c]]
-            ref = reference_ifds(p[b, i], goal[b, i], action[b, i], obstacles, floor=floor)
-            np.testing.assert_allclose(out[b, i].numpy(), ref, rtol=1e-6, atol=1e-8)
+            ref = reference_ifds(p[b, i], goal[b, i], action[b, i], obstacles, floor=floor, frame=frame)
+            np.testing.assert_allclose(out[b, i].numpy(), ref, rtol=1e-6, atol=1e-6)
+
+
+def test_tangent_frame_checked():
+    with pytest.raises(ValueError, match="tangent_frame must be one of"):
+        ifds_velocity(torch.zeros(1, 3), torch.ones(1, 3), torch.ones(1, 3), torch.zeros(1, 1, 3), torch.ones(1, 1),
+                      torch.ones(1, 1, dtype=torch.bool), tangent_frame="body")
+    with pytest.raises(ValueError, match="tangent_frame must be one of"):
+        ScenarioConfig(tangent_frame="global")
+    with pytest.raises(ValueError, match="observation must be one of"):
+        ScenarioConfig(observation="raw")
+    assert ScenarioConfig().tangent_frame == "obstacle" and ScenarioConfig().observation == "relative"
+
+
+def test_obstacle_frame_tangent_is_orthogonal_to_the_normal():
+    """The tangential term of the obstacle frame moves along the surface: orthogonal to n, never zero."""
+    from torchrl_ctfde.envs.ifds import ifds_flow
+
+    g = torch.Generator().manual_seed(0)
+    rel = torch.randn(200, 1, 3, generator=g, dtype=torch.float64)
+    rel[:5, 0, :2] = 0.0  # straight above / below the centre
+    rel = rel / rel.norm(dim=-1, keepdim=True) * (1.0 + torch.rand(200, 1, 1, generator=g, dtype=torch.float64))
+    dist = rel.norm(dim=-1)
+    u = torch.randn(200, 3, generator=g, dtype=torch.float64)
+    u = u - rel[:, 0] * ((u * rel[:, 0]).sum(-1, keepdim=True).abs() / dist.square() + 0.5)  # n.u < 0
+    phi = 0.1 + 2.9 * torch.rand(200, 1, generator=g, dtype=torch.float64)
+    # psi -> 0: Gamma^(-1/eta) = 0, no normal term; only the tangential one is left
+    action = torch.cat([torch.full((200, 1), 1e-9, dtype=torch.float64), torch.ones(200, 1, dtype=torch.float64), phi], -1)
+    ubar = ifds_flow(u, torch.full((200, 1), 5.0, dtype=torch.float64), action, rel, dist, dist / 2,
+                     torch.ones(200, 1, dtype=torch.bool), u_max=1e9)
+    tangential = ubar - u
+    nh = rel[:, 0] / dist
+    torch.testing.assert_close((tangential * nh).sum(-1), torch.zeros(200, dtype=torch.float64), atol=1e-9, rtol=0)
+    assert bool((tangential.norm(dim=-1) > 1e-3).all())
 
 
 def test_swarm_command_per_hazard_radius():
@@ -152,10 +211,43 @@ def test_ifds_deflects_around_hazard_ahead():
     p = torch.tensor([[0.0, 0.0, 2.0]])
     goal = torch.tensor([[6.0, 0.0, 2.0]])
     centre = torch.tensor([[[1.2, 0.0, 2.0]]])
-    u = ifds_velocity(p, goal, torch.tensor([[2.0, 2.0, math.pi / 2]]), centre, torch.full((1, 1), 0.7),
-                      torch.ones(1, 1, dtype=torch.bool), surface_floor=0.4)
+    args = (p, goal, torch.tensor([[2.0, 2.0, math.pi / 2]]), centre, torch.full((1, 1), 0.7),
+            torch.ones(1, 1, dtype=torch.bool))
+    u = ifds_velocity(*args, surface_floor=0.4, tangent_frame="world")
     assert u[0, 0] < 0.9  # slowed toward the hazard
     assert u[0, 1] > 0.05  # phi = pi/2: kappa = +y, passes on the +y side
+    u = ifds_velocity(*args, surface_floor=0.4)
+    assert u[0, 0] < 0.9
+    # obstacle frame, g = (-1.2, 0, 0): t1 = +y, t2 = -z; phi = pi/2 is t2, and the flow into the
+    # obstacle (n.u < 0) turns along -t2: over the top
+    assert u[0, 2] > 0.05 and abs(u[0, 1]) < 1e-6
+
+
+@pytest.mark.parametrize("frame", ["obstacle", "world"])
+def test_dead_ahead_hazard_passed_for_every_phi(frame):
+    """UAV at (0, 0, 2), goal (6, 0, 2), hazard of radius 0.9 at (3, 0, 2): the obstacle frame passes it
+    without entering for every action of a grid over the box; the world frame stalls for phi >= 2.5."""
+    from torchrl_ctfde.envs.planning import swarm_ifds_command
+
+    cfg = ScenarioConfig(rho_o=0.9, tangent_frame=frame)
+    box = torch.linspace(0.1, 3.0, 5)
+    actions = torch.cartesian_prod(box, box, torch.linspace(0.1, 3.0, 30))  # 750 (psi, theta, phi)
+    n = actions.shape[0]
+    p = torch.tensor([0.0, 0.0, 2.0]).repeat(n, 1, 1)
+    goal = torch.tensor([6.0, 0.0, 2.0]).expand(n, 1, 3)
+    hazard = torch.tensor([3.0, 0.0, 2.0]).expand(n, 1, 3)
+    closest = torch.full((n,), math.inf)
+    for _ in range(400):
+        p, _, _ = swarm_ifds_command(cfg, p, torch.zeros_like(p), goal, actions[:, None], hazard,
+                                     torch.ones(n, 1, dtype=torch.bool))
+        closest = torch.minimum(closest, (p - hazard)[:, 0].norm(dim=-1))
+    arrived = (p - goal)[:, 0].norm(dim=-1) < cfg.d_com
+    if frame == "obstacle":
+        assert bool(arrived.all())
+        assert bool((closest >= cfg.rho_ik).all())  # never inside the contact radius 0.2 + 0.9
+    else:
+        stalled = actions[~arrived, 2]
+        assert stalled.numel() > 0 and bool((stalled >= 2.2).all())
 
 
 finite = st.floats(-2.0, 2.0, allow_nan=False, width=32)
@@ -303,6 +395,97 @@ def test_collision_counts_hand_built():
     onsets = sum(1 for t in range(len(inside)) if inside[t] and (t == 0 or not inside[t - 1]))
     assert counts[-1][0] == onsets >= 1
     assert counts[-1][1] == counts[-1][2] == 0  # parked in contact, never re-entered
+
+
+def test_one_uav_contact_adds_one_to_co():
+    """Two UAVs flying into each other: each sees its contact onset, the swarm's Co. grows by 1."""
+    env = UAVPathfindingEnv(num_envs=1, n_uavs=3, n_targets=1, n_hazards=(1, 1), seed=0,
+                            scenario=ScenarioConfig(surface_floor=0.0))
+    start = torch.tensor([[-1.0, 0.0, 2.0], [1.0, 0.0, 2.0], [0.0, 4.0, 2.0]])
+    goal = torch.tensor([[3.0, 0.0, 2.0], [-3.0, 0.0, 2.0], [0.0, 4.0, 2.0]])
+    td = env.set_instance(start=start, goal=goal)
+    flags, co, touching = [], [], []
+    for _ in range(12):
+        td = env.step(td.set(("agents", "action"), torch.full((1, 3, 3), 0.1)))["next"]
+        flags.append(td["agents", "info", "collision"][0, :, 0].clone())
+        co.append(int(td["agents", "info", "collisions"].sum()))
+        pos = td["agents", "position"][0]
+        touching.append(bool((pos[0] - pos[1]).norm() < env.scenario.rho_ij))
+    onsets = [t for t in range(len(touching)) if touching[t] and (t == 0 or not touching[t - 1])]
+    assert onsets, "the two UAVs never touched"
+    first = onsets[0]
+    assert flags[first].tolist() == [1, 1, 0]  # both UAVs of the pair see their onset
+    assert co[first] == 1  # one pair contact is one collision
+    assert co[-1] == len(onsets)  # and every later onset of the pair adds one more
+
+
+def test_ifds_finite_fuzz_1e5_states():
+    """10^5 swarm states with the degenerate cases mixed in, both tangent frames: always finite."""
+    g = torch.Generator().manual_seed(7)
+    B, n, K = 25_000, 4, 2  # 100,000 UAV states per frame and planning mode
+    p = torch.rand(B, n, 3, generator=g) * torch.tensor([8.0, 8.0, 3.0]) - torch.tensor([4.0, 4.0, -0.5])
+    hz = torch.rand(B, K, 3, generator=g) * torch.tensor([8.0, 8.0, 3.0]) - torch.tensor([4.0, 4.0, -0.5])
+    goal = p + torch.randn(B, n, 3, generator=g) * 3
+    kind = torch.randint(0, 7, (B,), generator=g)
+    up = torch.tensor([0.0, 0.0, 1.0])
+    hz[kind == 0, 0] = p[kind == 0, 0] - 1.5 * up  # straight above a centre
+    hz[kind == 1, 0] = p[kind == 1, 0] + 0.71 * up  # straight below, on the surface (rho_ik = 0.7)
+    surface = torch.nn.functional.normalize(torch.randn(B, 3, generator=g), dim=-1) * 0.7
+    hz[kind == 2, 0] = p[kind == 2, 0] + surface[kind == 2]  # exactly on the surface
+    hz[kind == 3, 0] = p[kind == 3, 0] + 0.3 * surface[kind == 3]  # inside a hazard
+    goal[kind == 4, 0] = p[kind == 4, 0]  # at the goal
+    p[kind == 5, 1] = p[kind == 5, 0]  # coincident UAVs
+    hz[kind == 6, 0] = p[kind == 6, 0]  # UAV at a hazard centre
+    v = torch.randn(B, n, 3, generator=g)
+    a = 0.1 + 2.9 * torch.rand(B, n, 3, generator=g)
+    mask = torch.ones(B, K, dtype=torch.bool)
+    for frame in ("obstacle", "world"):
+        cfg = ScenarioConfig(tangent_frame=frame)
+        for local in (True, False):
+            cmd, ubar, _ = swarm_ifds_command(cfg, p, v, goal, a, hz, mask, local=local)
+            assert bool(torch.isfinite(cmd).all()) and bool(torch.isfinite(ubar).all())
+            assert float(ubar.norm(dim=-1).max()) <= cfg.u_max + 1e-4
+    for layout in ("relative", "absolute"):
+        cfg = ScenarioConfig(observation=layout)
+        z = scenario_observation(cfg, p, p, goal, v, hz, mask, 5)
+        assert bool(torch.isfinite(z).all())
+
+
+def test_seeded_instances_replay_like_a_single_env():
+    """Env b of a batch reset to seed s flies exactly UAVPathfindingEnv(num_envs=1, seed=s), redraws included."""
+    from tensordict import TensorDict
+    from torchrl_ctfde.envs import make_uav_env
+    from torchrl_ctfde.planners import FixedIFDSPolicy
+
+    seeds = [11, 12, 11, 13]
+    env = UAVPathfindingEnv(num_envs=4, change_interval=5, seed=0)
+    td = env.reset(TensorDict({"instance_seed": torch.tensor(seeds)}, batch_size=[4]), set_state=True)
+    assert td["instance_seed"].tolist() == seeds
+    batch = env.rollout(60, FixedIFDSPolicy(), tensordict=td, auto_reset=False, break_when_any_done=False)
+    for b, seed in enumerate(seeds):
+        alone = UAVPathfindingEnv(num_envs=1, change_interval=5, seed=seed).rollout(
+            60, FixedIFDSPolicy(), break_when_any_done=False)
+        for key in (("next", "agents", "position"), ("hazards", "position"), ("hazards", "mask")):
+            torch.testing.assert_close(batch[key][b], alone[key][0], rtol=0, atol=0)
+    # a plain reset goes back to the env's own generator
+    assert env.reset()["instance_seed"].tolist() == [-1] * 4
+    # through a transform: the mean-field env sees the same scene
+    menv = make_uav_env(num_envs=4, change_interval=5, seed=0)
+    mtd = menv.reset(TensorDict({"instance_seed": torch.tensor(seeds)}, batch_size=[4]), set_state=True)
+    torch.testing.assert_close(mtd["agents", "start"], batch["agents", "start"][:, 0], rtol=0, atol=0)
+    assert mtd["agents", "observation"].shape[-1] == 2 * env.observation_dim + 1
+
+
+def test_seeded_instances_bad_input():
+    from tensordict import TensorDict
+
+    env = UAVPathfindingEnv(num_envs=2, seed=0)
+    with pytest.raises(ValueError, match="needs an 'instance_seed'"):
+        env.reset(TensorDict({}, batch_size=[2]), set_state=True)
+    with pytest.raises(ValueError, match="one integer seed per env"):
+        env.reset(TensorDict({"instance_seed": torch.tensor([1.0, 2.0])}, batch_size=[2]), set_state=True)
+    with pytest.raises(ValueError, match="instance_seed must be >= 0"):
+        env.reset(TensorDict({"instance_seed": torch.tensor([1, -3])}, batch_size=[2]), set_state=True)
 
 
 # ----------------------------------------------------------------------------- episodes

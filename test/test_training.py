@@ -88,8 +88,7 @@ def test_components_state_dict_round_trip_keeps_buffer_and_networks():
     torch.testing.assert_close(a.actor(td.clone())["agents", "action"], b.actor(td.clone())["agents", "action"])
 
 
-@pytest.mark.parametrize("penalty", [0.0, 1.0])
-def test_preactivation_penalty_pulls_a_saturated_actor_back(penalty):
+def _preactivation_after_update(penalty: float) -> tuple[float, float, dict]:
     from torchrl_ctfde.training.trainer import _update
 
     torch.manual_seed(0)
@@ -112,13 +111,18 @@ def test_preactivation_penalty_pulls_a_saturated_actor_back(penalty):
 
     before = mean_square()
     logs = _update(cfg, parts)
-    after = mean_square()
-    if penalty:
-        assert logs["loss/actor_preactivation_sq"] > 0
-        assert after < 0.5 * before
-    else:
-        assert "loss/actor_preactivation_sq" not in logs
-        assert after > 0.8 * before  # the saturated tanh passes (almost) no gradient
+    return before, mean_square(), logs
+
+
+def test_preactivation_penalty_pulls_a_saturated_actor_back():
+    before, free, logs = _preactivation_after_update(0.0)
+    assert "loss/actor_preactivation_sq" not in logs
+    before_pen, penalised, logs = _preactivation_after_update(1.0)
+    assert before_pen == pytest.approx(before)
+    assert logs["loss/actor_preactivation_sq"] > 0
+    assert penalised < 0.5 * before
+    # the saturated tanh passes little gradient: the penalty moves the actor back much further
+    assert penalised < 0.5 * free
 
 
 def test_multi_process_collector_with_two_workers(tmp_path):

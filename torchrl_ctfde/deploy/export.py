@@ -9,7 +9,8 @@ Checkpoint (what training saves, what :func:`export_policy` reads): a dict, or a
             "observation_dim": 52,                 # the actor's input size (mean-field-extended in CTFDE)
             "num_cells": [256, 256],               # hidden widths given to make_actor
             "mean_field": {"radius": 2.0, ...} or None,   # MeanFieldTransform keyword arguments
-            "scenario": dataclasses.asdict(ScenarioConfig(...)),
+            "scenario": dataclasses.asdict(ScenarioConfig(...)),   # tangent frame, observation layout
+                                                   # included (absent: LEGACY_SCENARIO)
             "n_observed_hazards": 5,               # optional: inferred from observation_dim
             "mode": "ctfde",                       # optional: "ctfde" (default) or "ctpde"
         },
@@ -37,6 +38,8 @@ from torch import nn
 
 __all__ = [
     "FORMAT_VERSION",
+    "LEGACY_SCENARIO",
+    "saved_scenario",
     "ExportedPolicy",
     "build_actor",
     "export_policy",
@@ -51,6 +54,34 @@ _META_FILE = "ctfde_policy.json"
 _MEAN_FIELD_KEYS = ("radius", "weighting", "eps", "count_feature", "normalize_count")
 _MODES = ("ctfde", "ctpde")
 _MAX_UAVS = 1 << 16
+#: What a saved scenario without ``tangent_frame`` / ``observation`` (an actor saved before they
+#: existed) was trained with.
+LEGACY_SCENARIO = {"tangent_frame": "world", "observation": "absolute"}
+
+
+def saved_scenario(scenario: Mapping[str, Any]) -> dict:
+    """A scenario dict as a policy was trained with it.
+
+    A complete scenario saved before ``tangent_frame`` and ``observation`` existed (every other
+    :class:`~torchrl_ctfde.envs.ScenarioConfig` field present, those two absent) was trained with
+    :data:`LEGACY_SCENARIO`: it gets those values, not today's defaults. A partial dict (``{}``,
+    ``{"rho_o": 0.6}``) means today's defaults for what it leaves out.
+
+    Examples:
+        >>> import dataclasses
+        >>> from torchrl_ctfde.deploy.export import saved_scenario
+        >>> from torchrl_ctfde.envs import ScenarioConfig
+        >>> old = {k: v for k, v in dataclasses.asdict(ScenarioConfig()).items() if k not in ("tangent_frame", "observation")}
+        >>> saved_scenario(old)["tangent_frame"], saved_scenario({}).get("tangent_frame", "default")
+        ('world', 'default')
+    """
+    from torchrl_ctfde.envs.scenario import ScenarioConfig
+
+    scenario = dict(scenario)
+    older = [f.name for f in dataclasses.fields(ScenarioConfig) if f.name not in LEGACY_SCENARIO]
+    if all(k in scenario for k in older) and not any(k in scenario for k in LEGACY_SCENARIO):
+        scenario.update(LEGACY_SCENARIO)
+    return scenario
 
 
 class ExportedPolicy(NamedTuple):
@@ -113,6 +144,7 @@ def policy_config(config: Mapping[str, Any]) -> dict:
         scenario = dataclasses.asdict(scenario)
     if not isinstance(scenario, Mapping):
         raise ValueError(f"checkpoint['config']['scenario'] must be a dict, got {type(scenario).__name__}.")
+    scenario = saved_scenario(scenario)
     try:
         scenario = dataclasses.asdict(ScenarioConfig(**scenario))
     except TypeError as err:

@@ -24,7 +24,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_ctfde.deploy.export import ExportedPolicy, build_actor, load_policy
-from torchrl_ctfde.envs.observation import build_observation
+from torchrl_ctfde.envs.observation import scenario_observation
 from torchrl_ctfde.envs.planning import swarm_ifds_command
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.transforms.mean_field import MeanFieldTransform
@@ -195,8 +195,8 @@ class SwarmRuntime:
     # ------------------------------------------------------------------ decision
     def observe(self, position, start, goal, velocity, hazard_position, hazard_mask) -> torch.Tensor:
         """The actor's input for every UAV: ``z^i``, extended by the mean field in CTFDE."""
-        z = build_observation(position, start, goal, velocity, hazard_position, hazard_mask,
-                              self.scenario.d_nei, self.n_slots)
+        z = scenario_observation(self.scenario, position, start, goal, velocity, hazard_position, hazard_mask,
+                                 self.n_slots)
         if self.mean_field is None:
             return z
         td = TensorDict({_OBS: z, _POS: position}, batch_size=position.shape[:-1])
@@ -422,14 +422,14 @@ class UAVRuntime:
         hazard_position = _as_tensor("hazard_position", hazard_position, (3,)).reshape(-1, 3)
         if hazard_mask is None:
             hazard_mask = torch.ones(hazard_position.shape[0], dtype=torch.bool)
-        z = build_observation(
+        z = scenario_observation(
+            rt.scenario,
             position,
             _as_tensor("start", start, (3,)).reshape(1, 3),
             _as_tensor("goal", goal, (3,)).reshape(1, 3),
             _as_tensor("velocity", velocity, (3,)).reshape(1, 3),
             hazard_position,
             torch.as_tensor(hazard_mask, dtype=torch.bool).reshape(-1),
-            rt.scenario.d_nei,
             rt.n_slots,
         )
         return z[0]
@@ -514,7 +514,7 @@ class UAVRuntime:
             td = TensorDict({_OBS: torch.cat([z[None], nb_obs]), _POS: group_pos}, batch_size=[m + 1])
             obs = rt.mean_field(td).get(_OBS)[0]
             mf = rt.mean_field
-            if mf.count_feature and mf.normalize_count and m:
+            if mf.count_feature and mf.normalize_count is True and m:
                 # the transform normalises by the group heard from (m); the policy by the swarm
                 size = m + 1 if swarm_size is None else int(swarm_size)
                 if size < m + 1:

@@ -1,9 +1,9 @@
 """Environments: the batched stochastic multi-UAV pathfinding env and its parts."""
 from torchrl_ctfde.envs.dynamics import PointMassConfig, PointMassDynamics
-from torchrl_ctfde.envs.ifds import ifds_flow, ifds_next_position, ifds_velocity
-from torchrl_ctfde.envs.observation import build_observation, observation_dim
+from torchrl_ctfde.envs.ifds import TANGENT_FRAMES, ifds_flow, ifds_next_position, ifds_velocity
+from torchrl_ctfde.envs.observation import build_observation, observation_dim, scenario_observation
 from torchrl_ctfde.envs.planning import swarm_ifds_command
-from torchrl_ctfde.envs.scenario import ScenarioConfig
+from torchrl_ctfde.envs.scenario import OBSERVATION_LAYOUTS, ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW, UAVPathfindingEnv
 from torchrl_ctfde.envs.position_command import PositionCommandEnv
 from torchrl_ctfde.envs.make import make_uav_env  # noqa: E402  (imports the transform lazily)
@@ -11,10 +11,12 @@ from torchrl_ctfde.envs.make import make_uav_env  # noqa: E402  (imports the tra
 __all__ = [
     "ACTION_HIGH",
     "ACTION_LOW",
+    "OBSERVATION_LAYOUTS",
     "PointMassConfig",
     "PointMassDynamics",
     "PositionCommandEnv",
     "ScenarioConfig",
+    "TANGENT_FRAMES",
     "UAVPathfindingEnv",
     "build_observation",
     "ifds_flow",
@@ -22,5 +24,6 @@ __all__ = [
     "ifds_velocity",
     "make_uav_env",
     "observation_dim",
+    "scenario_observation",
     "swarm_ifds_command",
 ]

@@ -12,9 +12,17 @@ Notation follows ``DESIGN.md`` section 2. For a UAV at ``p`` with goal ``p_e`` a
 * ``M_c u = u - n (n.u) / (Gamma^(1/eta) n.n) + t (n.u) / (Gamma^(1/tau) ||t|| ||n||)``, applied
   as vector operations with unit vectors, ``M_c u = u - g_n nh (nh.u) + g_t th (nh.u)``,
   ``g_n = Gamma^(-1/eta)``, ``g_t = Gamma^(-1/tau)``;
-* the tangent ``t`` is minus ``kappa`` projected on the obstacle's tangent plane: the flow
-  toward an obstacle has ``n.u < 0``, so the term ``t (n.u)`` turns it toward ``+kappa`` and
-  ``phi`` chooses the side on which the UAV passes;
+* the tangent ``t_c`` (``tangent_frame="obstacle"``, the default, as in the paper's reference IFDS
+  of Wu et al. 2019 and the authors' code): ``kappa`` read in each obstacle's local frame
+  ``(t1, t2, n)``. With ``g = p - p_c``, ``t1 = [g_y, -g_x, 0]`` (horizontal tangent),
+  ``t2 = [g_x g_z, g_y g_z, -(g_x^2 + g_y^2)]`` (vertical tangent), both normalised, and
+  ``t_c = cos(phi) t1 + sin(phi) t2``, a unit vector orthogonal to ``n``: ``phi`` picks, per
+  obstacle, the side on which the UAV passes it. Straight above or below a centre
+  (``g_x = g_y = 0``) ``t1`` and ``t2`` are undefined; the frame is then the limit reached from
+  the obstacle's ``+x`` side, ``t1 = [0, -1, 0]``, ``t2 = [sign(g_z), 0, 0]``, so the UAV is still
+  turned off the pole. ``tangent_frame="world"`` keeps the earlier reading, for ablations: ``t_c``
+  is minus the world-frame ``kappa`` projected on the obstacle's tangent plane (zero when
+  ``kappa`` is parallel to ``n``), so ``phi`` is one global direction of swirl;
 * moving obstacles: ``ubar_c = M_c (u - v_c') + v_c'`` with ``v_c' = v_c exp(-Gamma_c/lambda)``;
 * several obstacles are combined with the standard IFDS weights
   ``w_c = prod_{k != c} (Gamma_k - 1) / ((Gamma_k - 1) + (Gamma_c - 1))``, normalised to sum to
@@ -33,7 +41,17 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["ifds_velocity", "ifds_flow", "ifds_next_position"]
+__all__ = ["TANGENT_FRAMES", "check_tangent_frame", "ifds_velocity", "ifds_flow", "ifds_next_position"]
+
+#: Frames in which the tangent direction ``kappa`` of eq. (9.1) can be read.
+TANGENT_FRAMES = ("obstacle", "world")
+
+
+def check_tangent_frame(tangent_frame: str) -> str:
+    """Returns ``tangent_frame`` if it is one of :data:`TANGENT_FRAMES`, else raises ``ValueError``."""
+    if tangent_frame not in TANGENT_FRAMES:
+        raise ValueError(f"tangent_frame must be one of {TANGENT_FRAMES}, got {tangent_frame!r}.")
+    return tangent_frame
 
 
 def ifds_velocity(
@@ -52,6 +70,7 @@ def ifds_velocity(
     surface_floor: float = 0.0,
     eps: float = 1e-6,
     exp_clip: float = 30.0,
+    tangent_frame: str = "obstacle",
 ) -> torch.Tensor:
     """Disturbed flow ``ubar`` of every UAV, vectorised over any batch of UAVs and obstacles.
 
@@ -71,6 +90,8 @@ def ifds_velocity(
             UAVs outside the obstacle (``0`` is the paper's formula).
         eps: floor of distances and of ``Gamma - 1`` in the weights.
         exp_clip: bound on the exponent of eq. (9.1).
+        tangent_frame: ``"obstacle"`` (default: ``kappa`` in each obstacle's frame) or
+            ``"world"`` (the ablation), see the module docstring.
 
     Returns:
         ``[*B, 3]`` disturbed flow ``ubar``; ``position + ubar * dt`` is the next position.
@@ -94,6 +115,7 @@ def ifds_velocity(
     return ifds_flow(
         u, d_goal, action, rel, dist, obstacle_radius, obstacle_mask, rel_v,
         u_max=u_max, velocity_decay=velocity_decay, surface_floor=surface_floor, eps=eps, exp_clip=exp_clip,
+        tangent_frame=tangent_frame,
     )
 
 
@@ -112,6 +134,7 @@ def ifds_flow(
     surface_floor: float = 0.0,
     eps: float = 1e-6,
     exp_clip: float = 30.0,
+    tangent_frame: str = "obstacle",
 ) -> torch.Tensor:
     """The kernel of :func:`ifds_velocity` on precomputed geometry (what the env already has).
 
@@ -121,12 +144,17 @@ def ifds_flow(
         obstacle_radius, obstacle_mask: as in :func:`ifds_velocity`.
         rel_v: ``[*B, C]`` = ``(p - p_c) . v_c`` for moving obstacles, or ``None``.
 
-    The sum over obstacles is reorganised so that nothing of size ``C x 3`` but the normals is
-    materialised: with unit normals ``nh_c``, ``s_c = nh_c . kappa`` and normalised weights
-    ``w_c``, ``ubar = u + sum_c w_c (nh_c . (u - v_c')) (g_t th_c - g_n nh_c)`` and
-    ``th_c = (s_c nh_c - kappa) / ||s_c nh_c - kappa||`` expand to one weighted sum of the
-    normals and one multiple of ``kappa``.
+    Both frames are computed without building a 3x3 matrix per obstacle: with unit normals
+    ``nh_c`` and normalised weights ``w_c``,
+    ``ubar = u + sum_c w_c (nh_c . (u - v_c')) (g_t th_c - g_n nh_c)``. In the obstacle frame
+    ``th_c = cos(phi) t1_c + sin(phi) t2_c`` is written with the normal's azimuth
+    ``(c_x, c_y) = (nh_x, nh_y) / h`` and ``h = ||(nh_x, nh_y)||``, so the sum reduces to five
+    weighted sums over the obstacles combined with ``cos(phi)``, ``sin(phi)``; in the world frame
+    ``th_c = (s_c nh_c - kappa) / ||s_c nh_c - kappa||`` with ``s_c = nh_c . kappa`` reduces to one
+    weighted sum of the normals and one multiple of ``kappa``. Nothing of size ``C x 3`` but the
+    normals is materialised.
     """
+    check_tangent_frame(tangent_frame)
     psi, theta, phi = action.unbind(-1)
     inv_d = 1.0 / dist.clamp(min=eps)
     nh = rel * inv_d.unsqueeze(-1)  # unit normal (shorter than 1 only for coincident centres)
@@ -141,13 +169,9 @@ def ifds_flow(
     g_n = torch.exp(-log_gamma / (shape * psi.unsqueeze(-1)).clamp(min=1e-30))  # Gamma^(-1/eta) in (0, 1]
     g_t = torch.exp(-log_gamma / (shape * theta.unsqueeze(-1)).clamp(min=1e-30))
 
-    kappa = torch.stack([phi.cos(), phi.sin(), torch.zeros_like(phi)], -1)  # [*B, 3]
-    s = (nh @ kappa.unsqueeze(-1)).squeeze(-1)  # nh . kappa
     nu = (nh @ u.unsqueeze(-1)).squeeze(-1)  # nh . u
     if rel_v is not None:
         nu = nu - torch.exp(-gamma_c / velocity_decay) * rel_v * inv_d
-    t_sq = 1.0 - s.square() * (2.0 - (dist * inv_d).square())  # ||s nh - kappa||^2
-    inv_t = t_sq.clamp(min=eps * eps).rsqrt()
 
     # standard IFDS weights w_c = prod_{k != c} g_k / (g_k + g_c), g = Gamma - 1; absent k -> factor 1.
     # The k = c factor (1/2 for every c) cancels in the normalisation, so it is not removed.
@@ -157,9 +181,32 @@ def ifds_flow(
     w = w / w.sum(-1, keepdim=True).clamp(min=1e-30)  # all zero when no obstacle acts: ubar = u
 
     coef = w * nu
-    alpha = coef * (g_t * s * inv_t - g_n)
-    beta = (coef * g_t * inv_t).sum(-1, keepdim=True)
-    ubar = u + (alpha.unsqueeze(-2) @ nh).squeeze(-2) - beta * kappa
+    cos_phi, sin_phi = phi.cos().unsqueeze(-1), phi.sin().unsqueeze(-1)  # [*B, 1]
+    if tangent_frame == "obstacle":
+        n_x, n_y, n_z = nh.unbind(-1)
+        h = torch.sqrt(n_x.square() + n_y.square())
+        pole = h <= 1e-6  # straight above / below the centre: the limit from the +x side
+        inv_h = 1.0 / h.clamp(min=1e-6)
+        c_x = torch.where(pole, torch.ones_like(h), n_x * inv_h)
+        c_y = torch.where(pole, torch.zeros_like(h), n_y * inv_h)
+        a = coef * g_t
+        # sum_c a_c th_c, th = cos(phi) [c_y, -c_x, 0] + sin(phi) [c_x n_z, c_y n_z, -h]
+        sa_x, sa_y = (a * c_x).sum(-1, keepdim=True), (a * c_y).sum(-1, keepdim=True)
+        az = a * n_z
+        sa_xz, sa_yz = (az * c_x).sum(-1, keepdim=True), (az * c_y).sum(-1, keepdim=True)
+        sa_h = (a * h).sum(-1, keepdim=True)
+        tangential = torch.cat(
+            [cos_phi * sa_y + sin_phi * sa_xz, sin_phi * sa_yz - cos_phi * sa_x, -sin_phi * sa_h], -1
+        )
+        ubar = u + tangential - ((coef * g_n).unsqueeze(-2) @ nh).squeeze(-2)
+    else:
+        kappa = torch.cat([cos_phi, sin_phi, torch.zeros_like(cos_phi)], -1)  # [*B, 3]
+        s = (nh @ kappa.unsqueeze(-1)).squeeze(-1)  # nh . kappa
+        t_sq = 1.0 - s.square() * (2.0 - (dist * inv_d).square())  # ||s nh - kappa||^2
+        inv_t = t_sq.clamp(min=eps * eps).rsqrt()
+        alpha = coef * (g_t * s * inv_t - g_n)
+        beta = (coef * g_t * inv_t).sum(-1, keepdim=True)
+        ubar = u + (alpha.unsqueeze(-2) @ nh).squeeze(-2) - beta * kappa
     speed = ubar.norm(dim=-1, keepdim=True)
     return ubar * (u_max / speed.clamp(min=u_max))
 

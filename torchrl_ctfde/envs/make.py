@@ -6,7 +6,11 @@ from typing import Any
 
 from torchrl.envs import TransformedEnv
 
-__all__ = ["make_uav_env"]
+__all__ = ["MEAN_FIELD_COUNT_SCALE", "make_uav_env"]
+
+#: The mean field's neighbour count is divided by this fixed number (not by ``n_uavs - 1``), so
+#: the feature means the same at every swarm size: four neighbours read 1.0 at U6 as at U48.
+MEAN_FIELD_COUNT_SCALE = 4.0
 
 
 def make_uav_env(
@@ -26,7 +30,7 @@ def make_uav_env(
     :class:`~torchrl_ctfde.transforms.MeanFieldTransform` that reads
     ``("agents", "observation")`` and ``("agents", "position")`` and writes
     ``("agents", "mean_field_observation")`` (:math:`\\tilde z^i` plus the
-    normalised neighbour count); with ``concat=True`` (default) the observation
+    neighbour count over :data:`MEAN_FIELD_COUNT_SCALE`); with ``concat=True`` (default) the observation
     itself becomes the extended observation :math:`z^i_{ext} = (z^i, \\tilde z^i)`
     of eq. ``equ71``, so an actor reading ``("agents", "observation")`` gets the
     CTFDE input. With ``mean_field=False`` the env is wrapped in a
@@ -91,6 +95,7 @@ def make_uav_env(
         weighting=weighting,
         radius=radius,
         concat=concat,
+        normalize_count=MEAN_FIELD_COUNT_SCALE,
     )
     kwargs.update(mean_field_kwargs or {})
     return TransformedEnv(base, MeanFieldTransform(**kwargs))

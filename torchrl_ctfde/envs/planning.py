@@ -10,7 +10,7 @@ import torch
 from torchrl_ctfde.envs.ifds import ifds_flow
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 
-__all__ = ["swarm_ifds_command"]
+__all__ = ["obstacle_flow", "swarm_ifds_command"]
 
 
 def swarm_ifds_command(
@@ -57,34 +57,78 @@ def swarm_ifds_command(
         tensor([[0.1000, 0.1000]])
     """
     n = position.shape[-2]
-    rel = torch.cat(
-        [position.unsqueeze(-2) - position.unsqueeze(-3), position.unsqueeze(-2) - hazard_position.unsqueeze(-3)], -2
-    )  # [*B, n, n + K, 3]
-    dist = rel.norm(dim=-1)
-    uav_dist, hz_dist = dist[..., :n], dist[..., n:]
     not_self = ~torch.eye(n, dtype=torch.bool, device=position.device)
+    ubar, dist = obstacle_flow(
+        cfg, position, goal, action,
+        position.unsqueeze(-3), velocity.unsqueeze(-3), not_self,
+        hazard_position.unsqueeze(-3), hazard_mask.unsqueeze(-2),
+        local=local, hazard_radius=None if hazard_radius is None else hazard_radius.unsqueeze(-2),
+    )
+    if parked is not None:
+        ubar = torch.where(parked.unsqueeze(-1), torch.zeros_like(ubar), ubar)
+    return position + ubar * cfg.dt, ubar, dist
+
+
+def obstacle_flow(
+    cfg: ScenarioConfig,
+    position: torch.Tensor,
+    goal: torch.Tensor,
+    action: torch.Tensor,
+    uav_position: torch.Tensor,
+    uav_velocity: torch.Tensor,
+    uav_mask: torch.Tensor,
+    hazard_position: torch.Tensor,
+    hazard_mask: torch.Tensor,
+    *,
+    local: bool | torch.Tensor = True,
+    hazard_radius: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """IFDS flow ``ubar`` of UAVs at ``position`` among given UAV and hazard obstacles.
+
+    The obstacle rules of :func:`swarm_ifds_command` for any set of planning points: the UAVs
+    ``uav_position`` (radius ``2 rho_u``, moving with ``uav_velocity``) that ``uav_mask`` admits,
+    all of them (``local=False``) or those within ``d_nei`` (``local=True``), and the hazards within
+    ``d_nei`` (radius ``rho_u + hazard_radius``, static). Used for the swarm's own step and for
+    what-if steps (a UAV at a trial position among predicted neighbours).
+
+    Args:
+        cfg: scenario constants (``tangent_frame`` included).
+        position, goal, action: ``[*S, 3]``.
+        uav_position, uav_velocity: broadcastable to ``[*S, m, 3]``; uav_mask: to ``[*S, m]``.
+        hazard_position: broadcastable to ``[*S, K, 3]``; hazard_mask: to ``[*S, K]``.
+        local: bool, or a bool tensor broadcastable to ``[*S, 1]``.
+        hazard_radius: broadcastable to ``[*S, K]``, default ``cfg.rho_o``.
+
+    Returns:
+        ``(ubar [*S, 3], dist [*S, m + K])``, the UAV then hazard centre distances.
+    """
+    rel_u = position.unsqueeze(-2) - uav_position
+    rel_h = position.unsqueeze(-2) - hazard_position
+    lead = torch.broadcast_shapes(rel_u.shape[:-2], rel_h.shape[:-2])
+    rel = torch.cat([rel_u.expand(*lead, *rel_u.shape[-2:]), rel_h.expand(*lead, *rel_h.shape[-2:])], -2)
+    dist = rel.norm(dim=-1)
+    m = rel_u.shape[-2]
+    uav_dist, hz_dist = dist[..., :m], dist[..., m:]
     if isinstance(local, bool):
-        uav_link = not_self & (uav_dist < cfg.d_nei) if local else not_self.expand_as(uav_dist)
+        uav_link = uav_mask & (uav_dist < cfg.d_nei) if local else uav_mask.expand_as(uav_dist)
     else:
-        uav_link = not_self & (~local | (uav_dist < cfg.d_nei))
-    hz_link = hazard_mask.unsqueeze(-2) & (hz_dist < cfg.d_nei)
+        uav_link = uav_mask & (~local | (uav_dist < cfg.d_nei))
+    hz_link = hazard_mask & (hz_dist < cfg.d_nei)
     mask = torch.cat([uav_link, hz_link], -1)
     # neighbours move: (p_i - p_j) . v_j; hazards are static between redraws
-    rel_v = torch.cat([(rel[..., :n, :] * velocity.unsqueeze(-3)).sum(-1), torch.zeros_like(hz_dist)], -1)
+    rel_v = torch.cat([(rel[..., :m, :] * uav_velocity).sum(-1), torch.zeros_like(hz_dist)], -1)
+    k = hz_dist.shape[-1]
     if hazard_radius is None:
-        radius = torch.cat(
-            [dist.new_full((n,), cfg.rho_ij), dist.new_full((hazard_position.shape[-2],), cfg.rho_ik)]
-        )
-    else:  # [*B, 1, n + K]: one radius per hazard, broadcast over the UAVs
-        hz_radius = cfg.rho_u + hazard_radius.to(dist.dtype)
-        radius = torch.cat([hz_radius.new_full((*hz_radius.shape[:-1], n), cfg.rho_ij), hz_radius], -1).unsqueeze(-2)
+        radius = torch.cat([dist.new_full((m,), cfg.rho_ij), dist.new_full((k,), cfg.rho_ik)])
+    else:
+        hz_radius = (cfg.rho_u + hazard_radius.to(dist.dtype)).expand_as(hz_dist)
+        radius = torch.cat([hz_radius.new_full((*hz_radius.shape[:-1], m), cfg.rho_ij), hz_radius], -1)
     r_goal = position - goal
     d_goal = r_goal.norm(dim=-1, keepdim=True)
     u = r_goal * (-cfg.v0 / d_goal.clamp(min=cfg.v0 * cfg.dt))
     ubar = ifds_flow(
         u, d_goal, action, rel, dist, radius, mask, rel_v,
         u_max=cfg.u_max, velocity_decay=cfg.velocity_decay, surface_floor=cfg.surface_floor,
+        tangent_frame=cfg.tangent_frame,
     )
-    if parked is not None:
-        ubar = torch.where(parked.unsqueeze(-1), torch.zeros_like(ubar), ubar)
-    return position + ubar * cfg.dt, ubar, dist
+    return ubar, dist

@@ -15,12 +15,21 @@ from typing import Tuple
 
 import torch
 
+from torchrl_ctfde.envs.ifds import TANGENT_FRAMES
+
 __all__ = [
+    "OBSERVATION_LAYOUTS",
     "ScenarioConfig",
     "sample_starts",
     "sample_goals",
     "sample_hazards",
+    "draw_hazard_randoms",
+    "place_hazards",
 ]
+
+
+#: Layouts of the per-UAV observation (:attr:`ScenarioConfig.observation`).
+OBSERVATION_LAYOUTS = ("relative", "absolute")
 
 
 def _check(cond: bool, name: str, allowed: str, value) -> None:
@@ -79,6 +88,17 @@ class ScenarioConfig:
         goal_spacing: distance between the goals of UAVs that share a target area. Ours:
             ``2 rho_u + d_thr + 0.1`` when left ``None``, so UAVs parked at a shared target
             area are outside each other's threat zone.
+        tangent_frame: ``"obstacle"`` (default): the tangent direction ``kappa`` of eq. (9.1) is
+            read in each obstacle's local frame, as in the paper's reference IFDS and the
+            authors' code, so ``phi`` picks the side on which each obstacle is passed;
+            ``"world"``: in world coordinates (one global swirl direction; the ablation, and
+            what actors saved before this field existed were trained with). See
+            :mod:`torchrl_ctfde.envs.ifds`.
+        observation: layout of the observation ``z^i`` of eq. (7). ``"relative"`` (default):
+            goal, start and hazards as vectors from the UAV, scale-normalised (see
+            :func:`~torchrl_ctfde.envs.observation.build_observation`); ``"absolute"``: eq. (7)
+            read literally, world coordinates unscaled (what actors saved before this field
+            existed were trained with).
 
     Examples:
         >>> from torchrl_ctfde.envs import ScenarioConfig
@@ -117,10 +137,17 @@ class ScenarioConfig:
     spawn_margin: float = 0.1
     hazard_candidates: int = 16
     goal_spacing: float | None = None
+    tangent_frame: str = "obstacle"
+    observation: str = "relative"
 
     def __post_init__(self):
+        _check(self.tangent_frame in TANGENT_FRAMES, "tangent_frame", f"one of {TANGENT_FRAMES}", self.tangent_frame)
+        _check(self.observation in OBSERVATION_LAYOUTS, "observation", f"one of {OBSERVATION_LAYOUTS}",
+               self.observation)
         for f in fields(self):
             v = getattr(self, f.name)
+            if isinstance(v, str):
+                continue
             if isinstance(v, (list, tuple)):
                 v = tuple(float(x) for x in v)
                 setattr(self, f.name, v)
@@ -284,6 +311,48 @@ def sample_goals(
     return targets, goals, assignment
 
 
+def draw_hazard_randoms(
+    cfg: ScenarioConfig, num_envs: int, n_hazards: Tuple[int, int], gen: torch.Generator, device
+) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The random part of one hazard redraw: candidate centres and the number of hazards.
+
+    Returns:
+        ``(candidates [B, K_max, C, 3], count [B, 1] int64)`` with ``C = cfg.hazard_candidates``,
+        drawn from ``gen`` in the order :func:`sample_hazards` draws them.
+    """
+    k_min, k_max = n_hazards
+    c = int(cfg.hazard_candidates)
+    z_lo, z_hi = cfg.flight_band
+    lo = torch.tensor([cfg.hazard_x[0], cfg.world_low[1] + 0.5, z_lo], device=device)
+    hi = torch.tensor([cfg.hazard_x[1], cfg.world_high[1] - 0.5, z_hi], device=device)
+    cand = lo + (hi - lo) * torch.rand(num_envs, k_max, c, 3, generator=gen, device=device)
+    count = torch.randint(k_min, k_max + 1, (num_envs, 1), generator=gen, device=device)
+    return cand, count
+
+
+def place_hazards(
+    cfg: ScenarioConfig, candidates: torch.Tensor, count: torch.Tensor, uav_pos: torch.Tensor, goals: torch.Tensor
+) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The deterministic part of one hazard redraw: the first clear candidate of each slot.
+
+    A candidate is clear when it is at least ``rho_u + rho_o + spawn_margin`` from every UAV and
+    every goal; the first ``count`` slots that have a clear candidate are used.
+
+    Returns:
+        ``(centres [B, K_max, 3], mask [B, K_max] bool)``.
+    """
+    num_envs, k_max, c, _ = candidates.shape
+    keep_out = torch.cat([uav_pos, goals], 1)  # [B, I + I, 3]
+    d = torch.cdist(candidates.reshape(num_envs, k_max * c, 3), keep_out).amin(-1).reshape(num_envs, k_max, c)
+    valid = d >= cfg.rho_u + cfg.rho_o + cfg.spawn_margin
+    first = valid.to(torch.uint8).argmax(-1)  # first valid candidate (0 if none)
+    found = valid.any(-1)
+    centres = torch.gather(candidates, 2, first[..., None, None].expand(-1, -1, 1, 3)).squeeze(2)
+    mask = (torch.arange(k_max, device=candidates.device) < count) & found
+    centres = torch.where(mask.unsqueeze(-1), centres, torch.zeros_like(centres))
+    return centres, mask
+
+
 def sample_hazards(
     cfg: ScenarioConfig,
     num_envs: int,
@@ -297,26 +366,12 @@ def sample_hazards(
     Each slot tries ``cfg.hazard_candidates`` uniformly drawn centres and keeps the first one
     that is at least ``rho_u + rho_o + spawn_margin`` from every UAV and every goal, so a new
     hazard never encloses (or touches) a UAV and never covers a target. A slot with no valid
-    candidate stays empty until the next redraw.
+    candidate stays empty until the next redraw. :func:`draw_hazard_randoms` then
+    :func:`place_hazards`.
 
     Returns:
         ``(centres [B, K_max, 3], mask [B, K_max] bool)``; empty slots have centre ``0`` and
         mask ``False``.
     """
-    device = uav_pos.device
-    k_min, k_max = n_hazards
-    c = int(cfg.hazard_candidates)
-    z_lo, z_hi = cfg.flight_band
-    lo = torch.tensor([cfg.hazard_x[0], cfg.world_low[1] + 0.5, z_lo], device=device)
-    hi = torch.tensor([cfg.hazard_x[1], cfg.world_high[1] - 0.5, z_hi], device=device)
-    cand = lo + (hi - lo) * torch.rand(num_envs, k_max, c, 3, generator=gen, device=device)
-    keep_out = torch.cat([uav_pos, goals], 1)  # [B, I + I, 3]
-    d = torch.cdist(cand.reshape(num_envs, k_max * c, 3), keep_out).amin(-1).reshape(num_envs, k_max, c)
-    valid = d >= cfg.rho_u + cfg.rho_o + cfg.spawn_margin
-    first = valid.to(torch.uint8).argmax(-1)  # first valid candidate (0 if none)
-    found = valid.any(-1)
-    centres = torch.gather(cand, 2, first[..., None, None].expand(-1, -1, 1, 3)).squeeze(2)
-    count = torch.randint(k_min, k_max + 1, (num_envs, 1), generator=gen, device=device)
-    mask = (torch.arange(k_max, device=device) < count) & found
-    centres = torch.where(mask.unsqueeze(-1), centres, torch.zeros_like(centres))
-    return centres, mask
+    candidates, count = draw_hazard_randoms(cfg, num_envs, n_hazards, gen, uav_pos.device)
+    return place_hazards(cfg, candidates, count, uav_pos, goals)

@@ -9,10 +9,17 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_ctfde.envs.dynamics import PointMassConfig, PointMassDynamics
-from torchrl_ctfde.envs.observation import build_observation, observation_dim
+from torchrl_ctfde.envs.observation import observation_dim, scenario_observation
 from torchrl_ctfde.envs.planning import swarm_ifds_command
 from torchrl_ctfde.envs.reward import path_reward
-from torchrl_ctfde.envs.scenario import ScenarioConfig, sample_goals, sample_hazards, sample_starts
+from torchrl_ctfde.envs.scenario import (
+    ScenarioConfig,
+    draw_hazard_randoms,
+    place_hazards,
+    sample_goals,
+    sample_hazards,
+    sample_starts,
+)
 
 __all__ = ["UAVPathfindingEnv", "ACTION_LOW", "ACTION_HIGH", "transition"]
 
@@ -33,6 +40,11 @@ def _positive_int(name: str, value, minimum: int = 1) -> int:
     if value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
     return value
+
+
+def _upper(n: int, device) -> torch.Tensor:
+    """``[n, n]`` bool, ``j > i``: each unordered UAV pair once."""
+    return torch.ones(n, n, dtype=torch.bool, device=device).triu(1)
 
 
 def transition(
@@ -90,10 +102,15 @@ def transition(
     )
     new_contact_h = hz_present & (hz_dist < cfg.rho_ik)
     new_contact_u = not_self & (uav_dist < cfg.rho_ij)
-    events = (new_contact_h & ~contact_h).sum(-1) + (new_contact_u & ~contact_u).sum(-1)
-    obs = build_observation(new_pos, start, goal, new_vel, hz_pos, hz_mask, cfg.d_nei, n_slots, hazard_distance=hz_dist)
+    hz_onsets = (new_contact_h & ~contact_h).sum(-1)
+    uav_onsets = new_contact_u & ~contact_u
+    events = hz_onsets + uav_onsets.sum(-1)  # every UAV's own contact onsets
+    # the running count charges a UAV-UAV contact to the lower-index UAV of the pair only, so its
+    # sum over the UAVs counts each pair contact once (the tables' Co.)
+    counted = hz_onsets + (uav_onsets & _upper(n, pos.device)).sum(-1)
+    obs = scenario_observation(cfg, new_pos, start, goal, new_vel, hz_pos, hz_mask, n_slots, hazard_distance=hz_dist)
     return (
-        new_pos, new_vel, path_len, reached, new_contact_h, new_contact_u, collisions + events,
+        new_pos, new_vel, path_len, reached, new_contact_h, new_contact_u, collisions + counted,
         reward, events, violation, obs,
     )
 
@@ -132,8 +149,11 @@ class UAVPathfindingEnv(EnvBase):
       the agent-level done flags repeat the episode's. A UAV that has reached its target area
       is parked there (its IFDS flow is zero on its goal) and earns zero reward from then on;
       ``r_b`` is paid on its arrival step.
-    * ``("agents", "info", ...)``: ``collision`` (new contacts this step: entering a hazard or
-      touching a UAV), ``collisions`` (running count, the tables' "Co."), ``reached``,
+    * ``("agents", "info", ...)``: ``collision`` (this UAV's new contacts this step: entering a
+      hazard or touching a UAV; both UAVs of a pair see their contact), ``collisions`` (running
+      count of contact onsets in which each UAV-UAV contact is charged to the lower-index UAV of
+      the pair, so its sum over the UAVs, the tables' "Co.", counts every hazard contact and
+      every pair contact once), ``reached``,
       ``violation`` (a path constraint of eq. 3-5 broken this step), ``path_length``,
       ``distance_to_goal``.
     * ``("hazards", "position" | "radius" | "mask")``: ``[num_envs, K_max, ...]``, the current
@@ -141,6 +161,20 @@ class UAVPathfindingEnv(EnvBase):
     * ``("targets", "position")``: ``[num_envs, n_targets, 3]`` the target area centres.
     * root ``done``, ``terminated`` (every UAV has come within ``d_com`` of its goal), ``truncated``
       (``max_steps`` reached): ``[num_envs, 1]``.
+    * root ``instance_seed``: ``[num_envs]`` int64, the seeded instance each env replays (``-1``:
+      drawn from the env's own generator).
+
+    Seeded instances: ``env.reset(TensorDict(instance_seed=seeds), set_state=True)`` (or
+    :func:`~torchrl_ctfde.evaluation.reset_instances`) makes env ``b`` fly instance ``seeds[b]``
+    exactly as ``UAVPathfindingEnv(num_envs=1, seed=seeds[b])`` does: same starts, goals and first
+    hazards, and the same random draws at every hazard redraw, whatever the batch size and
+    whatever the other envs do (the draws of each seed are taken once from a generator seeded
+    with it, in that env's order, and cached). So any number of methods, grid points or training
+    seeds can be flown side by side on the same instances in one batch. This goes through
+    ``TransformedEnv``, ``SerialEnv`` and ``ParallelEnv`` (the seed is the env's state spec); a
+    plain ``reset`` (or a collector's partial reset) draws fresh instances from the generator.
+    With ``planner_dropout > 0`` the link drops are drawn from the env's generator, not the
+    instance's.
 
     Args:
         num_envs: number of independent instances stepped together (batch size).
@@ -176,6 +210,7 @@ class UAVPathfindingEnv(EnvBase):
     """
 
     batch_locked = True
+    _supports_set_state = True  # reset(TensorDict(instance_seed=...), set_state=True) replays seeded instances
 
     def __init__(
         self,
@@ -288,7 +323,12 @@ class UAVPathfindingEnv(EnvBase):
             device=dev,
         )
         targets = Composite(position=vec(D, 3), shape=(B, D), device=dev)
-        self.observation_spec = Composite(agents=agents, hazards=hazards, targets=targets, shape=(B,), device=dev)
+        # the seed of the instance each env replays (-1: drawn from the env's generator): reported
+        # every step, and the state reset(..., set_state=True) reads
+        seed_spec = Unbounded(shape=(B,), dtype=torch.int64, device=dev)
+        self.observation_spec = Composite(
+            agents=agents, hazards=hazards, targets=targets, instance_seed=seed_spec, shape=(B,), device=dev
+        )
         self.action_spec = Composite(
             agents=Composite(
                 action=Bounded(ACTION_LOW, ACTION_HIGH, shape=(B, n, 3), dtype=f, device=dev),
@@ -313,6 +353,7 @@ class UAVPathfindingEnv(EnvBase):
             shape=(B,),
             device=dev,
         )
+        self.state_spec = Composite(instance_seed=seed_spec.clone(), shape=(B,), device=dev)
         self._not_self = ~torch.eye(n, dtype=torch.bool, device=dev)
 
     def _init_state(self) -> None:
@@ -332,6 +373,7 @@ class UAVPathfindingEnv(EnvBase):
         self._collisions = torch.zeros(B, n, dtype=torch.int64, device=self.device)
         self._arrived = torch.zeros(B, n, dtype=torch.bool, device=self.device)
         self._hz_radius = torch.full((B, K, 1), self.scenario.rho_o, **z)
+        self._instance_seed = torch.full((B,), -1, dtype=torch.int64, device=self.device)
 
     def _set_seed(self, seed: int | None):
         if seed is None:
@@ -340,7 +382,7 @@ class UAVPathfindingEnv(EnvBase):
         return seed
 
     # ------------------------------------------------------------------ reset
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def _reset(self, tensordict: TensorDictBase | None = None, set_state: bool = False, **kwargs) -> TensorDictBase:
         mask = None
         if tensordict is not None:
             mask = tensordict.get("_reset", None)
@@ -350,6 +392,15 @@ class UAVPathfindingEnv(EnvBase):
                     mask = agent_reset.reshape(self.num_envs, -1).any(-1)
             else:
                 mask = mask.reshape(self.num_envs)
+        seeds = None
+        if set_state:
+            seeds = None if tensordict is None else tensordict.get("instance_seed", None)
+            if seeds is None:
+                raise ValueError(
+                    "reset(set_state=True) needs an 'instance_seed' entry ([num_envs] int64): the seed of the "
+                    "instance each env replays."
+                )
+            seeds = self._check_seeds(seeds)
         if mask is None or bool(mask.all()):
             idx = None
             m = self.num_envs
@@ -357,18 +408,36 @@ class UAVPathfindingEnv(EnvBase):
             idx = mask.nonzero().squeeze(-1)
             m = idx.numel()
         if m:
-            self._draw_instances(idx, m)
+            if seeds is None:
+                self._draw_instances(idx, m)
+            else:
+                self._replay_instances(idx, seeds if idx is None else seeds[idx])
         hz_dist = self._hazard_distance(self._pos)
         zeros_b = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
         reached = self._arrived
         return self._output(self._observe(hz_dist), reached, torch.zeros_like(self._collisions),
                             torch.zeros_like(reached), None, zeros_b, zeros_b)
 
+    def _check_seeds(self, seeds) -> torch.Tensor:
+        seeds = torch.as_tensor(seeds)
+        if seeds.dtype.is_floating_point or seeds.dtype == torch.bool or seeds.numel() != self.num_envs:
+            raise ValueError(
+                f"instance_seed must hold one integer seed per env ({self.num_envs}), got "
+                f"{seeds.dtype} of shape {tuple(seeds.shape)}."
+            )
+        seeds = seeds.reshape(self.num_envs).to(torch.int64)
+        if bool((seeds < 0).any()):
+            raise ValueError(f"instance_seed must be >= 0, got {seeds.min().item()}.")
+        return seeds.to(self.device)
+
     def _draw_instances(self, idx: torch.Tensor | None, m: int) -> None:
         cfg, n, gen, dev = self.scenario, self.n_uavs, self._gen, self.device
         start = sample_starts(cfg, m, n, gen, dev)
         targets, goal, _ = sample_goals(cfg, m, n, self.n_targets, gen, dev)
         hz_pos, hz_mask = sample_hazards(cfg, m, self.n_hazards, start, goal, gen)
+        self._commit_instances(idx, start, goal, targets, hz_pos, hz_mask, torch.full((m,), -1, device=dev))
+
+    def _commit_instances(self, idx, start, goal, targets, hz_pos, hz_mask, seeds) -> None:
         fresh = {
             "_pos": start,
             "_start": start,
@@ -376,11 +445,63 @@ class UAVPathfindingEnv(EnvBase):
             "_targets": targets,
             "_hz_pos": hz_pos,
             "_hz_mask": hz_mask,
+            "_instance_seed": seeds,
         }
+        m = start.shape[0]
         for name in ("_vel", "_path_len", "_steps", "_contact_h", "_contact_u", "_collisions", "_arrived"):
             fresh[name] = torch.zeros_like(getattr(self, name)[:m])
         for name, value in fresh.items():
             setattr(self, name, value if idx is None else getattr(self, name).index_put((idx,), value))
+
+    # ------------------------------------------------------------------ seeded instances
+    @property
+    def _redraws_per_episode(self) -> int:
+        return self.max_steps // self.change_interval + 1
+
+    def _instance_stream(self, seed: int) -> dict:
+        """Instance ``seed`` as ``UAVPathfindingEnv(num_envs=1, seed=seed)`` draws it (cached).
+
+        Its first scene and the random part of each of its hazard redraws, taken from a generator
+        seeded with ``seed`` in the order that env takes them.
+        """
+        cache = self.__dict__.setdefault("_streams", {})
+        stream = cache.get(seed)
+        if stream is None:
+            cfg, n, dev = self.scenario, self.n_uavs, self.device
+            gen = torch.Generator(device=dev)
+            gen.manual_seed(seed)
+            start = sample_starts(cfg, 1, n, gen, dev)
+            targets, goal, _ = sample_goals(cfg, 1, n, self.n_targets, gen, dev)
+            hz_pos, hz_mask = sample_hazards(cfg, 1, self.n_hazards, start, goal, gen)
+            draws = [draw_hazard_randoms(cfg, 1, self.n_hazards, gen, dev) for _ in range(self._redraws_per_episode)]
+            stream = dict(
+                start=start, goal=goal, targets=targets, hz_pos=hz_pos, hz_mask=hz_mask,
+                candidates=torch.cat([c for c, _ in draws]), count=torch.cat([k for _, k in draws]),
+            )
+            cache[seed] = stream
+        return stream
+
+    def _replay_instances(self, idx: torch.Tensor | None, seeds: torch.Tensor) -> None:
+        """Resets the envs ``idx`` (all when ``None``) to the seeded instances ``seeds``."""
+        unique, inverse = torch.unique(seeds.cpu(), return_inverse=True)
+        streams = [self._instance_stream(int(s)) for s in unique.tolist()]
+        inverse = inverse.to(self.device)
+
+        def pick(name):
+            return torch.cat([st[name] for st in streams])[inverse]
+
+        self._commit_instances(idx, pick("start"), pick("goal"), pick("targets"), pick("hz_pos"), pick("hz_mask"), seeds)
+        # the redraw table of every seed in use, one row per seed
+        in_use = torch.unique(self._instance_seed[self._instance_seed >= 0]).cpu().tolist()
+        self._table_seeds = torch.tensor(in_use, dtype=torch.int64, device=self.device)
+        self._table_candidates = torch.stack([self._instance_stream(s)["candidates"] for s in in_use])
+        self._table_count = torch.stack([self._instance_stream(s)["count"] for s in in_use])
+
+    def _replayed_draws(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The random part of the current hazard redraw of the replaying envs ``idx``."""
+        row = torch.searchsorted(self._table_seeds, self._instance_seed[idx])
+        r = (self._steps[idx] // self.change_interval - 1).clamp(0, self._redraws_per_episode - 1)
+        return self._table_candidates[row, r], self._table_count[row, r]
 
     def set_instance(
         self,
@@ -458,6 +579,7 @@ class UAVPathfindingEnv(EnvBase):
             self._hz_mask[:, :k] = hm
         for name in ("_path_len", "_steps", "_contact_h", "_contact_u", "_collisions", "_arrived"):
             setattr(self, name, torch.zeros_like(getattr(self, name)))
+        self._instance_seed = torch.full_like(self._instance_seed, -1)
         self._contact_h = self._hz_mask.unsqueeze(-2) & (self._hazard_distance(self._pos) < self.scenario.rho_ik)
         dist = (self._pos.unsqueeze(-2) - self._pos.unsqueeze(-3)).norm(dim=-1)
         self._contact_u = self._not_self & (dist < self.scenario.rho_ij)
@@ -527,25 +649,32 @@ class UAVPathfindingEnv(EnvBase):
         return self._output(obs, self._arrived, events, violation, reward, terminated, truncated)
 
     def _redraw_hazards(self, redraw: torch.Tensor) -> None:
-        if bool(redraw.all()):
+        replay = self._instance_seed >= 0
+        if bool(redraw.all()) and not bool(replay.any()):
             self._hz_pos, self._hz_mask = sample_hazards(
                 self.scenario, self.num_envs, self.n_hazards, self._pos, self._goal, self._gen
             )
             self._contact_h = torch.zeros_like(self._contact_h)
             return
         idx = redraw.nonzero().squeeze(-1)
-        hz_pos, hz_mask = sample_hazards(
-            self.scenario, idx.numel(), self.n_hazards, self._pos[idx], self._goal[idx], self._gen
-        )
+        free, seeded = idx[~replay[idx]], idx[replay[idx]]
+        parts = []
+        if free.numel():
+            parts.append(draw_hazard_randoms(self.scenario, free.numel(), self.n_hazards, self._gen, self.device))
+        if seeded.numel():
+            parts.append(self._replayed_draws(seeded))
+        idx = torch.cat([free, seeded])
+        candidates, count = (torch.cat(x) for x in zip(*parts))
+        hz_pos, hz_mask = place_hazards(self.scenario, candidates, count, self._pos[idx], self._goal[idx])
         self._hz_pos = self._hz_pos.index_put((idx,), hz_pos)
         self._hz_mask = self._hz_mask.index_put((idx,), hz_mask)
         self._contact_h = self._contact_h.index_put((idx,), torch.zeros_like(self._contact_h[idx]))
 
     # ------------------------------------------------------------------ output
     def _observe(self, hz_dist: torch.Tensor) -> torch.Tensor:
-        return build_observation(
-            self._pos, self._start, self._goal, self._vel, self._hz_pos, self._hz_mask,
-            self.scenario.d_nei, self.n_observed_hazards, hazard_distance=hz_dist,
+        return scenario_observation(
+            self.scenario, self._pos, self._start, self._goal, self._vel, self._hz_pos, self._hz_mask,
+            self.n_observed_hazards, hazard_distance=hz_dist,
         )
 
     def _output(self, obs, reached, events, violation, reward, terminated, truncated) -> TensorDictBase:
@@ -585,6 +714,7 @@ class UAVPathfindingEnv(EnvBase):
             "agents": new(agents, batch_size=(B, n), device=dev),
             "hazards": new(hazards, batch_size=(B, K), device=dev),
             "targets": new({"position": self._targets}, batch_size=(B, self.n_targets), device=dev),
+            "instance_seed": self._instance_seed,
             "done": done,
             "terminated": terminated,
             "truncated": truncated,

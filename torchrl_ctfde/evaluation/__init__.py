@@ -10,7 +10,7 @@ from torchrl_ctfde.evaluation.instances import (
 )
 from torchrl_ctfde.evaluation.metrics import METRIC_NAMES, episode_metrics
 from torchrl_ctfde.evaluation.plots import plot_trajectories_3d
-from torchrl_ctfde.evaluation.runner import rollout_episodes
+from torchrl_ctfde.evaluation.runner import episode_summary, reset_instances, rollout_episodes
 from torchrl_ctfde.evaluation.tables import (
     PAPER_TABLE1,
     PAPER_TABLE2,
@@ -31,6 +31,7 @@ __all__ = [
     "ROW_FIELDS",
     "SUMMARY_FIELDS",
     "episode_metrics",
+    "episode_summary",
     "evaluate",
     "evaluate_instance",
     "load_policy",
@@ -39,6 +40,7 @@ __all__ = [
     "not_trained_row",
     "plot_trajectories_3d",
     "read_csv",
+    "reset_instances",
     "rollout_episodes",
     "summarize",
     "write_csv",

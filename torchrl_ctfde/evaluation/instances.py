@@ -20,6 +20,7 @@ Per instance the runner measures:
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -30,6 +31,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import step_mdp
 
+from torchrl_ctfde.deploy.export import LEGACY_SCENARIO, saved_scenario
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.evaluation.metrics import METRIC_NAMES, episode_metrics
 
@@ -123,6 +125,8 @@ class PolicyMethod:
         mean_field: wrap the env with the CTFDE mean-field observation (``make_uav_env``).
         env_kwargs: further :func:`~torchrl_ctfde.envs.make.make_uav_env` arguments
             (``weighting``, ``radius``...).
+        scenario: :class:`~torchrl_ctfde.envs.ScenarioConfig` fields the policy was trained with
+            that the instance's scenario must take (``tangent_frame``, ``observation``).
     """
 
     policy: Callable[[TensorDictBase], TensorDictBase]
@@ -130,15 +134,20 @@ class PolicyMethod:
     mode: str = "ctpde"
     mean_field: bool = False
     env_kwargs: Dict[str, Any] = field(default_factory=dict)
+    scenario: Dict[str, Any] = field(default_factory=dict)
 
-    def make_env(self, spec: InstanceSpec):
+    def make_env(self, spec: InstanceSpec, **overrides):
+        """The env that flies ``spec`` for this policy (``overrides``: env arguments, e.g. ``num_envs``)."""
         from torchrl_ctfde.envs import UAVPathfindingEnv
 
+        kwargs = {**spec.env_kwargs(), **overrides}
+        if self.scenario:  # the policy's own tangent frame / observation layout on the instance's scene
+            kwargs["scenario"] = dataclasses.replace(kwargs["scenario"], **self.scenario)
         if not self.mean_field and not self.env_kwargs:
-            return UAVPathfindingEnv(mode=self.mode, **spec.env_kwargs())
+            return UAVPathfindingEnv(mode=self.mode, **kwargs)
         from torchrl_ctfde.envs.make import make_uav_env
 
-        return make_uav_env(mode=self.mode, mean_field=self.mean_field, **self.env_kwargs, **spec.env_kwargs())
+        return make_uav_env(mode=self.mode, mean_field=self.mean_field, **self.env_kwargs, **kwargs)
 
 
 def load_policy(path: str | Path, name: str | None = None) -> PolicyMethod:
@@ -187,12 +196,16 @@ def load_policy(path: str | Path, name: str | None = None) -> PolicyMethod:
     mean_field, env_kwargs = cfg.get("mean_field", False), dict(cfg.get("env_kwargs", {}))
     if isinstance(mean_field, dict):  # the training / deployment format: the transform's kwargs
         env_kwargs.update({k: mean_field[k] for k in ("weighting", "radius") if k in mean_field})
+        # saved without it: the transform's default of the time, the count over n_uavs - 1
+        env_kwargs["mean_field_kwargs"] = {"normalize_count": mean_field.get("normalize_count", True)}
+    saved = {**dataclasses.asdict(ScenarioConfig()), **saved_scenario(cfg.get("scenario", {}))}
     return PolicyMethod(
         policy=actor,
         name=name or cfg.get("name", path.stem),
         mode=cfg.get("mode", "ctpde"),
         mean_field=bool(mean_field),
         env_kwargs=env_kwargs,
+        scenario={k: saved[k] for k in LEGACY_SCENARIO},
     )
 
 

@@ -20,7 +20,8 @@ def episode_metrics(rollout: TensorDictBase) -> List[Dict[str, float]]:
     * ``success``: every UAV reached its target area (``terminated``);
     * ``steps``: steps until the end of the episode;
     * ``return``: per-UAV return averaged over UAVs (the tables' "Re."); ``return_total``: summed;
-    * ``collisions``: contact onsets of all UAVs (the tables' "Co.");
+    * ``collisions``: contact onsets of the swarm (the tables' "Co."): each UAV-hazard contact
+      and each UAV-UAV pair contact counted once;
     * ``path_length``: mean flown path length per UAV;
     * ``reached_fraction``: fraction of UAVs in their target area at the end.
 

@@ -28,6 +28,7 @@ from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 from torchrl_ctfde.config import AlgoConfig, CollectorConfig, EnvConfig, TrainConfig, make_env
+from torchrl_ctfde.envs.make import MEAN_FIELD_COUNT_SCALE
 from torchrl_ctfde.modules import WorldModel, make_actor, make_critic
 from torchrl_ctfde.objectives import (
     AdaptiveHorizon,
@@ -94,6 +95,7 @@ def build_env(env_cfg: EnvConfig, algo: AlgoConfig, *, num_envs: Optional[int] =
                 weighting=algo.weighting,
                 radius=radius,
                 concat=True,
+                normalize_count=MEAN_FIELD_COUNT_SCALE,
             ),
         )
     else:

@@ -270,6 +270,7 @@ def actor_config(cfg: TrainConfig, env) -> dict:
             {
                 "weighting": algo.weighting,
                 "radius": float(algo.mean_field_radius if algo.mean_field_radius is not None else base.scenario.d_nei),
+                "normalize_count": float(env.transform[0].normalize_count),
             }
             if algo.mean_field
             else None

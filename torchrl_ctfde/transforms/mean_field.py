@@ -58,10 +58,13 @@ class MeanFieldTransform(Transform):
     :math:`\tilde z^i = 0` and a count of 0, so a policy can tell "nobody
     around" from "neighbours whose mean observation is zero". The count is not
     part of eq. ``equ71``: ``count_feature=False`` drops it and gives the
-    paper's :math:`z^i_{ext} = (z^i, \tilde z^i)` exactly. The normalised count
-    is the fraction of teammates in the neighbourhood; use
-    ``normalize_count=False`` (the raw count) if a policy must compare
-    neighbourhoods across team sizes.
+    paper's :math:`z^i_{ext} = (z^i, \tilde z^i)` exactly. The count divided by
+    ``n_agents - 1`` is the fraction of teammates in the neighbourhood, which
+    means something else in a team of 12 than in a team of 6; a policy that
+    must carry over across team sizes should see the raw count
+    (``normalize_count=False``) or the count over a fixed number
+    (``normalize_count=4.0``: four neighbours read 1.0 in any team), which is
+    what this library's envs use.
 
     Coincident agents: distances are floored at ``eps`` before inversion, so two
     agents at the same position (or closer than ``eps``) give each other the
@@ -120,8 +123,10 @@ class MeanFieldTransform(Transform):
             Giving ``concat_keys`` implies ``concat=True``.
         count_feature (bool, optional): append the neighbour count. Defaults to
             ``True``.
-        normalize_count (bool, optional): divide the count by
-            ``n_agents - 1``. Defaults to ``True``.
+        normalize_count (bool or float, optional): ``True`` divides the count
+            by ``n_agents - 1``; a positive number divides it by that fixed
+            number (the same meaning at every team size); ``False`` keeps the
+            raw count. Defaults to ``True``.
 
     Raises:
         ValueError: bad parameters (unknown weighting, non-positive radius or
@@ -190,7 +195,7 @@ class MeanFieldTransform(Transform):
         concat: bool = False,
         concat_keys: NestedKey | Sequence[NestedKey] | None = None,
         count_feature: bool = True,
-        normalize_count: bool = True,
+        normalize_count: bool | float = True,
     ):
         in_keys = _as_key_list(
             _DEFAULT_OBS_KEY if in_keys is None else in_keys, "in_keys"
@@ -296,7 +301,18 @@ class MeanFieldTransform(Transform):
         self.concat = bool(concat)
         self.concat_keys = concat_keys
         self.count_feature = bool(count_feature)
-        self.normalize_count = bool(normalize_count)
+        if not isinstance(normalize_count, bool):
+            try:
+                normalize_count = float(normalize_count)
+            except (TypeError, ValueError) as err:
+                raise ValueError(
+                    f"MeanFieldTransform: normalize_count must be a bool or a positive number, got {normalize_count!r}."
+                ) from err
+            if not (math.isfinite(normalize_count) and normalize_count > 0):
+                raise ValueError(
+                    f"MeanFieldTransform: normalize_count must be a bool or a positive finite number, got {normalize_count!r}."
+                )
+        self.normalize_count = normalize_count
 
     # ------------------------------------------------------------------ maths
     def _extra_features(self) -> int:
@@ -355,8 +371,10 @@ class MeanFieldTransform(Transform):
         out = torch.matmul(weights, flat).reshape(*batch_shape, n, *feat_shape)
         if not self.count_feature:
             return out
-        if self.normalize_count:
+        if self.normalize_count is True:
             count = count / max(n - 1, 1)
+        elif self.normalize_count is not False:
+            count = count / self.normalize_count
         count = count.reshape(*batch_shape, n, *((1,) * len(feat_shape)))
         if feat_shape:
             count = count.expand(*batch_shape, n, *feat_shape[:-1], 1)
