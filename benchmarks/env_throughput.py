@@ -7,7 +7,9 @@ Each row times ``env.step`` through TorchRL's ``EnvBase.step``, eager and with
 ``compile_transition=True`` (inductor; compile time excluded), (observation, IFDS, reward,
 hazard schedule, TensorDict packing) for ours and for ``VmasEnv("navigation", n_agents=8)`` in the
 same process, and the bare batched kernel ``ifds_velocity`` (8 UAVs x 12 obstacles). Medians of
-``--repeats`` timed blocks after a warm-up. Where the time of a step goes is in the columns:
+``--repeats`` timed blocks after a warm-up. ``world ms`` times the eager step with the world-frame
+tangent (the ablation) right after the default obstacle-frame one, ``obst./world`` is their
+ratio. Where the time of a step goes is in the columns:
 ``ms/step`` (``env.step``), ``_step ms`` (the env's own part, without TorchRL's ``EnvBase.step``)
 and, for the compiled env, ``trans. ms`` (the compiled transition alone, without the TensorDict
 packing, action check and hazard schedule). Writes ``benchmarks/results/env_throughput.json``.
@@ -23,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_ctfde.envs import UAVPathfindingEnv, ifds_velocity
+from torchrl_ctfde.envs import ScenarioConfig, UAVPathfindingEnv, ifds_velocity
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -53,10 +55,12 @@ def _steps_for(num_envs: int) -> int:
     return max(5, min(300, 40_000 // max(num_envs, 1)))
 
 
-def bench_ours(num_envs: int, n_uavs: int, n_hazards: int, repeats: int, device: str, compiled: bool = False) -> dict:
+def bench_ours(num_envs: int, n_uavs: int, n_hazards: int, repeats: int, device: str, compiled: bool = False,
+               tangent_frame: str = "obstacle") -> dict:
     env = UAVPathfindingEnv(
         num_envs=num_envs, n_uavs=n_uavs, n_targets=4, n_hazards=(n_hazards, n_hazards),
         change_interval=15, max_steps=10**9, device=device, seed=0, compile_transition=compiled,
+        scenario=ScenarioConfig(tangent_frame=tangent_frame),
     )
     td = env.reset()
     gen = torch.Generator(device=device).manual_seed(0)
@@ -112,7 +116,8 @@ def main(argv=None):
     torch.set_num_threads(args.threads)
     rows = []
     header = (
-        f"{'envs':>6} | {'ours env-steps/s':>16} {'agent-steps/s':>14} {'ms/step':>8} {'_step ms':>8} | "
+        f"{'envs':>6} | {'ours env-steps/s':>16} {'agent-steps/s':>14} {'ms/step':>8} {'_step ms':>8} "
+        f"{'world ms':>8} {'obst./world':>11} | "
         f"{'compiled env-steps/s':>20} {'ms/step':>8} {'_step ms':>8} {'trans. ms':>9} | "
         f"{'VMAS env-steps/s':>16} {'ours/VMAS':>9} "
         f"{'compiled/VMAS':>13} | {'kernel env-steps/s':>18}"
@@ -123,6 +128,7 @@ def main(argv=None):
     print("-" * len(header))
     for num_envs in args.envs:
         ours = bench_ours(num_envs, args.n_uavs, args.n_hazards, args.repeats, args.device)
+        world = bench_ours(num_envs, args.n_uavs, args.n_hazards, args.repeats, args.device, tangent_frame="world")
         comp = None if args.no_compile else bench_ours(
             num_envs, args.n_uavs, args.n_hazards, args.repeats, args.device, compiled=True
         )
@@ -134,6 +140,8 @@ def main(argv=None):
             "ours_agent_steps_per_s": num_envs * args.n_uavs / ours["step_s"],
             "ours_ms_per_step": ours["step_s"] * 1e3,
             "ours_inner_ms_per_step": ours["inner_step_s"] * 1e3,
+            "world_frame_ms_per_step": world["step_s"] * 1e3,
+            "obstacle_over_world": ours["step_s"] / world["step_s"],
             "compiled_env_steps_per_s": None if comp is None else num_envs / comp["step_s"],
             "compiled_ms_per_step": None if comp is None else comp["step_s"] * 1e3,
             "compiled_inner_ms_per_step": None if comp is None else comp["inner_step_s"] * 1e3,
@@ -148,7 +156,8 @@ def main(argv=None):
         fmt = lambda x, spec: "n/a".rjust(len(format(0.0, spec))) if x is None else format(x, spec)  # noqa: E731
         print(
             f"{num_envs:>6} | {row['ours_env_steps_per_s']:16.0f} {row['ours_agent_steps_per_s']:14.0f} "
-            f"{row['ours_ms_per_step']:8.3f} {row['ours_inner_ms_per_step']:8.3f} | "
+            f"{row['ours_ms_per_step']:8.3f} {row['ours_inner_ms_per_step']:8.3f} "
+            f"{row['world_frame_ms_per_step']:8.3f} {row['obstacle_over_world']:11.3f} | "
             f"{fmt(row['compiled_env_steps_per_s'], '20.0f')} {fmt(row['compiled_ms_per_step'], '8.3f')} "
             f"{fmt(row['compiled_inner_ms_per_step'], '8.3f')} {fmt(row['compiled_transition_ms'], '9.3f')} | "
             f"{fmt(row['vmas_env_steps_per_s'], '16.0f')} {fmt(row['ours_over_vmas'], '9.2f')} "

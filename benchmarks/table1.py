@@ -1,7 +1,10 @@
 """Table I of the paper: six UAVs at change intervals V5 / V10 / V15, every method on the same instances.
 
 Rows: RRT* (OMPL, APF-biased), ACO (chaotic-polarized-simulated, torch), ORCA-3D (RVO2-3D, not in
-the paper), fixed-parameter IFDS, and the learned Dec-DDPG, CTPDE, CTFDE, CTFDE-MPC when their
+the paper), the IFDS baselines flown in CTFDE planning (fixed: the action-box mid-point; tuned:
+the best constant of a 5x5x5 grid on ``--tune-instances`` instances disjoint from the table's,
+tuned per cell and cached under ``--out/tuned_ifds/``; lookahead: the privileged per-step search,
+the ceiling), and the learned Dec-DDPG, CTPDE, CTFDE, CTFDE-MPC when their
 checkpoints exist (``<checkpoint-dir>/{dec_ddpg,ctpde,ctfde,ctfde_mpc}.pt``, see
 ``torchrl_ctfde.evaluation.load_policy``); otherwise those rows say "not trained yet".
 
@@ -24,6 +27,7 @@ import torch
 from torchrl_ctfde.evaluation import (
     PAPER_TABLE1,
     ROW_FIELDS,
+    PolicyMethod,
     SUMMARY_FIELDS,
     evaluate,
     load_policy,
@@ -33,10 +37,17 @@ from torchrl_ctfde.evaluation import (
     summarize,
     write_csv,
 )
-from torchrl_ctfde.planners import ACOPlanner, FixedIFDSPolicy, ORCAPlanner, RRTStarPlanner
+from torchrl_ctfde.planners import (
+    ACOPlanner,
+    FixedIFDSPolicy,
+    LookaheadIFDSPolicy,
+    ORCAPlanner,
+    RRTStarPlanner,
+    TunedIFDSPolicy,
+)
 
 RESULTS = Path(__file__).resolve().parent / "results"
-PLANNERS = ("RRT*", "ACO", "ORCA-3D", "IFDS (fixed)")
+PLANNERS = ("RRT*", "ACO", "ORCA-3D", "IFDS (fixed)", "IFDS (tuned)", "IFDS (lookahead)")
 LEARNED = {"Dec-DDPG": "dec_ddpg", "CTPDE": "ctpde", "CTFDE": "ctfde", "CTFDE-MPC": "ctfde_mpc"}
 
 
@@ -52,13 +63,15 @@ def add_common_args(p: argparse.ArgumentParser, instances: int, learned: List[st
     p.add_argument("--aco-ants", type=int, default=24)
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (1: on a shared 2-core machine more threads slow small ops ~10x)")
+    p.add_argument("--tune-instances", type=int, default=32, help="tuning instances of IFDS (tuned)")
+    p.add_argument("--tune-seed", type=int, default=20000, help="seed of the first tuning instance")
     p.add_argument("--out", type=Path, default=RESULTS)
     p.add_argument("--no-progress", action="store_true")
 
 
 def check_args(args) -> None:
-    if args.instances < 1:
-        raise SystemExit(f"--instances must be >= 1, got {args.instances}")
+    if args.instances < 1 or args.tune_instances < 1:
+        raise SystemExit(f"--instances and --tune-instances must be >= 1, got {args.instances}, {args.tune_instances}")
     if any(v < 1 for v in args.intervals):
         raise SystemExit(f"--intervals must be >= 1, got {args.intervals}")
     known = set(PLANNERS) | set(LEARNED)
@@ -67,7 +80,25 @@ def check_args(args) -> None:
         raise SystemExit(f"--methods: unknown {bad}; choose from {sorted(known)}")
 
 
-def build_method(name: str, args):
+def tuned_ifds(args, n_uavs: int, V: int) -> TunedIFDSPolicy:
+    """The tuned constant of a cell, from ``--out/tuned_ifds/u<n>_v<V>.json`` or tuned now and saved there."""
+    path = args.out / "tuned_ifds" / f"u{n_uavs}_v{V}.json"
+    seeds = list(range(args.tune_seed, args.tune_seed + args.tune_instances))
+    if path.is_file():
+        tuned = TunedIFDSPolicy.load(path)
+        if tuned.scores.get("seeds") == seeds and tuned.scores.get("max_steps", args.max_steps) == args.max_steps:
+            return tuned
+    t0 = time.perf_counter()
+    tuned = TunedIFDSPolicy.tune(seeds, n_uavs=n_uavs, change_interval=V, max_steps=args.max_steps,
+                                 progress=not args.no_progress)
+    tuned.scores["max_steps"] = args.max_steps
+    tuned.scores["tuning_seconds"] = time.perf_counter() - t0
+    tuned.save(path)
+    print(f"U{n_uavs} V{V} IFDS (tuned): {tuned} in {tuned.scores['tuning_seconds']:.0f}s", flush=True)
+    return tuned
+
+
+def build_method(name: str, args, n_uavs: int = 6, V: int = 15):
     """The method object for a row name, or ``None`` for a learned method without checkpoint."""
     if name == "RRT*":
         return RRTStarPlanner(time_budget=args.rrt_budget, seed=args.seed)
@@ -76,7 +107,11 @@ def build_method(name: str, args):
     if name == "ORCA-3D":
         return ORCAPlanner()
     if name == "IFDS (fixed)":
-        return FixedIFDSPolicy()
+        return PolicyMethod(FixedIFDSPolicy(), name=name, mode="ctfde")
+    if name == "IFDS (tuned)":
+        return PolicyMethod(tuned_ifds(args, n_uavs, V), name=name, mode="ctfde")
+    if name == "IFDS (lookahead)":
+        return PolicyMethod(LookaheadIFDSPolicy(mode="ctfde"), name=name, mode="ctfde")
     path = args.checkpoint_dir / f"{LEARNED[name]}.pt"
     return load_policy(path, name=name) if path.is_file() else None
 
@@ -91,7 +126,7 @@ def run_cells(args, sizes: List[int]) -> tuple[list, list]:
             specs = make_instances(args.instances, n_uavs=n_uavs, change_interval=V, base_seed=args.seed,
                                    max_steps=args.max_steps)
             for name in args.methods:
-                method = build_method(name, args)
+                method = build_method(name, args, n_uavs, V)
                 if method is None:
                     summary.append(not_trained_row(name, n_uavs, V))
                     print(f"U{n_uavs} V{V} {name}: not trained yet", flush=True)

@@ -250,7 +250,7 @@ def test_runner_metrics_equal_hand_computation_on_scripted_two_uav_instance():
     assert row["error"] == "" and row["success"] == 1.0 and row["steps"] == steps
     assert row["return"] == pytest.approx(per_uav, abs=1e-3)
     assert row["return_total"] == pytest.approx(2 * per_uav, abs=2e-3)
-    assert row["collisions"] == 2 * onsets == 2  # one contact onset, seen by both UAVs
+    assert row["collisions"] == onsets == 1  # one contact onset of one pair: Co. counts it once
     assert row["path_length"] == pytest.approx(0.1 * steps, abs=1e-4)
     assert row["n_plans"] == 1 and row["failed_plans"] == 0 and row["time"] > 0
     # with yielding on (the default), UAV 1 holds back and the contact never happens; its goal is
@@ -311,3 +311,126 @@ def test_bad_parameters_name_themselves():
         ORCAPlanner(time_horizon=-1)
     with pytest.raises(ValueError, match="retry_interval"):
         PlannerController(_Straight(), CFG, retry_interval=0)
+
+
+# ----------------------------------------------------------------------------- tuned and lookahead IFDS
+def test_tuned_ifds_grid_search_matches_serial_reference():
+    """The batched grid search scores every point as flying each tuning seed alone would."""
+    from torchrl_ctfde.evaluation import episode_summary
+    from torchrl_ctfde.planners import TunedIFDSPolicy, action_grid
+
+    seeds, kw = [20000, 20001], dict(n_uavs=3, n_targets=2, change_interval=5, max_steps=60, mode="ctfde")
+    tuned = TunedIFDSPolicy.tune(seeds, points=2, collision_penalty=2.0, progress=False, **kw)
+    grid = action_grid(2)
+    assert tuned.scores["action"] == grid.tolist() and len(tuned.scores["score"]) == 8
+    for g, action in enumerate(grid.tolist()):
+        outs = [episode_summary(UAVPathfindingEnv(num_envs=1, seed=s, **kw), FixedIFDSPolicy(action)) for s in seeds]
+        ret = sum(float(o["return"]) for o in outs) / len(seeds)
+        co = sum(float(o["collisions"]) for o in outs) / len(seeds)
+        assert tuned.scores["return"][g] == pytest.approx(ret, abs=1e-4)
+        assert tuned.scores["score"][g] == pytest.approx(ret - 2.0 * co, abs=1e-4)
+    best = max(range(8), key=lambda g: (tuned.scores["score"][g], -g))
+    assert tuned.action.tolist() == pytest.approx(grid[best].tolist())
+    assert tuned.mode == "ctfde" and TunedIFDSPolicy.from_dict(tuned.to_dict()).action.tolist() == tuned.action.tolist()
+
+
+def test_action_grid_includes_the_corners():
+    from torchrl_ctfde.planners import action_grid
+
+    g = action_grid(5)
+    assert g.shape == (125, 3)
+    assert g.min().item() == pytest.approx(0.1) and g.max().item() == pytest.approx(3.0)
+    assert [0.1, 0.1, 0.1] in [[round(x, 4) for x in a] for a in g.tolist()]
+    with pytest.raises(ValueError, match="points"):
+        action_grid(0)
+
+
+def _lookahead_reference(cfg, td, actions, horizon, local):
+    """Per UAV and action, Python loops: fly the UAV alone among predicted neighbours and hazards."""
+    from torchrl_ctfde.envs import ifds_velocity
+    from torchrl_ctfde.envs.reward import path_reward
+
+    p, v = td["agents", "position"][0].double(), td["agents", "velocity"][0].double()
+    start, goal = td["agents", "start"][0].double(), td["agents", "goal"][0].double()
+    path0 = td["agents", "info", "path_length"][0, :, 0].double()
+    reached0 = td["agents", "info", "reached"][0, :, 0]
+    hz, hm = td["hazards", "position"][0].double(), td["hazards", "mask"][0, :, 0]
+    n = p.shape[0]
+    out = torch.zeros(n, len(actions), dtype=torch.float64)
+    for i in range(n):
+        for a, action in enumerate(actions):
+            q, path, arrived, total = p[i].clone(), path0[i].clone(), bool(reached0[i]), 0.0
+            for h in range(horizon):
+                others = p + v * (h * cfg.dt)
+                centres, radii, vels = [], [], []
+                for j in range(n):
+                    if j != i and (not local or (q - others[j]).norm() < cfg.d_nei):
+                        centres.append(others[j]), radii.append(cfg.rho_ij), vels.append(v[j])
+                for k in range(hz.shape[0]):
+                    if hm[k] and (q - hz[k]).norm() < cfg.d_nei:
+                        centres.append(hz[k]), radii.append(cfg.rho_ik), vels.append(torch.zeros(3, dtype=torch.float64))
+                if centres:
+                    ubar = ifds_velocity(q[None], goal[i][None], torch.tensor([action], dtype=torch.float64),
+                                         torch.stack(centres)[None], torch.tensor([radii], dtype=torch.float64),
+                                         torch.ones(1, len(centres), dtype=torch.bool), torch.stack(vels)[None],
+                                         v0=cfg.v0, arrival_radius=cfg.v0 * cfg.dt, u_max=cfg.u_max,
+                                         surface_floor=cfg.surface_floor, tangent_frame=cfg.tangent_frame)[0]
+                else:
+                    d = (goal[i] - q).norm()
+                    ubar = (goal[i] - q) * cfg.v0 / max(float(d), cfg.v0 * cfg.dt)
+                if arrived:
+                    ubar = torch.zeros(3, dtype=torch.float64)
+                new_q = q + ubar * cfg.dt
+                seg = (new_q - q).norm()
+                path = path + seg
+                moved = p + v * ((h + 1) * cfg.dt)
+                r, reached, _ = path_reward(
+                    cfg, new_q[None], start[i][None], goal[i][None], (new_q - hz).norm(dim=-1)[None], hm[None],
+                    (new_q - moved).norm(dim=-1)[None], (torch.arange(n) != i)[None], seg[None], path[None],
+                    torch.tensor([arrived]))
+                total += float(r)
+                arrived, q = bool(reached), new_q
+            if not arrived:
+                d0 = float((start[i] - goal[i]).norm())
+                total -= float((q - goal[i]).norm()) ** 2 / (2 * d0 * cfg.v0 * cfg.dt)
+            out[i, a] = total
+    return out
+
+
+@pytest.mark.parametrize("mode", ["ctfde", "ctpde"])
+def test_lookahead_scores_match_bruteforce_reference(mode):
+    from torchrl_ctfde.planners import FixedIFDSPolicy, LookaheadIFDSPolicy
+
+    env = UAVPathfindingEnv(num_envs=1, n_uavs=3, n_targets=2, change_interval=15, mode=mode, seed=5)
+    td = env.reset()
+    for _ in range(25):  # fly a little so velocities, path lengths and neighbours are not trivial
+        td = env.step(FixedIFDSPolicy()(td))["next"]
+    planner = LookaheadIFDSPolicy(env.scenario, mode=mode, horizon=3)
+    got = planner.scores(td)[0].double()
+    ref = _lookahead_reference(env.scenario, td, planner.actions.tolist(), 3, local=mode == "ctfde")
+    torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-3)
+    action = planner(td.clone())["agents", "action"][0]
+    torch.testing.assert_close(action, planner.actions[ref.argmax(-1)].float())
+
+
+def test_lookahead_beats_the_fixed_planner_on_held_out_instances():
+    from torchrl_ctfde.evaluation import episode_summary, reset_instances
+    from torchrl_ctfde.planners import FixedIFDSPolicy, LookaheadIFDSPolicy
+
+    env = UAVPathfindingEnv(num_envs=4, n_uavs=4, n_targets=2, change_interval=15, mode="ctfde", max_steps=200, seed=0)
+    seeds = [30000, 30001, 30002, 30003]
+    fixed = episode_summary(env, FixedIFDSPolicy(), tensordict=reset_instances(env, seeds))
+    look = episode_summary(env, LookaheadIFDSPolicy(env.scenario, horizon=6), tensordict=reset_instances(env, seeds))
+    assert float(look["return"].mean()) > float(fixed["return"].mean())
+    assert float(look["collisions"].sum()) <= float(fixed["collisions"].sum())
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(mode="central"), "mode"), (dict(horizon=0), "horizon"), (dict(gamma=0.0), "gamma"),
+    (dict(actions=[[0.0, 1.0, 1.0]]), r"actions must lie"), (dict(actions=[1.0, 1.0, 1.0]), "shape"),
+])
+def test_lookahead_bad_arguments(kwargs, match):
+    from torchrl_ctfde.planners import LookaheadIFDSPolicy
+
+    with pytest.raises(ValueError, match=match):
+        LookaheadIFDSPolicy(**kwargs)

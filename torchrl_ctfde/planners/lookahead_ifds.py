@@ -1,0 +1,151 @@
+"""A privileged lookahead IFDS planner: the upper reference around every learned policy.
+
+Each UAV, at each step, tries every action of a small grid by flying its own IFDS flow ``H`` steps
+ahead and keeps the one that scores best. It is *privileged*: it reads the full state (every UAV's
+position and velocity, every hazard) and the true flow, so no decentralised policy can be expected
+to match it; a learned actor is measured by the share of the gap between the tuned constant
+(:class:`~torchrl_ctfde.planners.TunedIFDSPolicy`) and this planner that it closes.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_ctfde.envs.planning import obstacle_flow
+from torchrl_ctfde.envs.reward import path_reward
+from torchrl_ctfde.envs.scenario import ScenarioConfig
+from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
+
+__all__ = ["LookaheadIFDSPolicy"]
+
+
+class LookaheadIFDSPolicy(TensorDictModuleBase):
+    """Per UAV and step, the grid action whose ``H``-step IFDS rollout scores best.
+
+    For each UAV ``i`` and candidate action ``a`` (all UAVs, actions and envs at once), the UAV is
+    flown ``horizon`` steps along its own IFDS flow with action ``a`` held, among the other UAVs
+    moving on at their current velocity (parked ones stay put) and the current hazards, with the
+    obstacle rules of the env's mode (``mode="ctfde"``: the UAVs within ``d_nei``). The score is
+    the env's reward of each imagined step (eq. 10-15: progress, threat zones, contacts, path
+    constraints, completion bonus), discounted by ``gamma``, plus a terminal cost
+    ``-d^2 / (2 d_0 V_0 dt)``: the progress reward a UAV at distance ``d`` from its goal still
+    collects flying straight home at ``V_0`` (``d_0`` its start-goal distance). The other UAVs'
+    futures are predictions; hazard redraws are not foreseen. Ties go to the first action of the
+    grid.
+
+    Args:
+        scenario: the env's :class:`~torchrl_ctfde.envs.ScenarioConfig` (its tangent frame
+            included).
+        mode: ``"ctfde"`` or ``"ctpde"``, the planning mode of the env it flies in.
+        actions: ``[A, 3]`` candidate actions; default the 27 actions with components in
+            ``{0.1, 1.55, 3.0}``.
+        horizon: imagined steps ``H``.
+        gamma: discount of the imagined rewards.
+
+    Reads ``("agents", "position" | "velocity" | "start" | "goal")``,
+    ``("agents", "info", "path_length" | "reached")`` and ``("hazards", "position" | "mask" |
+    "radius")``; writes ``("agents", "action")``.
+
+    Examples:
+        >>> from torchrl_ctfde.envs import UAVPathfindingEnv
+        >>> from torchrl_ctfde.evaluation import episode_summary
+        >>> from torchrl_ctfde.planners import LookaheadIFDSPolicy
+        >>> env = UAVPathfindingEnv(num_envs=2, n_uavs=3, n_targets=2, mode="ctfde", max_steps=40, seed=0)
+        >>> policy = LookaheadIFDSPolicy(env.scenario, horizon=4)
+        >>> out = episode_summary(env, policy)
+        >>> out["return"].shape
+        torch.Size([2])
+    """
+
+    def __init__(
+        self,
+        scenario: ScenarioConfig | None = None,
+        mode: str = "ctfde",
+        actions: torch.Tensor | Sequence[Sequence[float]] | None = None,
+        horizon: int = 10,
+        gamma: float = 1.0,
+    ):
+        super().__init__()
+        if mode not in ("ctfde", "ctpde"):
+            raise ValueError(f"mode must be 'ctfde' or 'ctpde', got {mode!r}.")
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}.")
+        if not 0 < gamma <= 1:
+            raise ValueError(f"gamma must be in (0, 1], got {gamma!r}.")
+        if actions is None:
+            from torchrl_ctfde.planners.tuned_ifds import action_grid
+
+            actions = action_grid(3)
+        actions = torch.as_tensor(actions, dtype=torch.float32)
+        if actions.dim() != 2 or actions.shape[-1] != 3 or actions.shape[0] < 1:
+            raise ValueError(f"actions must have shape [A, 3], got {tuple(actions.shape)}.")
+        if not bool(((actions >= ACTION_LOW) & (actions <= ACTION_HIGH)).all()):
+            raise ValueError(f"actions must lie in [{ACTION_LOW}, {ACTION_HIGH}]^3.")
+        self.scenario = scenario if scenario is not None else ScenarioConfig()
+        self.mode, self.horizon, self.gamma = mode, horizon, float(gamma)
+        self.register_buffer("actions", actions)
+        self.in_keys = [("agents", k) for k in ("position", "velocity", "start", "goal")] + [
+            ("agents", "info", "path_length"), ("agents", "info", "reached"),
+            ("hazards", "position"), ("hazards", "mask"), ("hazards", "radius"),
+        ]
+        self.out_keys = [("agents", "action")]
+
+    @torch.no_grad()
+    def scores(self, td: TensorDictBase) -> torch.Tensor:
+        """``[*B, n, A]``: the score of every candidate action of every UAV."""
+        cfg = self.scenario
+        p = td.get(("agents", "position"))
+        v = td.get(("agents", "velocity"))
+        start, goal = td.get(("agents", "start")), td.get(("agents", "goal"))
+        path = td.get(("agents", "info", "path_length"))[..., 0]
+        arrived = td.get(("agents", "info", "reached"))[..., 0]
+        hz, hz_mask = td.get(("hazards", "position")), td.get(("hazards", "mask"))[..., 0]
+        hz_radius = td.get(("hazards", "radius"))[..., 0]
+        n, A = p.shape[-2], self.actions.shape[0]
+        not_self = ~torch.eye(n, dtype=torch.bool, device=p.device)
+
+        def per_action(x):  # [*B, n, ...] -> [*B, n, A, ...]
+            return x.unsqueeze(p.dim() - 1).expand(*x.shape[: p.dim() - 1], A, *x.shape[p.dim() - 1:])
+
+        q = per_action(p)
+        start_a, goal_a, path_a, arrived_a = per_action(start), per_action(goal), per_action(path), per_action(arrived)
+        action = self.actions.to(p.device).expand(*q.shape[:-1], 3)
+        uav_mask = not_self.unsqueeze(-2)  # [n, 1, n]: UAV i's obstacles are the others
+        hz_pos, hz_in = hz.unsqueeze(-3).unsqueeze(-3), hz_mask.unsqueeze(-2).unsqueeze(-2)  # [*B, 1, 1, K, ...]
+        hz_r = hz_radius.unsqueeze(-2).unsqueeze(-2)
+        uav_v = v.unsqueeze(-3).unsqueeze(-3)  # [*B, 1, 1, n, 3]
+        hz_present = hz_in.expand(*q.shape[:-1], hz.shape[-2])
+        local = self.mode == "ctfde"
+        score = torch.zeros(q.shape[:-1], device=p.device)
+        discount = 1.0
+        for h in range(self.horizon):
+            others = (p + v * (h * cfg.dt)).unsqueeze(-3).unsqueeze(-3)  # [*B, 1, 1, n, 3]
+            ubar, _ = obstacle_flow(cfg, q, goal_a, action, others, uav_v, uav_mask, hz_pos, hz_in,
+                                    local=local, hazard_radius=hz_r)
+            ubar = torch.where(arrived_a.unsqueeze(-1), torch.zeros_like(ubar), ubar)
+            new_q = q + ubar * cfg.dt
+            segment = (new_q - q).norm(dim=-1)
+            path_a = path_a + segment
+            moved = (p + v * ((h + 1) * cfg.dt)).unsqueeze(-3).unsqueeze(-3)
+            uav_dist = (new_q.unsqueeze(-2) - moved).norm(dim=-1)
+            hz_dist = (new_q.unsqueeze(-2) - hz_pos).norm(dim=-1)
+            reward, arrived_a, _ = path_reward(cfg, new_q, start_a, goal_a, hz_dist, hz_present, uav_dist,
+                                               uav_mask.expand_as(uav_dist), segment, path_a, arrived_a)
+            score = score + discount * reward
+            discount *= self.gamma
+            q = new_q
+        d = (q - goal_a).norm(dim=-1)
+        d0 = (start_a - goal_a).norm(dim=-1).clamp(min=1e-6)
+        terminal = -d.square() / (2 * d0 * cfg.v0 * cfg.dt)
+        return score + discount * torch.where(arrived_a, torch.zeros_like(terminal), terminal)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        best = self.scores(td).argmax(-1)  # the first of equal maxima
+        return td.set(("agents", "action"), self.actions.to(best.device)[best])
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(mode={self.mode!r}, actions={self.actions.shape[0]}, "
+                f"horizon={self.horizon}, tangent_frame={self.scenario.tangent_frame!r})")

@@ -1,0 +1,177 @@
+"""The tuned-constant IFDS baseline: one action for every UAV and state, picked by a grid search.
+
+This is the bar a learned policy must clear: what a user gets by tuning the three IFDS
+parameters by hand for an afternoon, done exhaustively. The grid search flies every grid point on
+every tuning instance in one batched env (``points^3 x len(seeds)`` envs, each replaying its seeded
+instance, :func:`~torchrl_ctfde.evaluation.reset_instances`), so a 125-point grid on 32 instances
+is one rollout. Tune on seeds disjoint from the evaluation seeds.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_ctfde.envs.scenario import ScenarioConfig
+from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
+from torchrl_ctfde.planners.fixed_ifds import FixedIFDSPolicy
+
+__all__ = ["TunedIFDSPolicy", "action_grid"]
+
+
+def action_grid(points: int = 5, low: float = ACTION_LOW, high: float = ACTION_HIGH) -> torch.Tensor:
+    """The ``points^3`` actions of a regular grid over the action box, corners included.
+
+    Examples:
+        >>> from torchrl_ctfde.planners import action_grid
+        >>> g = action_grid(3)
+        >>> g.shape, g[0].tolist(), g[13].tolist()
+        (torch.Size([27, 3]), [0.10000000149011612, 0.10000000149011612, 0.10000000149011612], [1.5499999523162842, 1.5499999523162842, 1.5499999523162842])
+    """
+    if isinstance(points, bool) or not isinstance(points, int) or points < 1:
+        raise ValueError(f"points must be an integer >= 1, got {points!r}.")
+    axis = torch.linspace(low, high, points) if points > 1 else torch.tensor([0.5 * (low + high)])
+    return torch.cartesian_prod(axis, axis, axis)
+
+
+class _GridPolicy(torch.nn.Module):
+    """Writes action ``grid[b // per_point]`` for env ``b`` (every env of a grid point flies it)."""
+
+    def __init__(self, grid: torch.Tensor, per_point: int, action_key, observation_key):
+        super().__init__()
+        self.register_buffer("actions", grid.repeat_interleave(per_point, 0))
+        self.action_key, self.observation_key = action_key, observation_key
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        obs = td.get(self.observation_key)
+        action = self.actions.to(obs.device).unsqueeze(-2).expand(*obs.shape[:-1], 3)
+        return td.set(self.action_key, action.contiguous())
+
+
+class TunedIFDSPolicy(FixedIFDSPolicy):
+    """A :class:`FixedIFDSPolicy` whose action was chosen by :meth:`tune`.
+
+    Args:
+        action: ``(psi, theta, phi)``.
+        mode: the env mode it was tuned in (``"ctfde"``: each UAV plans around the neighbours it
+            senses; ``"ctpde"``: around every UAV); fly it in the same mode.
+        scores: optional per-grid-point tuning results (what :meth:`tune` records).
+        **kwargs: keys, as in :class:`FixedIFDSPolicy`.
+
+    Examples:
+        >>> from torchrl_ctfde.planners import TunedIFDSPolicy
+        >>> tuned = TunedIFDSPolicy.tune(range(20000, 20002), n_uavs=3, change_interval=15, points=2,
+        ...                              max_steps=60, progress=False)
+        >>> tuned.action.shape, len(tuned.scores["score"])
+        (torch.Size([3]), 8)
+        >>> TunedIFDSPolicy.from_dict(tuned.to_dict()).action.tolist() == tuned.action.tolist()
+        True
+    """
+
+    def __init__(self, action: Sequence[float], mode: str = "ctfde", scores: dict | None = None, **kwargs):
+        super().__init__(action, **kwargs)
+        if mode not in ("ctfde", "ctpde"):
+            raise ValueError(f"mode must be 'ctfde' or 'ctpde', got {mode!r}.")
+        self.mode = mode
+        self.scores = scores or {}
+
+    @classmethod
+    @torch.no_grad()
+    def tune(
+        cls,
+        seeds: Sequence[int],
+        *,
+        n_uavs: int = 6,
+        change_interval: int = 15,
+        n_targets: int = 4,
+        mode: str = "ctfde",
+        points: int = 5,
+        collision_penalty: float = 2.0,
+        max_steps: int = 500,
+        n_hazards: Sequence[int] = (3, 5),
+        scenario: ScenarioConfig | None = None,
+        device: torch.device | str = "cpu",
+        progress: bool = True,
+    ) -> "TunedIFDSPolicy":
+        """Grid search of the constant action on the tuning instances ``seeds``.
+
+        Every grid point of :func:`action_grid` ``(points)`` flies every instance once, all in
+        one batched env; a point's score is its mean return per UAV minus
+        ``collision_penalty`` times its mean number of collisions per instance (Co.), and the
+        best point wins (the first of equal ones).
+
+        Args:
+            seeds: the tuning instances (seeded as in the table runner; keep them disjoint from the
+                evaluation instances).
+            n_uavs, change_interval, n_targets, mode, max_steps, n_hazards, scenario, device: the
+                env the policy is tuned in (:class:`~torchrl_ctfde.envs.UAVPathfindingEnv`).
+            points: grid points per action component (``5``: 125 actions, corners included).
+            collision_penalty: return per UAV that one collision per instance costs in the score.
+            progress: show a progress bar over the episode steps.
+
+        Returns:
+            the policy, with ``scores``: ``{"action": [[psi, theta, phi], ...], "return",
+            "collisions", "success", "score", "seeds", "collision_penalty", "mode"}``.
+        """
+        from torchrl_ctfde.envs import UAVPathfindingEnv
+        from torchrl_ctfde.evaluation.runner import episode_summary, reset_instances
+
+        seeds = [int(s) for s in seeds]
+        if not seeds:
+            raise ValueError("seeds must name at least one tuning instance.")
+        if not collision_penalty >= 0:
+            raise ValueError(f"collision_penalty must be >= 0, got {collision_penalty!r}.")
+        grid = action_grid(points)
+        env = UAVPathfindingEnv(
+            num_envs=len(grid) * len(seeds), n_uavs=n_uavs, n_targets=min(n_targets, n_uavs), n_hazards=tuple(n_hazards),
+            change_interval=change_interval, mode=mode, max_steps=max_steps, scenario=scenario, device=device,
+            validate_actions=False, seed=0,
+        )
+        policy = _GridPolicy(grid, len(seeds), ("agents", "action"), ("agents", "observation")).to(env.device)
+        td = reset_instances(env, seeds * len(grid))
+        out = episode_summary(env, policy, tensordict=td, progress=progress)
+        per_point = {k: out[k].reshape(len(grid), len(seeds)).mean(-1).cpu() for k in ("return", "collisions", "success")}
+        score = per_point["return"] - collision_penalty * per_point["collisions"]
+        best = int(score.argmax())
+        scores = {
+            "action": grid.tolist(),
+            **{k: v.tolist() for k, v in per_point.items()},
+            "score": score.tolist(),
+            "best": best,
+            "seeds": seeds,
+            "collision_penalty": float(collision_penalty),
+            "mode": mode,
+            "n_uavs": n_uavs,
+            "change_interval": change_interval,
+        }
+        return cls(grid[best].tolist(), mode=mode, scores=scores)
+
+    def to_dict(self) -> dict:
+        """The action, mode and tuning scores, JSON-serialisable."""
+        return {"action": self.action.tolist(), "mode": self.mode, "scores": self.scores}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "TunedIFDSPolicy":
+        """The policy :meth:`to_dict` described."""
+        return cls(data["action"], mode=data.get("mode", "ctfde"), scores=data.get("scores"))
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Writes :meth:`to_dict` as JSON."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(self.to_dict(), indent=1))
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "TunedIFDSPolicy":
+        """Reads a file of :meth:`save`."""
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+    def __repr__(self) -> str:
+        a = ", ".join(f"{x:.3g}" for x in self.action.tolist())
+        return f"{type(self).__name__}(action=({a}), mode={self.mode!r})"
+
