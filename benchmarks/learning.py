@@ -1,153 +1,290 @@
-"""Learning benchmark: the four variants, several seeds, one env-step budget, the same held-out instances.
+"""Learning benchmark: the four variants over several seeds, against the non-learning bar and ceiling.
 
-    python benchmarks/learning.py                                  # 4 variants x 3 seeds, 48,000 steps (about 35 min)
-    python benchmarks/learning.py --variants ctfde ctfde_mpc --seeds 0 --frames 48000   # quicker
+    python benchmarks/learning.py                                  # 4 variants x 5 seeds, 48,000 steps each
+    python benchmarks/learning.py --variants ctfde_mpc --seeds 0 1 --frames 24000   # quicker
 
 Every run is ``torchrl_ctfde.training.train`` with ``experiment=default`` settings (U6, V15) and
-``--frames`` env steps, evaluated every ``--eval-every`` iterations on the same ``--instances``
-held-out instances (deterministic policy), next to the fixed-parameter IFDS planner (the untrained
-action-box mid-point) on those instances. Runs live in ``benchmarks/results/learning/<variant>/
-seed_<s>/`` and are resumed if present. Writes ``benchmarks/results/learning.json`` and
-``benchmarks/results/learning_curves.png`` and prints the table of ``benchmarks/README.md``:
+``--frames`` env steps, evaluated during training on ``logger.eval_instances`` validation
+instances (seeds 40,000 on), which also select the actor it saves (``actor.pt``). Runs live in
+``--out/<variant>/seed_<s>/`` and are resumed if present. At the end each run's actor flies the
+``--instances`` held-out instances (seeds ``--eval-seed`` on, never seen in training,
+batched, every env replaying its seeded instance), and so do, on the same instances:
 
-* final evaluation success, return and collisions per variant (mean +- std over seeds);
-* env steps at which CTFDE-MPC first reaches CTFDE's final mean evaluation return (the paper's
-  claim: at most half of CTFDE's steps);
-* wall time until the CTFDE-MPC runs first reach 90% evaluation success.
+* the tuned constant (:class:`~torchrl_ctfde.planners.TunedIFDSPolicy`, 5x5x5 grid on 32 tuning
+  instances from seed 20,000; cached in ``results/tuned_ifds/``): the bar a learned policy must clear;
+* the fixed IFDS (action-box mid-point), ORCA-3D, and the privileged
+  :class:`~torchrl_ctfde.planners.LookaheadIFDSPolicy` (the ceiling).
+
+Per variant: success, return per UAV and collisions (mean and 95% interval over seeds); per seed
+the paired difference of return per UAV against the tuned constant, instance by instance, with its
+95% interval, and the share of the tuned-to-lookahead gap closed; the spread of the actions on
+held-out states (std of each component over the box width, share of actions within 0.01 of a
+bound). Claims: env steps at which CTFDE-MPC first reaches CTFDE's final mean evaluation return
+(the paper: at most half), and the mean prediction step N over the first and last tenth of
+CTFDE-MPC's training. Writes ``results/learning.json``, ``results/learning_curves.png`` and
+``results/fig6.png`` (L_lambda, L_mu and mean N per evaluation interval, as the paper's Fig. 6).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_ctfde.config import register_configs
+from torchrl_ctfde.envs import ACTION_HIGH, ACTION_LOW, ScenarioConfig, UAVPathfindingEnv
+from torchrl_ctfde.evaluation import (
+    InstanceSpec,
+    episode_summary,
+    evaluate,
+    load_policy,
+    make_instances,
+    reset_instances,
+)
+from torchrl_ctfde.planners import FixedIFDSPolicy, LookaheadIFDSPolicy, ORCAPlanner, TunedIFDSPolicy
 from torchrl_ctfde.training import train
 from torchrl_ctfde.training.plots import read_scalars
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results"
+# two-sided 95% Student-t quantiles by degrees of freedom (a handful of seeds)
+_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
 
 
-def _config(variant: str, frames: int, instances: int, eval_every: int, overrides):
+def ci95(values) -> dict:
+    """Mean and half-width of the 95% Student-t interval of ``values``."""
+    v = np.asarray(values, dtype=float)
+    if v.size < 2:
+        return {"mean": float(v.mean()), "ci95": float("nan"), "n": int(v.size)}
+    t = _T95.get(v.size - 1, 1.96)
+    return {"mean": float(v.mean()), "ci95": float(t * v.std(ddof=1) / math.sqrt(v.size)), "n": int(v.size)}
+
+
+def _commit() -> str:
+    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT)
+    dirty = subprocess.run(["git", "status", "--porcelain", "--", "torchrl_ctfde", "conf"], capture_output=True,
+                           text=True, cwd=ROOT).stdout.strip()
+    return out.stdout.strip() + ("+dirty" if dirty else "")
+
+
+def _config(variant: str, frames: int, eval_every: int, overrides):
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose(
-            "ctfde_mpc",
-            overrides=[
-                f"algo={variant}",
-                f"collector.total_frames={frames}",
-                f"logger.eval_instances={instances}",
-                f"logger.eval_every={eval_every}",
-                "logger.progress=true",
-                *overrides,
-            ],
-        )
+        cfg = compose("ctfde_mpc", overrides=[
+            f"algo={variant}", f"collector.total_frames={frames}", f"logger.eval_every={eval_every}",
+            "logger.progress=true", *overrides,
+        ])
     return OmegaConf.to_object(cfg)
 
 
-def _curve(run_dir: Path, key: str):
-    s = read_scalars(run_dir)
-    return s.get(key, (np.array([]), np.array([])))
+def _fly(env, policy, seeds, record_actions=False):
+    """Per-instance metrics (and the actions of UAVs still flying) of ``policy`` on ``seeds``."""
+    actions = []
+
+    def run(td):
+        td = policy(td)
+        if record_actions:
+            flying = ~td.get(("agents", "info", "reached"))[..., 0]
+            actions.append(td.get(("agents", "action"))[flying].detach().clone())
+        return td
+
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = episode_summary(env, run, tensordict=reset_instances(env, seeds))
+    out = {k: v.cpu().numpy() for k, v in out.items()}
+    if record_actions:
+        a = torch.cat(actions)
+        width = ACTION_HIGH - ACTION_LOW
+        out["action_std"] = (a.std(0) / width).tolist()
+        out["near_bound"] = float(((a - ACTION_LOW < 0.01) | (ACTION_HIGH - a < 0.01)).any(-1).float().mean())
+        out["action_mean"] = a.mean(0).tolist()
+    return out
+
+
+def _tuned(path: Path, n_uavs: int, V: int, max_steps: int) -> TunedIFDSPolicy:
+    seeds = list(range(20000, 20032))
+    if path.is_file():
+        tuned = TunedIFDSPolicy.load(path)
+        if tuned.scores.get("seeds") == seeds and tuned.scores.get("max_steps") == max_steps:
+            return tuned
+    tuned = TunedIFDSPolicy.tune(seeds, n_uavs=n_uavs, change_interval=V, max_steps=max_steps, progress=False)
+    tuned.scores.update(max_steps=max_steps, tangent_frame="obstacle")
+    tuned.save(path)
+    return tuned
+
+
+def _band(curves):
+    """Mean and 95% band of several ``(steps, values)`` curves on their common steps."""
+    steps = curves[0][0]
+    for c in curves[1:]:
+        steps = np.intersect1d(steps, c[0])
+    vals = np.stack([np.interp(steps, c[0], c[1]) for c in curves])
+    half = np.array([ci95(col)["ci95"] for col in vals.T]) if len(curves) > 1 else np.zeros(len(steps))
+    return steps, vals.mean(0), np.nan_to_num(half)
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--variants", nargs="+", default=["ctpde", "ctfde", "ctfde_mpc", "dec_ddpg"])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--frames", type=int, default=48_000)
-    parser.add_argument("--instances", type=int, default=100)
+    parser.add_argument("--instances", type=int, default=100, help="held-out instances of the final evaluation")
+    parser.add_argument("--eval-seed", type=int, default=10_000)
     parser.add_argument("--eval-every", type=int, default=2, help="iterations (1,600 env steps each) between evaluations")
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default=str(RESULTS / "learning"), help="where the runs live")
-    parser.add_argument("--results", default=str(RESULTS),
-                        help="where learning.json and learning_curves.png go")
-    parser.add_argument("overrides", nargs="*", help="extra hydra overrides, e.g. env.change_interval=15")
+    parser.add_argument("--results", default=str(RESULTS), help="where learning.json and the figures go")
+    parser.add_argument("overrides", nargs="*", help="extra hydra overrides, e.g. algo.batch_size=256")
     args = parser.parse_args(argv)
     if args.frames < 1 or args.instances < 1:
         parser.error("--frames and --instances must be >= 1")
+    torch.set_num_threads(args.threads)
     register_configs()
-    out = Path(args.out)
-    summary = {}
+    out, results = Path(args.out), Path(args.results)
+    results.mkdir(parents=True, exist_ok=True)
+    seeds = list(range(args.eval_seed, args.eval_seed + args.instances))
+    started = time.perf_counter()
+
+    runs = {}
     for variant in args.variants:
-        cfg = _config(variant, args.frames, args.instances, args.eval_every, args.overrides)
-        finals = []
+        cfg = _config(variant, args.frames, args.eval_every, args.overrides)
         for seed in args.seeds:
-            finals.append(train(cfg, out / variant / f"seed_{seed}", seed=seed))
-        summary[variant] = {
-            k: {"mean": float(np.mean([f[k] for f in finals])), "std": float(np.std([f[k] for f in finals]))}
-            for k in ("success", "return", "collisions", "frames", "wall_time")
-        }
-    # the fixed planner is scored in each variant's own env (CTPDE plans with every UAV, the rest locally)
-    baselines = {
-        variant: {
-            k: float(_curve(out / variant / f"seed_{args.seeds[0]}", f"eval/fixed_ifds_{k}")[1][-1])
-            for k in ("success", "return", "collisions")
-        }
-        for variant in args.variants
+            final = train(cfg, out / variant / f"seed_{seed}", seed=seed)
+            runs[(variant, seed)] = {"wall_time": final["wall_time"], "frames": final["frames"]}
+    env_cfg = cfg.env
+
+    # the reference methods on the held-out instances
+    spec = InstanceSpec(n_uavs=env_cfg.n_uavs, change_interval=env_cfg.change_interval, seed=0,
+                        max_steps=env_cfg.max_steps)
+    ref_env = UAVPathfindingEnv(num_envs=len(seeds), mode="ctfde", **{k: v for k, v in spec.env_kwargs().items()
+                                                                     if k not in ("num_envs", "seed")}, seed=0)
+    tuned = _tuned(results / "tuned_ifds" / f"u{spec.n_uavs}_v{spec.change_interval}_obstacle_t{spec.max_steps}.json",
+                   spec.n_uavs, spec.change_interval, spec.max_steps)
+    refs = {
+        "tuned IFDS": _fly(ref_env, tuned, seeds),
+        "fixed IFDS": _fly(ref_env, FixedIFDSPolicy(), seeds),
+        "lookahead IFDS": _fly(ref_env, LookaheadIFDSPolicy(ScenarioConfig(), mode="ctfde"), seeds),
     }
+    orca = evaluate(ORCAPlanner(), make_instances(len(seeds), n_uavs=spec.n_uavs, change_interval=spec.change_interval,
+                                                  base_seed=args.eval_seed, max_steps=spec.max_steps), progress=False)
+    refs["ORCA-3D"] = {k: np.array([r[k] for r in orca]) for k in ("return", "success", "collisions", "steps")}
+    ref_summary = {name: {k: ci95(r[k]) for k in ("return", "success", "collisions", "steps")} for name, r in refs.items()}
+    base, ceiling = refs["tuned IFDS"]["return"], refs["lookahead IFDS"]["return"]
+
+    per_seed, summary = {}, {}
+    for variant in args.variants:
+        rows = []
+        for seed in args.seeds:
+            run = out / variant / f"seed_{seed}"
+            method = load_policy(run / "actor.pt", name=variant)
+            env = method.make_env(spec, num_envs=len(seeds))
+            got = _fly(env, method.policy, seeds, record_actions=True)
+            diff = got["return"] - base
+            row = {
+                "seed": seed, **{k: float(got[k].mean()) for k in ("return", "success", "collisions", "steps")},
+                "max_collisions": float(got["collisions"].max()),
+                "paired_vs_tuned": ci95(diff), "relative_vs_tuned": float(diff.mean() / abs(base.mean())),
+                "gap_closed": float(diff.mean() / (ceiling.mean() - base.mean())),
+                "action_std": got["action_std"], "near_bound": got["near_bound"], "action_mean": got["action_mean"],
+                **runs[(variant, seed)],
+            }
+            rows.append(row)
+            print(f"{variant} seed {seed}: return {row['return']:.2f} (tuned {base.mean():.2f}, paired "
+                  f"{row['paired_vs_tuned']['mean']:+.2f} ± {row['paired_vs_tuned']['ci95']:.2f}), success "
+                  f"{row['success']:.2f}, Co {row['collisions']:.2f}, action std {np.round(row['action_std'], 3)}, "
+                  f"near bound {row['near_bound']:.2f}", flush=True)
+        per_seed[variant] = rows
+        summary[variant] = {k: ci95([r[k] for r in rows]) for k in
+                            ("return", "success", "collisions", "relative_vs_tuned", "gap_closed", "wall_time")}
 
     claims = {}
-    if "ctfde" in summary and "ctfde_mpc" in summary:
+    if "ctfde" in args.variants and "ctfde_mpc" in args.variants:
         target = summary["ctfde"]["return"]["mean"]
         reach = []
         for seed in args.seeds:
-            steps, values = _curve(out / "ctfde_mpc" / f"seed_{seed}", "eval/return")
+            steps, values = read_scalars(out / "ctfde_mpc" / f"seed_{seed}").get("eval/return", (np.array([]),) * 2)
             hit = np.nonzero(values >= target)[0]
             reach.append(float(steps[hit[0]]) if hit.size else float("nan"))
+        claims["ctfde_final_return"] = target
         claims["ctfde_mpc_steps_to_ctfde_final_return"] = reach
-        claims["ctfde_final_steps"] = args.frames
-    if "ctfde_mpc" in summary:
-        times = []
+        claims["half_of_ctfde_steps"] = args.frames / 2
+    if "ctfde_mpc" in args.variants:
+        early, late = [], []
         for seed in args.seeds:
-            run = out / "ctfde_mpc" / f"seed_{seed}"
-            steps, success = _curve(run, "eval/success")
-            wall_steps, wall = _curve(run, "time/wall")
-            hit = np.nonzero(success >= 0.9)[0]
-            times.append(float(np.interp(steps[hit[0]], wall_steps, wall)) if hit.size and wall.size else float("nan"))
-        claims["ctfde_mpc_wall_s_to_90pct_success"] = times
+            steps, n = read_scalars(out / "ctfde_mpc" / f"seed_{seed}").get("train/horizon_mean", (np.array([]),) * 2)
+            if n.size:
+                span = steps.max() - steps.min()
+                early.append(float(n[steps <= steps.min() + 0.1 * span].mean()))
+                late.append(float(n[steps >= steps.max() - 0.1 * span].mean()))
+        claims["mean_horizon_first_tenth"], claims["mean_horizon_last_tenth"] = ci95(early), ci95(late)
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    fig, ax = plt.subplots(figsize=(7, 4.4))
     for variant in args.variants:
-        curves = [_curve(out / variant / f"seed_{s}", "eval/return") for s in args.seeds]
-        steps = curves[0][0]
-        for c in curves[1:]:
-            steps = np.intersect1d(steps, c[0])
-        vals = np.stack([np.interp(steps, c[0], c[1]) for c in curves])
-        ax.plot(steps, vals.mean(0), label=variant)
-        ax.fill_between(steps, vals.mean(0) - vals.std(0), vals.mean(0) + vals.std(0), alpha=0.2)
-    for mode_variant, ls in (("ctpde", ":"), ("ctfde", "--")):
-        if mode_variant in baselines:
-            ax.axhline(baselines[mode_variant]["return"], color="gray", linestyle=ls,
-                       label=f"fixed IFDS ({mode_variant} planning)")
+        curves = [read_scalars(out / variant / f"seed_{s}")["eval/return"] for s in args.seeds]
+        steps, mean, half = _band(curves)
+        ax.plot(steps, mean, label=f"{variant} ({len(args.seeds)} seeds)")
+        ax.fill_between(steps, mean - half, mean + half, alpha=0.2)
+    # the references on the curves' own instances: the validation instances of the training runs
+    val = list(range(cfg.logger.eval_seed, cfg.logger.eval_seed + cfg.logger.eval_instances))
+    val_env = UAVPathfindingEnv(num_envs=len(val), mode="ctfde", **{k: v for k, v in spec.env_kwargs().items()
+                                                                   if k not in ("num_envs", "seed")}, seed=0)
+    lines = {"tuned IFDS": tuned, "fixed IFDS": FixedIFDSPolicy(),
+             "lookahead IFDS": LookaheadIFDSPolicy(ScenarioConfig(), mode="ctfde")}
+    for (name, policy), style in zip(lines.items(), ("--", ":", (0, (1, 4)))):
+        ax.axhline(float(_fly(val_env, policy, val)["return"].mean()), color="gray", linestyle=style, label=name)
     ax.set_xlabel("env steps")
-    ax.set_ylabel(f"evaluation return ({args.instances} held-out U6/V15 instances)")
-    ax.legend()
+    ax.set_ylabel(f"return per UAV ({len(val)} validation U6/V15 instances)")
+    ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    results = Path(args.results)
-    results.mkdir(parents=True, exist_ok=True)
     fig.savefig(results / "learning_curves.png", dpi=110)
+    plt.close(fig)
 
-    result = {"args": vars(args), "variants": summary, "fixed_ifds": baselines, "claims": claims}
-    (results / "learning.json").write_text(json.dumps(result, indent=2))
-    print(f"{'variant':>10} | {'success':>13} | {'return':>15} | {'collisions':>13} | {'wall s':>7} | "
-          "fixed IFDS in the same env: success / return / collisions")
+    if "ctfde_mpc" in args.variants:
+        fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+        for ax, (key, label) in zip(axes, (("loss/world_model_observation", r"$L_\lambda$"),
+                                           ("loss/world_model_reward", r"$L_\mu$"),
+                                           ("train/horizon_mean", "mean prediction step N"))):
+            curves = [read_scalars(out / "ctfde_mpc" / f"seed_{s}")[key] for s in args.seeds]
+            steps, mean, half = _band(curves)
+            # one point per evaluation interval, as the paper's Fig. 6
+            width = 1600 * args.eval_every
+            bins = np.floor((steps - 1) / width)
+            xs = np.array([steps[bins == b].max() for b in np.unique(bins)])
+            ys = np.array([mean[bins == b].mean() for b in np.unique(bins)])
+            ax.plot(xs, ys, marker="o", markersize=3)
+            ax.set_xlabel("env steps")
+            ax.set_title(label)
+        fig.suptitle(f"CTFDE-MPC world model, mean of {len(args.seeds)} seeds")
+        fig.tight_layout()
+        fig.savefig(results / "fig6.png", dpi=110)
+        plt.close(fig)
+
+    result = {
+        "commit": _commit(), "args": vars(args), "seconds": time.perf_counter() - started,
+        "references": ref_summary, "variants": summary, "per_seed": per_seed, "claims": claims,
+    }
+    (results / "learning.json").write_text(json.dumps(result, indent=1))
+    print(f"\n{'method':>15} | {'success':>13} | {'return/UAV':>16} | {'Co.':>11} | vs tuned (paired, relative)")
+    for name, r in ref_summary.items():
+        print(f"{name:>15} | {r['success']['mean']:6.3f}        | {r['return']['mean']:7.2f} ± {r['return']['ci95']:5.2f} |"
+              f" {r['collisions']['mean']:5.2f}       |")
     for variant, m in summary.items():
-        b = baselines[variant]
-        print(
-            f"{variant:>10} | {m['success']['mean']:6.2f} ± {m['success']['std']:4.2f} | "
-            f"{m['return']['mean']:7.2f} ± {m['return']['std']:5.2f} | "
-            f"{m['collisions']['mean']:6.2f} ± {m['collisions']['std']:4.2f} | {m['wall_time']['mean']:7.0f} | "
-            f"{b['success']:.2f} / {b['return']:.2f} / {b['collisions']:.2f}"
-        )
-    print(json.dumps(claims, indent=2))
+        print(f"{variant:>15} | {m['success']['mean']:6.3f} ± {m['success']['ci95']:4.3f} | "
+              f"{m['return']['mean']:7.2f} ± {m['return']['ci95']:5.2f} | {m['collisions']['mean']:5.2f} ± "
+              f"{m['collisions']['ci95']:4.2f} | {100 * m['relative_vs_tuned']['mean']:+.1f}% ± "
+              f"{100 * m['relative_vs_tuned']['ci95']:.1f}%, gap closed {m['gap_closed']['mean']:+.2f}")
+    print(json.dumps(claims, indent=1))
 
 
 if __name__ == "__main__":

@@ -58,6 +58,18 @@ class PerturbedSystem(LinearMultiAgentSystem):
         return next_observation + self.bias * observation.abs(), reward
 
 
+class DivergedSystem(LinearMultiAgentSystem):
+    """A world model that has diverged: every imagined observation and reward is ``blowup``."""
+
+    def __init__(self, blowup: float, seed: int = 0) -> None:
+        super().__init__(seed)
+        self.blowup = blowup
+
+    def forward(self, observation, action):
+        next_observation, reward = super().forward(observation, action)
+        return torch.full_like(next_observation, self.blowup), torch.full_like(reward, self.blowup)
+
+
 def as_world_model(system: nn.Module, group: str = GROUP) -> TensorDictModule:
     return TensorDictModule(
         system,
@@ -323,7 +335,7 @@ class TestTargets:
             as_world_model(model), td[GROUP, "observation"], td[GROUP, "action"],
             nxt, rew, td.batch_size, eps1=0.25,
         )
-        expected_f = 0.25 * ((model(td[GROUP, "observation"], td[GROUP, "action"])[0] - nxt) ** 2).mean((-2, -1))
+        expected_f = 0.25 * ((model(td[GROUP, "observation"], td[GROUP, "action"])[0] - nxt) ** 2).sum((-2, -1))
         torch.testing.assert_close(f, expected_f)
         expected_n = rule(f)
         torch.testing.assert_close(data["horizon"], expected_n)
@@ -514,6 +526,27 @@ class TestLossContract:
         stock.make_value_estimator(make_estimator(stock, as_world_model(system), k))
         first = stock(td.clone())["loss_value"]
         assert (first <= expected + 1e-6).all() and not torch.allclose(first, expected)
+
+    @pytest.mark.parametrize("blowup", [math.inf, math.nan])
+    def test_diverging_world_model_keeps_targets_and_gradients_finite(self, blowup):
+        """A diverged model (inf / NaN predictions): terminated targets are r_c, critic gradients finite."""
+        loss = make_loss(MultiStepDDPGLoss)
+        loss.make_value_estimator(make_estimator(loss, as_world_model(DivergedSystem(blowup)), 4))
+        td = make_batch(6)
+        dead = td["next", GROUP, "terminated"].squeeze(-1)
+        assert dead.any() and (~dead).any()
+        y = loss.value_estimator.value_estimate(td.clone(), loss._cached_target_params)
+        assert torch.isfinite(y).all()
+        torch.testing.assert_close(y[dead], td["next", GROUP, "reward"][dead])
+        out = loss(td.clone())
+        (out["loss_value"] + out["loss_actor"]).backward()
+        assert torch.isfinite(out["loss_value"])
+        grads = [p.grad for p in loss.value_network_params.values(True, True) if p.grad is not None]
+        assert grads and all(torch.isfinite(g).all() for g in grads)
+        # only the real step is usable: horizon 1 everywhere, the TD(0) target
+        torch.testing.assert_close(out["horizon_mean"], torch.tensor(1.0))
+        one_step = make_estimator(loss, as_world_model(LinearMultiAgentSystem()), 1)
+        torch.testing.assert_close(y, one_step.value_estimate(td.clone(), loss._cached_target_params))
 
     def test_multistep_loss_with_td0_is_stock(self):
         td = make_batch(8)

@@ -150,3 +150,57 @@ def test_bad_override_fails_before_work_naming_it(tmp_path, override, message):
     assert message in res.stderr + res.stdout
     assert not (tmp_path / "seed_0" / CHECKPOINT).exists()
     assert time.perf_counter() - t0 < 60
+
+
+@pytest.mark.parametrize("share_params", [True, False])
+def test_centralised_critic_gives_each_uav_its_own_value(share_params):
+    """MADDPG's Q^i: two UAVs with different rewards on the same joint input end with different Q."""
+    from torchrl_ctfde.modules import make_critic
+
+    torch.manual_seed(0)
+    obs_dim, n = 5, 2
+    critic = make_critic(obs_dim, n, centralised=True, num_cells=[16], share_params=share_params)
+    from tensordict import TensorDict
+
+    td = TensorDict({("agents", "observation"): torch.randn(32, n, obs_dim),
+                     ("agents", "action"): torch.rand(32, n, 3)}, batch_size=[32])
+    target = torch.tensor([1.0, -1.0]).expand(32, n).unsqueeze(-1)  # UAV 0 is rewarded, UAV 1 punished
+    optim = torch.optim.Adam(critic.parameters(), lr=1e-2)
+    for _ in range(50):
+        q = critic(td.clone())["agents", "state_action_value"]
+        loss = (q - target).pow(2).mean()
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    q = critic(td.clone())["agents", "state_action_value"].detach()
+    gap = (q[:, 0] - q[:, 1]).mean().item()
+    assert gap > 1.5  # agent-centric input (shared network) or one network per UAV
+    # what the critic was before: one shared network on the same joint input for every UAV
+    from torchrl.modules import MultiAgentMLP
+
+    shared = MultiAgentMLP(obs_dim + 3, 1, n, centralised=True, share_params=True, depth=1, num_cells=16)
+    joint = torch.cat([td["agents", "observation"], td["agents", "action"]], -1)
+    out = shared(joint)
+    assert torch.allclose(out[:, 0], out[:, 1])  # the same value for every UAV, whatever it is trained on
+
+
+def test_agent_centric_critic_passes_each_uav_its_own_action_gradient():
+    """MADDPG's actor gradient grad_{a^i} Q^i: Q^i reaches UAV i's action only; its value still reads the joint."""
+    from tensordict import TensorDict
+
+    from torchrl_ctfde.modules import make_critic
+
+    torch.manual_seed(0)
+    critic = make_critic(4, 3, centralised=True, num_cells=[8])
+    action = torch.rand(1, 3, 3, requires_grad=True)
+    td = TensorDict({("agents", "observation"): torch.randn(1, 3, 4), ("agents", "action"): action}, batch_size=[1])
+    q = critic(td)["agents", "state_action_value"][0, :, 0]
+    for i in range(3):
+        (grad,) = torch.autograd.grad(q[i], action, retain_graph=True)
+        assert grad[0, i].abs().sum() > 0
+        assert torch.count_nonzero(torch.cat([grad[0, :i], grad[0, i + 1:]])) == 0
+    # the value of UAV 0 still depends on the others' actions (centralised)
+    other = td.clone()
+    other["agents", "action"] = action.detach().clone()
+    other["agents", "action"][0, 2] += 1.0
+    assert not torch.allclose(critic(other)["agents", "state_action_value"][0, 0], q[0].detach())

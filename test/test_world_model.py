@@ -134,9 +134,10 @@ class TestWorldModelLoss:
             pred = wm(td.exclude("next"))
         l_obs = ((pred["next", "agents", "observation"] - td["next", "agents", "observation"]) ** 2)
         l_rew = ((pred["next", "agents", "reward"] - td["next", "agents", "reward"]) ** 2)
-        torch.testing.assert_close(out["loss_observation"], l_obs.mean())
-        torch.testing.assert_close(out["loss_reward"], l_rew.mean())
-        per_sample = 0.3 * l_obs.mean((-2, -1)) + 0.7 * l_rew.mean((-2, -1))
+        # eq. (21): squared Euclidean norms of the joint errors (sum over agents and features), batch mean
+        torch.testing.assert_close(out["loss_observation"], l_obs.sum((-2, -1)).mean())
+        torch.testing.assert_close(out["loss_reward"], l_rew.sum((-2, -1)).mean())
+        per_sample = 0.3 * l_obs.sum((-2, -1)) + 0.7 * l_rew.sum((-2, -1))
         torch.testing.assert_close(loss.model_error(td), per_sample)
         torch.testing.assert_close(out["model_error"], per_sample.mean())
         assert not out["model_error"].requires_grad

@@ -79,18 +79,19 @@ class AlgoConfig:
     critic: str = "centralised"
     model_based: bool = True
     horizon: Optional[int] = None  # None: adaptive, eq. (23)
-    # TD(0) targets until the world model has seen this many frames of training: an untrained
-    # model's 1-step error F is already small at this observation scale, so eq. (23) would grant
-    # N_max from the first update and the imagined returns of a random model drive the actor to a
-    # corner of the box
-    model_warmup_frames: int = 16_000
+    # TD(0) targets until the world model has seen this many frames of training (0: none, the
+    # paper: with F on the scale of eq. (21) an untrained model's error gives N = 1, i.e. TD(0),
+    # and N grows as the model learns)
+    model_warmup_frames: int = 0
     n_base: float = 6.0
     n_max: int = 5
     eps1: float = 0.25
     eps2: float = 0.66
     gamma: float = 0.99
     tau: float = 0.01
-    actor_lr: float = 1e-4  # the paper's 1e-3 saturates the actor's tanh within ~100 updates
+    # the paper's 1e-3 saturates the actor's tanh within ~100 updates; 1e-4 still drifts the actor
+    # to a corner of the box within 16k frames (benchmarks/README, learning experiments)
+    actor_lr: float = 3e-5
     critic_lr: float = 1e-3
     world_model_lr: float = 1e-3
     actor_cells: List[int] = field(default_factory=lambda: [256, 256])
@@ -99,13 +100,24 @@ class AlgoConfig:
     batch_size: int = 128
     updates_per_iteration: int = 16
     buffer_size: int = 200_000
-    noise_sigma_init: float = 1.0
+    # Gaussian exploration in action units (box width 2.9): 1.0 projects a third of the noisy actions
+    # onto the box's faces; 0.2 explores around the policy
+    noise_sigma_init: float = 0.2
     noise_sigma_end: float = 0.05
-    noise_anneal_frames: int = 100_000
+    noise_anneal_frames: int = 40_000
     max_grad_norm: float = 10.0
     # L2 penalty on the actor's pre-tanh output, added to the actor loss: a saturated tanh has no
     # gradient, so without it a DDPG actor that reaches a corner of the action box stays there
     preactivation_penalty: float = 0.0
+    # where the untrained actor starts: "mid" (the action-box mid-point, the fixed IFDS) or
+    # "tuned" (the best constant of a grid search on tune_instances training-side instances,
+    # TunedIFDSPolicy, run at the start of training and counted in its wall time)
+    actor_init: str = "mid"
+    # only the critic learns during the first actor_delay_frames frames: the actor follows its
+    # gradient once it has seen data (without, the first critic's gradient drives the actor to a corner)
+    actor_delay_frames: int = 16_000
+    tune_instances: int = 8
+    tune_points: int = 5
 
     def __post_init__(self):
         _require(self.name in _VARIANTS, "algo.name", f"one of {_VARIANTS}", self.name)
@@ -134,6 +146,10 @@ class AlgoConfig:
         _require(self.noise_sigma_init >= self.noise_sigma_end >= 0, "algo.noise_sigma_end",
                  f"in [0, noise_sigma_init={self.noise_sigma_init}]", self.noise_sigma_end)
         _require(self.max_grad_norm > 0, "algo.max_grad_norm", "> 0", self.max_grad_norm)
+        _require(self.actor_init in ("mid", "tuned"), "algo.actor_init", "'mid' or 'tuned'", self.actor_init)
+        _require(self.actor_delay_frames >= 0, "algo.actor_delay_frames", ">= 0", self.actor_delay_frames)
+        _require(self.tune_instances >= 1, "algo.tune_instances", ">= 1", self.tune_instances)
+        _require(self.tune_points >= 2, "algo.tune_points", ">= 2", self.tune_points)
         _require(math.isfinite(self.preactivation_penalty) and self.preactivation_penalty >= 0,
                  "algo.preactivation_penalty", ">= 0", self.preactivation_penalty)
 
@@ -165,7 +181,11 @@ class LoggerConfig:
     exp_name: str = "train"
     eval_every: int = 5
     eval_instances: int = 32
-    eval_seed: int = 10_000
+    # validation instances eval_seed, eval_seed + 1, ...: the learning curves, and the selection of
+    # the actor saved as actor.pt (select_best: the best validation return, collisions penalised);
+    # disjoint from the benchmarks' held-out instances (10,000+) and tuning instances (20,000+)
+    eval_seed: int = 40_000
+    select_best: bool = True
     checkpoint_every: int = 5
     progress: bool = True
     plots: bool = True

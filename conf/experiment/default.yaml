@@ -10,4 +10,4 @@ collector:
 algo:
   batch_size: 128
   updates_per_iteration: 32
-  noise_anneal_frames: 60000
+  noise_anneal_frames: 40000

@@ -16,6 +16,7 @@ algo:
   world_model_cells: [32, 32]
   noise_anneal_frames: 400
   model_warmup_frames: 240
+  actor_delay_frames: 160
 logger:
   eval_every: 2
   eval_instances: 2

@@ -3,8 +3,15 @@
 * The actor is decentralised with parameters shared by all UAVs: one MLP applied to each UAV's
   (possibly mean-field-extended) observation, a ``tanh`` squashed into the action box. It has no
   notion of the number of agents, so a policy trained on 6 UAVs runs on 8, 12 or 48.
-* The MADDPG critic is centralised (``MultiAgentMLP(centralised=True)``): each UAV's Q-value sees the
-  joint observation and action. The Dec-DDPG critic is local (``centralised=False``).
+* The MADDPG critic is centralised and per agent (eq. 17-18): ``Q^i(z, a)`` sees the joint
+  observation and action and gives each UAV its own value, so UAVs with different rewards get
+  different values of the same joint state. By default one network serves every UAV on an
+  agent-centric joint input: UAV ``i`` reads ``(z^i, a^i, z^{i+1}, a^{i+1}, ...)``, the joint
+  vector rolled so that its own part comes first (the agent-identifying input), which shares the
+  critic's data across UAVs; ``share_params=False`` gives one network per UAV on the plain joint
+  input (TorchRL's ``MultiAgentMLP(centralised=True, share_params=False)``). The Dec-DDPG critic
+  is local (``centralised=False``, one network shared by the UAVs, each on its own observation and
+  action).
 """
 from __future__ import annotations
 
@@ -18,7 +25,7 @@ from torchrl.modules import MLP, MultiAgentMLP, TanhModule
 
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 
-__all__ = ["ConcatLastDim", "make_actor", "make_critic"]
+__all__ = ["AgentCentricJoint", "ConcatLastDim", "make_actor", "make_critic", "start_actor_at"]
 
 
 class ConcatLastDim(nn.Module):
@@ -26,6 +33,31 @@ class ConcatLastDim(nn.Module):
 
     def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
         return torch.cat(tensors, dim=-1)
+
+
+class AgentCentricJoint(nn.Module):
+    """``[*B, n, d]`` per-agent inputs to ``[*B, n, n d]`` joint inputs, each rolled to start at its agent.
+
+    Row ``i`` is ``(x^i, x^{i+1}, ..., x^{n-1}, x^0, ..., x^{i-1})``: every agent sees the whole
+    joint input, its own part first, so one shared network gives each agent its own value.
+    The other agents' parts of row ``i`` are detached: gradients reach agent ``i``'s input only
+    through its own value ``Q^i``, so the actor of a DDPG loss on these values follows MADDPG's
+    ``grad_{a^i} Q^i(z, a)`` (eq. 18), not the sum of every agent's value. The critic's own
+    parameters get their gradients as usual.
+
+    Examples:
+        >>> import torch
+        >>> x = torch.arange(3.0).reshape(1, 3, 1)
+        >>> AgentCentricJoint()(x)[0].tolist()
+        [[0.0, 1.0, 2.0], [1.0, 2.0, 0.0], [2.0, 0.0, 1.0]]
+    """
+
+    def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
+        x = torch.cat(tensors, dim=-1)
+        n = x.shape[-2]
+        index = (torch.arange(n, device=x.device).unsqueeze(-1) + torch.arange(n, device=x.device)) % n
+        others = x.detach()[..., index[:, 1:], :]  # [*B, n, n - 1, d]
+        return torch.cat([x.unsqueeze(-2), others], -2).flatten(-2)
 
 
 def make_actor(
@@ -104,7 +136,8 @@ def make_critic(
             ``False``, a local critic of each UAV's own observation and action (Dec-DDPG).
         action_dim: per-agent action size.
         num_cells: hidden widths (the authors' centralised critic: 512-512).
-        share_params: one critic for all agents (``True``) or one per agent.
+        share_params: one critic for all agents (``True``: for the centralised critic, on the
+            agent-centric joint input of :class:`AgentCentricJoint`) or one per agent (``False``).
         observation_key, action_key, value_key: TensorDict keys.
         device: parameters' device.
 
@@ -118,11 +151,12 @@ def make_critic(
     """
     prefix = value_key[:-1] if isinstance(value_key, tuple) else ()
     joint_key = prefix + ("observation_action",)
+    agent_centric = centralised and share_params
     net = MultiAgentMLP(
-        n_agent_inputs=observation_dim + action_dim,
+        n_agent_inputs=(observation_dim + action_dim) * (n_agents if agent_centric else 1),
         n_agent_outputs=1,
         n_agents=n_agents,
-        centralised=centralised,
+        centralised=centralised and not agent_centric,
         share_params=share_params,
         depth=len(num_cells),
         num_cells=list(num_cells),
@@ -130,6 +164,38 @@ def make_critic(
         device=device,
     )
     return TensorDictSequential(
-        TensorDictModule(ConcatLastDim(), in_keys=[observation_key, action_key], out_keys=[joint_key]),
+        TensorDictModule(AgentCentricJoint() if agent_centric else ConcatLastDim(),
+                         in_keys=[observation_key, action_key], out_keys=[joint_key]),
         TensorDictModule(net, in_keys=[joint_key], out_keys=[value_key]),
     )
+
+
+@torch.no_grad()
+def start_actor_at(actor: TensorDictSequential, action, margin: float = 0.05) -> torch.Tensor:
+    """Sets the bias of the actor's output layer so that, with its small output weights, it plans ``action``.
+
+    The action is first moved at least ``margin`` of the box width inside the box, so that the
+    ``tanh`` is not saturated and gradients can move the actor off it.
+
+    Args:
+        actor: an actor of :func:`make_actor`.
+        action: ``(psi, theta, phi)``.
+        margin: fraction of the box width kept from each bound.
+
+    Returns:
+        the action the actor now starts at (for inputs that leave the hidden layers' output small).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_ctfde.modules import make_actor
+        >>> actor = make_actor(8, num_cells=[16])
+        >>> start_actor_at(actor, [0.825, 3.0, 3.0]).tolist()
+        [0.824999988079071, 2.8550000190734863, 2.8550000190734863]
+    """
+    mlp = actor[0].module
+    spec = actor[1].spec[actor.out_keys[-1]]
+    low, high = spec.space.low.to(mlp[-1].bias), spec.space.high.to(mlp[-1].bias)
+    width = high - low
+    target = torch.as_tensor(action, dtype=low.dtype).clamp(low + margin * width, high - margin * width)
+    mlp[-1].bias.copy_(torch.atanh((target - low) / width * 2 - 1))
+    return target

@@ -103,6 +103,16 @@ def _lift(t: torch.Tensor, ndim: int) -> torch.Tensor:
     return t.reshape(t.shape + (1,) * (ndim - t.ndim))
 
 
+def _all_finite(x: torch.Tensor, batch_dims: int) -> torch.Tensor:
+    """``[*B]``: every entry of a sample is finite."""
+    return torch.isfinite(x.reshape(*x.shape[:batch_dims], -1)).all(-1)
+
+
+def _zero_beyond(x: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """``x [*B, K, ...]`` with the steps ``keep [*B, K]`` is False for set to zero."""
+    return torch.where(_lift(keep, x.ndim), x, torch.zeros((), dtype=x.dtype, device=x.device))
+
+
 def _take_step(x: torch.Tensor, index: torch.Tensor, dim: int) -> torch.Tensor:
     """``x[b..., index[b...], ...]``: picks one step per sample along ``dim``."""
     index = _lift(index, x.ndim).expand(*index.shape, 1, *x.shape[dim + 1 :])
@@ -139,9 +149,14 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
       ``value_network`` with the parameters the loss passes (``target_params``: DDPG's target
       actor, which is the detached current actor when ``delay_actor=False``, and target critic).
     * **Model error.** For an adaptive horizon, ``F`` is computed per sample from the world
-      model's prediction of the real step ``(z_c, a_c) -> (z_{c+1}, r_c)`` (eq. ``equ22``, errors
-      averaged over agents and features, see
+      model's prediction of the real step ``(z_c, a_c) -> (z_{c+1}, r_c)`` (eq. ``equ22``: the
+      squared norms of the joint observation and reward errors of eq. ``equ21``, see
       :func:`~torchrl_ctfde.objectives.per_sample_model_error`).
+    * **A diverging model.** An imagined step whose state, action or reward is not finite ends
+      that sample's rollout: its horizon is cut to the last finite step (never below 1, the real
+      step), and the masked entries of the imagined steps are zeros, so targets and critic
+      gradients stay finite whatever the model predicts; a terminated sample's target is exactly
+      ``r_c`` (no ``0 * inf``).
     * **Vectorised.** The whole batch is rolled ``max(N)`` steps (at most ``N_max``) and the
       per-sample horizon is applied by masking; the only Python loop is over the imagined steps.
       The critic is called once, on each sample's ``z_{c+N}``.
@@ -465,6 +480,12 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
                         )
                         states.append(z)
                         rewards.append(r)
+                # a sample's rollout ends before its first non-finite imagined step
+                finite = [_all_finite(states[j], bdims) & _all_finite(actions[j], bdims)
+                          & _all_finite(rewards[j], bdims) for j in range(n_steps)]
+                finite[0] = torch.ones_like(finite[0])  # z_{c+1} and r_c are real
+                usable = torch.stack(finite, -1).long().cumprod(-1).sum(-1).clamp(min=1)
+                horizon = torch.minimum(horizon, usable)
                 traj_size = torch.Size([*batch_size, n_steps])
                 all_states = torch.stack(states, bdims)
                 all_actions = torch.stack(actions, bdims)
@@ -487,7 +508,10 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
             targets = [None] * n_steps
             for n in reversed(range(n_steps)):
                 if n == 0:
-                    targets[0] = rewards[0] + gamma_first * not_terminated * value_next
+                    # where, not a product: a terminated sample's target is r_c even if V is not finite
+                    targets[0] = torch.where(
+                        not_terminated.bool(), rewards[0] + gamma_first * value_next, rewards[0]
+                    )
                 else:
                     target = rewards[n] + gamma * value_next
                     targets[n] = target
@@ -499,20 +523,21 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
             mask = (steps_range < horizon_b.unsqueeze(bdims)) & (
                 (steps_range == 0) | not_terminated.bool().unsqueeze(bdims)
             )
+            step_in = torch.arange(n_steps, device=horizon.device) < horizon.unsqueeze(-1)  # [*B, K]
             imagined = TensorDict(
                 {
-                    keys.observation: torch.cat(
+                    keys.observation: _zero_beyond(torch.cat(
                         [observation.unsqueeze(bdims), all_states.narrow(bdims, 0, n_steps - 1)],
                         bdims,
-                    ),
-                    keys.action: torch.cat(
+                    ), step_in),
+                    keys.action: _zero_beyond(torch.cat(
                         [
                             action.to(all_actions.dtype).unsqueeze(bdims),
                             all_actions.narrow(bdims, 0, n_steps - 1),
                         ],
                         bdims,
-                    ),
-                    keys.value_target: torch.stack(targets, bdims),
+                    ), step_in),
+                    keys.value_target: torch.stack(targets, bdims).nan_to_num(0.0, 0.0, 0.0),  # finite where masked
                     keys.mask: mask,
                 },
                 batch_size=traj_size,

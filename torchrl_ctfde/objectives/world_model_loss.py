@@ -95,8 +95,9 @@ def model_prediction(
 
 
 def _per_sample(error: torch.Tensor, batch_dims: int) -> torch.Tensor:
-    # mean over agents and features: the batch mean of this equals the element-wise mean loss
-    return error.reshape(*error.shape[:batch_dims], -1).mean(-1)
+    # eq. (21): the squared Euclidean norm of the joint (all agents, all features) error of a
+    # sample, a sum, not a mean: on this scale eq. (23) adapts N (N < 5 needs F >= 1.52)
+    return error.reshape(*error.shape[:batch_dims], -1).sum(-1)
 
 
 def per_sample_model_error(
@@ -112,8 +113,9 @@ def per_sample_model_error(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-sample ``(F, L_lambda, L_mu)`` of eqs. ``equ21`` and ``equ22``, each of shape ``batch_size``.
 
-    ``L_lambda`` and ``L_mu`` are the distances between prediction and target averaged over the
-    agents and features of one sample; ``F = eps1 * L_lambda + (1 - eps1) * L_mu``.
+    ``L_lambda`` and ``L_mu`` are the distances between prediction and target summed over the
+    agents and features of one sample (with ``"l2"``, the squared Euclidean norm of the joint
+    observation and reward errors, eq. ``equ21``); ``F = eps1 * L_lambda + (1 - eps1) * L_mu``.
 
     Examples:
         >>> import torch
@@ -149,9 +151,10 @@ class WorldModelLoss(LossModule):
 
     On a batch of real transitions ``(z_c, a_c, r_c, z_{c+1})`` the world model predicts
     ``z_hat_{c+1}, r_hat_c``; ``loss_observation`` is the distance between ``z_hat_{c+1}`` and
-    ``z_{c+1}``, ``loss_reward`` between ``r_hat_c`` and ``r_c``. Each is first averaged over the
-    agents and features of a sample (the per-sample errors), then reduced over the batch with
-    ``reduction``; with ``reduction="mean"`` they are the element-wise mean losses. The output
+    ``z_{c+1}``, ``loss_reward`` between ``r_hat_c`` and ``r_c``. Each is first summed over the
+    agents and features of a sample (the per-sample errors: with ``"l2"`` the squared Euclidean
+    norms of the joint errors, eq. ``equ21``), then reduced over the batch with ``reduction``
+    (``"mean"``: the paper's expectation over the batch). The output
     also holds ``model_error``, the batch reduction of the per-sample
     ``F = eps1 L_lambda + (1 - eps1) L_mu`` (detached, for logging); :meth:`model_error` returns
     the per-sample ``F`` itself.

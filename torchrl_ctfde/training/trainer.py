@@ -25,23 +25,30 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers.csv import CSVLogger
 
 from torchrl_ctfde.config import TrainConfig
-from torchrl_ctfde.evaluation import episode_metrics, rollout_episodes
+from torchrl_ctfde.evaluation import episode_summary, reset_instances
 from torchrl_ctfde.planners import FixedIFDSPolicy
+from torchrl_ctfde.modules.actor_critic import start_actor_at
 from torchrl_ctfde.training.builders import build_collector, build_components, build_env
 from torchrl_ctfde.training.plots import plot_run, plot_seeds
 
 __all__ = ["train", "train_seeds", "evaluate_policy", "CHECKPOINT", "ACTOR_FILE"]
 
 CHECKPOINT = "checkpoint.pt"
-ACTOR_FILE = "actor.pt"
+ACTOR_FILE = "actor.pt"  # the selected actor (best validation score with logger.select_best)
+FINAL_ACTOR_FILE = "actor_final.pt"  # the actor at the end of training
+TUNED_FILE = "tuned_ifds.json"
 
 
 def evaluate_policy(env, policy, seed: int) -> Dict[str, float]:
-    """Mean metrics of ``policy`` (deterministic) on the instances ``env`` draws after ``set_seed(seed)``."""
-    env.set_seed(seed)
+    """Mean metrics of ``policy`` (deterministic) on the seeded instances ``seed, seed + 1, ...``.
+
+    Env ``b`` of ``env`` replays instance ``seed + b`` (:func:`~torchrl_ctfde.evaluation.reset_instances`),
+    the instance the table runner and the benchmarks fly under that seed.
+    """
+    seeds = torch.arange(seed, seed + env.batch_size.numel())
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        rows = episode_metrics(rollout_episodes(env, policy))
-    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+        out = episode_summary(env, policy, tensordict=reset_instances(env, seeds))
+    return {k: float(v.float().mean()) for k, v in out.items()}
 
 
 def _rng_state(env) -> dict:
@@ -122,11 +129,14 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
     log = logger.log_scalar
 
     iteration, frames, wall_before = 0, 0, 0.0
+    # the actor with the best validation score so far (what actor.pt holds with logger.select_best)
+    best = {"score": -float("inf"), "frames": 0, "actor": None}
     ckpt_path = run_dir / CHECKPOINT
     if ckpt_path.exists():
         state = torch.load(ckpt_path, weights_only=False)
         parts.load_state_dict(state["components"])
         iteration, frames, wall_before = state["iteration"], state["frames"], state["wall_time"]
+        best = state.get("best", best)
         _set_rng_state(state["rng"], env)
         _truncate_scalars(run_dir, frames)
     else:
@@ -134,6 +144,12 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
         baseline = evaluate_policy(eval_env, FixedIFDSPolicy(), cfg.logger.eval_seed)
         for k in ("return", "success", "collisions"):
             log(f"eval/fixed_ifds_{k}", baseline[k], step=0)
+        if cfg.algo.actor_init == "tuned":
+            tuned = tune_start(cfg, seed)
+            start_actor_at(parts.actor, tuned.action.tolist())
+            tuned.save(run_dir / TUNED_FILE)
+            for k in ("return", "success", "collisions"):
+                log(f"eval/tuned_ifds_{k}", evaluate_policy(eval_env, tuned, cfg.logger.eval_seed)[k], step=0)
 
     col = cfg.collector
     remaining = col.total_frames - frames
@@ -148,10 +164,24 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
                 "components": parts.state_dict(),
                 "rng": _rng_state(env),
                 "config": OmegaConf.to_container(OmegaConf.structured(cfg)),
+                "best": best,
             },
             ckpt_path,
         )
-        _save_atomic({"actor": parts.actor.state_dict(), "config": actor_config(cfg, env)}, run_dir / ACTOR_FILE)
+        last = parts.actor.state_dict()
+        chosen = best["actor"] if cfg.logger.select_best and best["actor"] is not None else last
+        _save_atomic({"actor": chosen, "config": {**actor_config(cfg, env), "frames": best["frames"] if chosen is not last
+                                                 else frames}}, run_dir / ACTOR_FILE)
+        _save_atomic({"actor": last, "config": {**actor_config(cfg, env), "frames": frames}}, run_dir / FINAL_ACTOR_FILE)
+
+    def evaluate_and_select() -> Dict[str, float]:
+        metrics = evaluate_policy(eval_env, parts.actor, cfg.logger.eval_seed)
+        for k in ("return", "success", "collisions", "path_length", "steps"):
+            log(f"eval/{k}", metrics[k], step=frames)
+        score = metrics["return"] - SELECTION_COLLISION_PENALTY * metrics["collisions"]
+        if score > best["score"]:
+            best.update(score=score, frames=frames, actor={k: v.detach().clone() for k, v in parts.actor.state_dict().items()})
+        return metrics
 
     if remaining >= col.frames_per_batch:
         cfg_run = cfg
@@ -174,7 +204,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
                 if frames > col.init_random_frames:
                     if frames >= cfg.algo.model_warmup_frames:
                         parts.use_model_targets()
-                    stats.update(_update(cfg, parts))
+                    stats.update(_update(cfg, parts, train_actor=frames > cfg.algo.actor_delay_frames))
                     parts.exploration.step(batch.numel())
                     if col.kind == "multi":
                         collector.update_policy_weights_()
@@ -183,9 +213,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
                 for k, v in stats.items():
                     log(k, v, step=frames)
                 if iteration % cfg.logger.eval_every == 0:
-                    metrics = evaluate_policy(eval_env, parts.actor, cfg.logger.eval_seed)
-                    for k in ("return", "success", "collisions", "path_length", "steps"):
-                        log(f"eval/{k}", metrics[k], step=frames)
+                    evaluate_and_select()
                 if iteration % cfg.logger.checkpoint_every == 0:
                     checkpoint()
                 if bar is not None:
@@ -202,31 +230,64 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
             collector.shutdown()
             if bar is not None:
                 bar.close()
-    final = evaluate_policy(eval_env, parts.actor, cfg.logger.eval_seed)
-    if iteration % cfg.logger.eval_every:  # else the loop has just logged this very evaluation
-        for k in ("return", "success", "collisions", "path_length", "steps"):
-            log(f"eval/{k}", final[k], step=frames)
+    if iteration % cfg.logger.eval_every or best["actor"] is None:  # else the loop has just evaluated it
+        evaluate_and_select()
     checkpoint()
+    final = _evaluate_file(run_dir / ACTOR_FILE, eval_env, cfg, seed=cfg.logger.eval_seed)
+    final["selected_frames"] = float(best["frames"] if cfg.logger.select_best else frames)
     if cfg.logger.plots:
         plot_run(run_dir, title=f"{cfg.algo.name}, seed {seed}")
     final.update(frames=frames, iterations=iteration, wall_time=wall_before + time.perf_counter() - t_start)
     return final
 
 
-def _update(cfg: TrainConfig, parts) -> Dict[str, float]:
-    """``updates_per_iteration`` gradient steps; returns the mean of the logged losses."""
+#: Instance seeds from which training-side tuning draws (disjoint from the validation instances
+#: at ``logger.eval_seed`` and from the benchmarks' held-out 10,000+ and tuning 20,000+).
+TUNE_SEED_BASE = 50_000
+#: Validation score of the actor selection: return per UAV minus this per collision (as the tuned constant's).
+SELECTION_COLLISION_PENALTY = 2.0
+
+
+def _evaluate_file(path: Path, eval_env, cfg: TrainConfig, seed: int) -> Dict[str, float]:
+    """Validation metrics of a saved actor file."""
+    from torchrl_ctfde.modules import make_actor
+
+    saved = torch.load(path, weights_only=False)
+    actor = make_actor(int(saved["config"]["observation_dim"]), num_cells=saved["config"]["num_cells"])
+    actor.load_state_dict(saved["actor"])
+    return evaluate_policy(eval_env, actor.eval(), seed)
+
+
+def tune_start(cfg: TrainConfig, seed: int):
+    """The tuned constant of ``algo.actor_init="tuned"``: a grid search on training-side instances.
+
+    ``algo.tune_instances`` instances from seed ``TUNE_SEED_BASE + 1000 seed`` on (never the
+    evaluation instances), ``algo.tune_points`` per action component, in the training env's
+    scenario and planning mode.
+    """
+    from torchrl_ctfde.planners import TunedIFDSPolicy
+
+    env = cfg.env
+    first = TUNE_SEED_BASE + 1000 * seed
+    return TunedIFDSPolicy.tune(
+        range(first, first + cfg.algo.tune_instances), n_uavs=env.n_uavs, change_interval=env.change_interval,
+        n_targets=env.n_targets, mode=cfg.algo.env_mode, points=cfg.algo.tune_points, max_steps=env.max_steps,
+        n_hazards=env.n_hazards, scenario=env.scenario, device=env.device, progress=False,
+    )
+
+
+def _update(cfg: TrainConfig, parts, train_actor: bool = True) -> Dict[str, float]:
+    """``updates_per_iteration`` gradient steps; returns the mean of the logged losses.
+
+    With ``train_actor=False`` (the first ``algo.actor_delay_frames`` frames) only the critic (and
+    the world model) learn: the actor follows the critic's gradient once that has seen some data.
+    """
     algo = cfg.algo
     logs: Dict[str, List[float]] = {}
     for _ in range(algo.updates_per_iteration):
         sample = parts.buffer.sample()
-        if parts.world_model is not None:
-            wm = parts.world_model_loss(sample)
-            (wm["loss_observation"] + wm["loss_reward"]).backward()
-            torch.nn.utils.clip_grad_norm_(parts.world_model.parameters(), algo.max_grad_norm)
-            parts.world_model_optim.step()
-            parts.world_model_optim.zero_grad(set_to_none=True)
-            logs.setdefault("loss/world_model_observation", []).append(wm["loss_observation"].item())
-            logs.setdefault("loss/world_model_reward", []).append(wm["loss_reward"].item())
+        # the critic's targets (and F, hence N) come from the world model before it has learned
+        # from this batch: F measures the model on data it has not been fitted to
         out = parts.loss(sample)
         loss_actor = out["loss_actor"]
         if algo.preactivation_penalty > 0:
@@ -235,13 +296,22 @@ def _update(cfg: TrainConfig, parts) -> Dict[str, float]:
             square = pre.pow(2).mean()
             loss_actor = loss_actor + algo.preactivation_penalty * square
             logs.setdefault("loss/actor_preactivation_sq", []).append(square.item())
-        (loss_actor + out["loss_value"]).backward()
-        for optim in (parts.actor_optim, parts.critic_optim):
+        (loss_actor + out["loss_value"] if train_actor else out["loss_value"]).backward()
+        for optim in (parts.actor_optim, parts.critic_optim) if train_actor else (parts.critic_optim,):
             params = [p for g in optim.param_groups for p in g["params"]]
             torch.nn.utils.clip_grad_norm_(params, algo.max_grad_norm)
             optim.step()
             optim.zero_grad(set_to_none=True)
         parts.target_updater.step()
+        if parts.world_model is not None:
+            wm = parts.world_model_loss(sample)
+            (wm["loss_observation"] + wm["loss_reward"]).backward()
+            torch.nn.utils.clip_grad_norm_(parts.world_model.parameters(), algo.max_grad_norm)
+            parts.world_model_optim.step()
+            parts.world_model_optim.zero_grad(set_to_none=True)
+            logs.setdefault("loss/world_model_observation", []).append(wm["loss_observation"].item())
+            logs.setdefault("loss/world_model_reward", []).append(wm["loss_reward"].item())
+            logs.setdefault("train/model_error", []).append(wm["model_error"].item())
         logs.setdefault("loss/actor", []).append(out["loss_actor"].item())
         logs.setdefault("loss/value", []).append(out["loss_value"].item())
         if parts.world_model is not None:  # 1 while the targets are still TD(0)
