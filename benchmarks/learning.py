@@ -258,7 +258,7 @@ def main(argv=None):
             curves = [read_scalars(out / "ctfde_mpc" / f"seed_{s}")[key] for s in args.seeds]
             steps, mean, half = _band(curves)
             # one point per evaluation interval, as the paper's Fig. 6
-            width = 1600 * args.eval_every
+            width = cfg.collector.frames_per_batch * args.eval_every
             bins = np.floor((steps - 1) / width)
             xs = np.array([steps[bins == b].max() for b in np.unique(bins)])
             ys = np.array([mean[bins == b].mean() for b in np.unique(bins)])

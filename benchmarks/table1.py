@@ -57,7 +57,7 @@ def add_common_args(p: argparse.ArgumentParser, instances: int, learned: List[st
     p.add_argument("--methods", nargs="+", default=list(PLANNERS) + learned, help="rows to run")
     p.add_argument("--seed", type=int, default=1000, help="seed of the first instance")
     p.add_argument("--max-steps", type=int, default=500)
-    p.add_argument("--checkpoint-dir", type=Path, default=Path("checkpoints"))
+    p.add_argument("--checkpoint-dir", type=Path, default=Path(__file__).resolve().parents[1] / "checkpoints")
     p.add_argument("--rrt-budget", type=float, default=0.05, help="RRT* seconds per UAV and plan")
     p.add_argument("--aco-iterations", type=int, default=10)
     p.add_argument("--aco-ants", type=int, default=24)
@@ -67,6 +67,13 @@ def add_common_args(p: argparse.ArgumentParser, instances: int, learned: List[st
     p.add_argument("--tune-seed", type=int, default=20000, help="seed of the first tuning instance")
     p.add_argument("--out", type=Path, default=RESULTS)
     p.add_argument("--no-progress", action="store_true")
+
+
+def build_parser_defaults(argv=()) -> argparse.Namespace:
+    """Table I's arguments with their defaults (what the committed tables were run with, but ``--instances``)."""
+    p = argparse.ArgumentParser()
+    add_common_args(p, instances=30, learned=list(LEARNED))
+    return p.parse_args(list(argv))
 
 
 def check_args(args) -> None:

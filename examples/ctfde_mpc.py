@@ -10,7 +10,8 @@
 
 Each seed's directory (``<run>/seed_<s>/``) gets the CSVLogger files (``scalars/**.csv``),
 ``learning_curve.png`` (and ``world_model.png`` for CTFDE-MPC: L_lambda, L_mu, mean N),
-``checkpoint.pt`` (everything to resume) and ``actor.pt`` (the policy for evaluation/deployment).
+``checkpoint.pt`` (everything to resume), ``actor.pt`` (the policy for evaluation/deployment: the
+actor of the best score on the validation instances) and ``actor_final.pt`` (the last actor).
 """
 from pathlib import Path
 

@@ -8,7 +8,14 @@ import pytest
 import torch
 
 from torchrl_ctfde.envs import UAVPathfindingEnv
-from torchrl_ctfde.evaluation import episode_metrics, plot_trajectories_3d, rollout_episodes
+from torchrl_ctfde.evaluation import (
+    InstanceSpec,
+    episode_metrics,
+    evaluate_instance,
+    plot_trajectories_3d,
+    read_csv,
+    rollout_episodes,
+)
 from torchrl_ctfde.planners import FixedIFDSPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,3 +76,33 @@ def test_rollout_example_bad_override_fails_naming_it(tmp_path, override, messag
     res = _run(override, cwd=tmp_path)
     assert res.returncode != 0
     assert message in res.stderr + res.stdout
+
+
+# ----------------------------------------------------------------------------- committed tables reproduce
+_RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+_REPLAYED = ("IFDS (fixed)", "IFDS (tuned)", "ORCA-3D", "CTFDE-MPC", "Dec-DDPG")
+
+
+@pytest.mark.parametrize("table", ["table1", "table2"])
+def test_committed_table_rows_replay_with_this_code(table):
+    """A few committed instance rows of each table, flown again, give the committed numbers."""
+    sys.path.insert(0, str(_RESULTS.parent))
+    import table1 as script
+
+    rows = [r for r in read_csv(_RESULTS / f"{table}_instances.csv") if r["method"] in _REPLAYED and not r["error"]]
+    assert rows, f"{table}_instances.csv has none of {_REPLAYED}"
+    args = script.build_parser_defaults()
+    size = min(int(r["n_uavs"]) for r in rows)
+    picked = {}
+    for r in rows:  # the first instance of each method in the smallest swarm, at V15
+        if int(r["n_uavs"]) == size and int(r["V"]) == 15:
+            picked.setdefault(r["method"], r)
+    assert len(picked) >= 3, sorted(picked)
+    for name, r in picked.items():
+        method = script.build_method(name, args, size, 15)
+        spec = InstanceSpec(n_uavs=size, change_interval=15, seed=int(r["seed"]), max_steps=args.max_steps)
+        got = evaluate_instance(method, spec, name=name)
+        assert got["error"] == "", got["error"]
+        for key in ("steps", "collisions", "success"):
+            assert got[key] == pytest.approx(float(r[key]), abs=1e-6), (name, key)
+        assert got["return"] == pytest.approx(float(r["return"]), abs=1e-3), name

@@ -41,6 +41,17 @@ def test_every_variant_smoke_run_writes_csvs_plot_checkpoint(tmp_path, variant):
         assert _steps(run / "scalars" / "train" / "horizon_mean.csv")
     state = torch.load(run / CHECKPOINT, weights_only=False)
     assert state["frames"] == 480 and state["iteration"] == 6
+    # actor.pt is the actor of the best validation score, actor_final.pt the last one
+    best, chosen = state["best"], torch.load(run / "actor.pt", weights_only=False)
+    steps, values = zip(*[(int(float(r[0])), float(r[1])) for r in csv.reader(open(run / "scalars/eval/return.csv")) if r])
+    collisions = [float(r[1]) for r in csv.reader(open(run / "scalars/eval/collisions.csv")) if r]
+    scores = [v - 2.0 * c for v, c in zip(values, collisions)]
+    assert best["frames"] == steps[scores.index(max(scores))] and best["score"] == pytest.approx(max(scores))
+    assert chosen["config"]["frames"] == best["frames"]
+    for k, v in best["actor"].items():
+        torch.testing.assert_close(chosen["actor"][k], v)
+    final = torch.load(run / "actor_final.pt", weights_only=False)
+    assert final["config"]["frames"] == 480
 
 
 def test_resume_after_kill_continues_at_saved_iteration(tmp_path):
@@ -204,3 +215,46 @@ def test_agent_centric_critic_passes_each_uav_its_own_action_gradient():
     other["agents", "action"] = action.detach().clone()
     other["agents", "action"][0, 2] += 1.0
     assert not torch.allclose(critic(other)["agents", "state_action_value"][0, 0], q[0].detach())
+
+
+def test_td3_option_twin_critics_and_policy_delay():
+    """algo.loss=td3: TorchRL's TD3Loss with two critics; the actor moves only every policy_delay updates."""
+    from torchrl.objectives import TD3Loss
+
+    from torchrl_ctfde.training.trainer import _update
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(env=EnvConfig(num_envs=2, max_steps=20), algo=variant_defaults("ctfde"))
+    cfg.algo.actor_cells = cfg.algo.critic_cells = [16]
+    cfg.algo.loss, cfg.algo.critic_layer_norm = "td3", True
+    cfg.algo.batch_size, cfg.algo.updates_per_iteration, cfg.algo.policy_delay = 16, 1, 2
+    env = build_env(cfg.env, cfg.algo, seed=0)
+    parts = build_components(cfg, env)
+    assert isinstance(parts.loss, TD3Loss)
+    assert any(isinstance(m, torch.nn.LayerNorm) for m in parts.loss.qvalue_network.modules())
+    twins = parts.loss.qvalue_network_params.flatten_keys()
+    assert all(v.shape[0] == 2 for v in twins.values())  # two critics, stacked
+    with torch.no_grad():
+        parts.buffer.extend(env.rollout(10, parts.policy).reshape(-1))
+
+    critic_before = [v.detach().clone() for v in twins.values()]
+    cfg.algo.updates_per_iteration, cfg.algo.policy_delay = 5, 2
+    logs = _update(cfg, parts)  # the actor steps at updates 0, 2 and 4, the critics at every one
+    assert all(torch.isfinite(torch.tensor(v)) for v in logs.values())
+    assert any(not torch.equal(a, b.detach()) for a, b in zip(critic_before, twins.values()))
+
+    def optimiser_steps(optim):
+        return {int(s["step"]) for s in optim.state.values()}
+
+    assert optimiser_steps(parts.actor_optim) == {3}
+    assert optimiser_steps(parts.critic_optim) == {5}
+    _update(cfg, parts, train_actor=False)  # the actor delay: critics only
+    assert optimiser_steps(parts.actor_optim) == {3}
+    assert optimiser_steps(parts.critic_optim) == {10}
+
+
+def test_td3_with_model_based_targets_is_refused():
+    from torchrl_ctfde.config import AlgoConfig
+
+    with pytest.raises(ValueError, match="algo.loss"):
+        AlgoConfig(name="ctfde_mpc", model_based=True, loss="td3")

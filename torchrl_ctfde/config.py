@@ -96,6 +96,7 @@ class AlgoConfig:
     world_model_lr: float = 1e-3
     actor_cells: List[int] = field(default_factory=lambda: [256, 256])
     critic_cells: List[int] = field(default_factory=lambda: [512, 512])
+    critic_layer_norm: bool = False
     world_model_cells: List[int] = field(default_factory=lambda: [512, 512])
     batch_size: int = 128
     updates_per_iteration: int = 16
@@ -113,6 +114,13 @@ class AlgoConfig:
     # "tuned" (the best constant of a grid search on tune_instances training-side instances,
     # TunedIFDSPolicy, run at the start of training and counted in its wall time)
     actor_init: str = "mid"
+    # "ddpg" (the paper, TorchRL's DDPGLoss) or "td3" (TorchRL's TD3Loss: twin critics, target-policy
+    # smoothing with target_noise clipped at target_noise_clip; TD(0) variants only)
+    loss: str = "ddpg"
+    target_noise: float = 0.2
+    target_noise_clip: float = 0.5
+    # the actor is updated every policy_delay critic updates
+    policy_delay: int = 1
     # only the critic learns during the first actor_delay_frames frames: the actor follows its
     # gradient once it has seen data (without, the first critic's gradient drives the actor to a corner)
     actor_delay_frames: int = 16_000
@@ -147,6 +155,12 @@ class AlgoConfig:
                  f"in [0, noise_sigma_init={self.noise_sigma_init}]", self.noise_sigma_end)
         _require(self.max_grad_norm > 0, "algo.max_grad_norm", "> 0", self.max_grad_norm)
         _require(self.actor_init in ("mid", "tuned"), "algo.actor_init", "'mid' or 'tuned'", self.actor_init)
+        _require(self.loss in ("ddpg", "td3"), "algo.loss", "'ddpg' or 'td3'", self.loss)
+        _require(not (self.loss == "td3" and self.model_based), "algo.loss",
+                 "'ddpg' for the model-based variant (its multi-step targets plug into DDPGLoss)", self.loss)
+        _require(self.target_noise >= 0 and self.target_noise_clip >= 0, "algo.target_noise",
+                 ">= 0 (and target_noise_clip >= 0)", (self.target_noise, self.target_noise_clip))
+        _require(self.policy_delay >= 1, "algo.policy_delay", ">= 1", self.policy_delay)
         _require(self.actor_delay_frames >= 0, "algo.actor_delay_frames", ">= 0", self.actor_delay_frames)
         _require(self.tune_instances >= 1, "algo.tune_instances", ">= 1", self.tune_instances)
         _require(self.tune_points >= 2, "algo.tune_points", ">= 2", self.tune_points)

@@ -122,6 +122,7 @@ def make_critic(
     action_dim: int = 3,
     num_cells: Sequence[int] = (512, 512),
     share_params: bool = True,
+    layer_norm: bool = False,
     observation_key=("agents", "observation"),
     action_key=("agents", "action"),
     value_key=("agents", "state_action_value"),
@@ -138,6 +139,8 @@ def make_critic(
         num_cells: hidden widths (the authors' centralised critic: 512-512).
         share_params: one critic for all agents (``True``: for the centralised critic, on the
             agent-centric joint input of :class:`AgentCentricJoint`) or one per agent (``False``).
+        layer_norm: a ``LayerNorm`` after each hidden layer (steadier value regression at many
+            updates per frame).
         observation_key, action_key, value_key: TensorDict keys.
         device: parameters' device.
 
@@ -162,6 +165,7 @@ def make_critic(
         num_cells=list(num_cells),
         activation_class=nn.ReLU,
         device=device,
+        **({"norm_class": nn.LayerNorm, "norm_kwargs": {"normalized_shape": int(num_cells[-1])}} if layer_norm else {}),
     )
     return TensorDictSequential(
         TensorDictModule(AgentCentricJoint() if agent_centric else ConcatLastDim(),

@@ -25,10 +25,11 @@ from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.envs import RewardSum, TransformedEnv
 from torchrl.modules import AdditiveGaussianModule
-from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+from torchrl.objectives import DDPGLoss, SoftUpdate, TD3Loss, ValueEstimators
 
 from torchrl_ctfde.config import AlgoConfig, CollectorConfig, EnvConfig, TrainConfig, make_env
 from torchrl_ctfde.envs.make import MEAN_FIELD_COUNT_SCALE
+from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 from torchrl_ctfde.modules import WorldModel, make_actor, make_critic
 from torchrl_ctfde.objectives import (
     AdaptiveHorizon,
@@ -182,7 +183,8 @@ def build_components(cfg: TrainConfig, env) -> Components:
     )
     policy = TensorDictSequential(actor, exploration)
     critic = make_critic(
-        obs_dim, n_agents, centralised=algo.critic == "centralised", num_cells=algo.critic_cells
+        obs_dim, n_agents, centralised=algo.critic == "centralised", num_cells=algo.critic_cells,
+        layer_norm=algo.critic_layer_norm,
     )
     world_model = world_model_loss = world_model_optim = model_estimator = None
     if algo.model_based:
@@ -202,13 +204,22 @@ def build_components(cfg: TrainConfig, env) -> Components:
         loss.make_value_estimator(ValueEstimators.TD0, gamma=algo.gamma)  # until the model warm-up ends
         if algo.model_warmup_frames == 0:
             loss.make_value_estimator(model_estimator)
+    elif algo.loss == "td3":
+        # TorchRL's TD3: twin critics (min of the two targets), target-policy smoothing and a target actor
+        loss = TD3Loss(
+            actor_network=actor, qvalue_network=critic, bounds=(ACTION_LOW, ACTION_HIGH), num_qvalue_nets=2,
+            policy_noise=algo.target_noise, noise_clip=algo.target_noise_clip, loss_function="l2",
+        )
+        loss.set_keys(action=("agents", "action"), **_AGENT_KEYS)
+        loss.make_value_estimator(ValueEstimators.TD0, gamma=algo.gamma)
     else:
         loss = DDPGLoss(actor_network=actor, value_network=critic, delay_value=True, delay_actor=False)
         loss.set_keys(**_AGENT_KEYS)
         loss.make_value_estimator(ValueEstimators.TD0, gamma=algo.gamma)
     target_updater = SoftUpdate(loss, tau=algo.tau)
+    critic_params = loss.qvalue_network_params if isinstance(loss, TD3Loss) else loss.value_network_params
     actor_optim = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=algo.actor_lr)
-    critic_optim = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=algo.critic_lr)
+    critic_optim = torch.optim.Adam(critic_params.flatten_keys().values(), lr=algo.critic_lr)
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(algo.buffer_size),
         sampler=RandomSampler(),

@@ -4,7 +4,10 @@ One iteration: collect ``frames_per_batch`` frames with the exploring policy, ex
 buffer, then ``updates_per_iteration`` times sample a batch, update the world model (eq. 21; model
 variants), the critic (eq. 1 or 19 with the targets of eq. 20) and the actor (eq. 2), and
 soft-update the targets. Every ``logger.eval_every`` iterations the deterministic actor is
-evaluated on fixed held-out instances; every ``logger.checkpoint_every`` iterations everything
+evaluated on fixed validation instances (seeds ``logger.eval_seed`` on, disjoint from the
+benchmarks' held-out and tuning instances); with ``logger.select_best`` the actor of the best
+validation score (return per UAV minus 2 per collision) is the one saved as ``actor.pt``
+(``actor_final.pt`` is the last one). Every ``logger.checkpoint_every`` iterations everything
 needed to continue (networks, targets, optimisers, replay buffer, exploration noise, RNG states,
 counters) is written atomically to ``checkpoint.pt``.
 """
@@ -233,7 +236,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
     if iteration % cfg.logger.eval_every or best["actor"] is None:  # else the loop has just evaluated it
         evaluate_and_select()
     checkpoint()
-    final = _evaluate_file(run_dir / ACTOR_FILE, eval_env, cfg, seed=cfg.logger.eval_seed)
+    final = _evaluate_file(run_dir / ACTOR_FILE, eval_env, seed=cfg.logger.eval_seed)
     final["selected_frames"] = float(best["frames"] if cfg.logger.select_best else frames)
     if cfg.logger.plots:
         plot_run(run_dir, title=f"{cfg.algo.name}, seed {seed}")
@@ -248,7 +251,7 @@ TUNE_SEED_BASE = 50_000
 SELECTION_COLLISION_PENALTY = 2.0
 
 
-def _evaluate_file(path: Path, eval_env, cfg: TrainConfig, seed: int) -> Dict[str, float]:
+def _evaluate_file(path: Path, eval_env, seed: int) -> Dict[str, float]:
     """Validation metrics of a saved actor file."""
     from torchrl_ctfde.modules import make_actor
 
@@ -284,20 +287,22 @@ def _update(cfg: TrainConfig, parts, train_actor: bool = True) -> Dict[str, floa
     """
     algo = cfg.algo
     logs: Dict[str, List[float]] = {}
-    for _ in range(algo.updates_per_iteration):
+    for step in range(algo.updates_per_iteration):
         sample = parts.buffer.sample()
+        actor_step = train_actor and step % algo.policy_delay == 0
         # the critic's targets (and F, hence N) come from the world model before it has learned
         # from this batch: F measures the model on data it has not been fitted to
         out = parts.loss(sample)
         loss_actor = out["loss_actor"]
+        loss_value = out["loss_value"] if "loss_value" in out.keys() else out["loss_qvalue"]  # DDPG / TD3
         if algo.preactivation_penalty > 0:
             head = parts.actor[0]  # the MLP before the TanhModule
             pre = head(sample.select(*head.in_keys)).get(head.out_keys[0])
             square = pre.pow(2).mean()
             loss_actor = loss_actor + algo.preactivation_penalty * square
             logs.setdefault("loss/actor_preactivation_sq", []).append(square.item())
-        (loss_actor + out["loss_value"] if train_actor else out["loss_value"]).backward()
-        for optim in (parts.actor_optim, parts.critic_optim) if train_actor else (parts.critic_optim,):
+        (loss_actor + loss_value if actor_step else loss_value).backward()
+        for optim in (parts.actor_optim, parts.critic_optim) if actor_step else (parts.critic_optim,):
             params = [p for g in optim.param_groups for p in g["params"]]
             torch.nn.utils.clip_grad_norm_(params, algo.max_grad_norm)
             optim.step()
@@ -313,7 +318,7 @@ def _update(cfg: TrainConfig, parts, train_actor: bool = True) -> Dict[str, floa
             logs.setdefault("loss/world_model_reward", []).append(wm["loss_reward"].item())
             logs.setdefault("train/model_error", []).append(wm["model_error"].item())
         logs.setdefault("loss/actor", []).append(out["loss_actor"].item())
-        logs.setdefault("loss/value", []).append(out["loss_value"].item())
+        logs.setdefault("loss/value", []).append(loss_value.item())
         if parts.world_model is not None:  # 1 while the targets are still TD(0)
             n = float(out["horizon_mean"]) if "horizon_mean" in out.keys() else 1.0
             logs.setdefault("train/horizon_mean", []).append(n)
