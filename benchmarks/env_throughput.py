@@ -25,6 +25,7 @@ from pathlib import Path
 
 import torch
 
+from provenance import source_commit
 from torchrl_ctfde.envs import ScenarioConfig, UAVPathfindingEnv, ifds_velocity
 
 RESULTS = Path(__file__).parent / "results"
@@ -167,7 +168,7 @@ def main(argv=None):
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {
         "n_uavs": args.n_uavs, "n_hazards": args.n_hazards, "threads": args.threads, "device": args.device,
-        "torch": torch.__version__, "repeats": args.repeats,
+        "torch": torch.__version__, "repeats": args.repeats, "commit": source_commit(),
     }
     out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     print(f"wrote {out}")

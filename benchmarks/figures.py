@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 
+from provenance import source_commit
 from torchrl_ctfde.evaluation import InstanceSpec, evaluate_instance, load_policy, plot_trajectories_3d, read_csv
 from torchrl_ctfde.planners import ACOPlanner, FixedIFDSPolicy, ORCAPlanner, RRTStarPlanner
 
@@ -100,7 +101,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=1000, help="Fig. 3 instance seed")
     p.add_argument("--interval", type=int, default=15, help="Fig. 3 change interval V")
     p.add_argument("--max-steps", type=int, default=500)
-    p.add_argument("--checkpoint-dir", type=Path, default=Path("checkpoints"))
+    p.add_argument("--checkpoint-dir", type=Path, default=Path(__file__).resolve().parents[1] / "checkpoints")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
@@ -110,6 +111,13 @@ def main(argv=None) -> int:
         fig3(args)
     if args.only in (None, "fig7"):
         fig7(args)
+    made = {"fig3": "fig3_*.png", "fig7": "fig7.png"}
+    cmd = "python benchmarks/figures.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    lines = [f"- `{made[k]}`: `{cmd.strip()}` at commit `{source_commit()}`" for k in made if args.only in (None, k)]
+    record = args.out / "figures.md"
+    old = [x for x in (record.read_text().splitlines() if record.is_file() else []) if x.startswith("- ")]
+    kept = [x for x in old if not any(x.startswith(f"- `{made[k]}`") for k in made if args.only in (None, k))]
+    record.write_text("# Where the figures come from\n\n" + "\n".join(kept + lines) + "\n")
     return 0
 
 

@@ -17,26 +17,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from provenance import source_commit
 from torchrl_ctfde.envs import ScenarioConfig, UAVPathfindingEnv
 from torchrl_ctfde.evaluation import PolicyMethod, episode_summary, evaluate, make_instances, reset_instances
 from torchrl_ctfde.planners import FixedIFDSPolicy, LookaheadIFDSPolicy, ORCAPlanner, TunedIFDSPolicy
 
 RESULTS = Path(__file__).parent / "results"
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent).stdout.strip()
-    except OSError:
-        return "unknown"
 
 
 def _stats(values) -> dict:
@@ -111,7 +103,7 @@ def main(argv=None):
     record("ORCA-3D", "-", out, time.perf_counter() - t0, float(np.mean([r["time"] for r in orca[:args.time_instances]])))
 
     result = {
-        "commit": _commit(), "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+        "commit": source_commit(), "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
         "tuned": tuned_out, "rows": rows, "per_instance": per_instance,
     }
     args.out.mkdir(parents=True, exist_ok=True)

@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import subprocess
 import time
 from pathlib import Path
 
@@ -39,6 +38,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from provenance import source_commit
 from torchrl_ctfde.config import register_configs
 from torchrl_ctfde.envs import ACTION_HIGH, ACTION_LOW, ScenarioConfig, UAVPathfindingEnv
 from torchrl_ctfde.evaluation import (
@@ -66,13 +66,6 @@ def ci95(values) -> dict:
         return {"mean": float(v.mean()), "ci95": float("nan"), "n": int(v.size)}
     t = _T95.get(v.size - 1, 1.96)
     return {"mean": float(v.mean()), "ci95": float(t * v.std(ddof=1) / math.sqrt(v.size)), "n": int(v.size)}
-
-
-def _commit() -> str:
-    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT)
-    dirty = subprocess.run(["git", "status", "--porcelain", "--", "torchrl_ctfde", "conf"], capture_output=True,
-                           text=True, cwd=ROOT).stdout.strip()
-    return out.stdout.strip() + ("+dirty" if dirty else "")
 
 
 def _config(variant: str, frames: int, eval_every: int, overrides):
@@ -271,7 +264,7 @@ def main(argv=None):
         plt.close(fig)
 
     result = {
-        "commit": _commit(), "args": vars(args), "seconds": time.perf_counter() - started,
+        "commit": source_commit(), "args": vars(args), "seconds": time.perf_counter() - started,
         "references": ref_summary, "variants": summary, "per_seed": per_seed, "claims": claims,
     }
     (results / "learning.json").write_text(json.dumps(result, indent=1))

@@ -24,6 +24,7 @@ from typing import Dict, List
 
 import torch
 
+from provenance import source_commit
 from torchrl_ctfde.evaluation import (
     PAPER_TABLE1,
     ROW_FIELDS,
@@ -158,7 +159,7 @@ def main(argv=None) -> int:
     write_csv(rows, args.out / "table1_instances.csv", ROW_FIELDS)
     write_csv(summary, args.out / "table1.csv", SUMMARY_FIELDS)
     cmd = "python benchmarks/table1.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    md = f"# Table I (U6)\n\nCommand: `{cmd.strip()}`\n\n" + markdown_table(summary, PAPER_TABLE1) + "\n"
+    md = f"# Table I (U6)\n\nCommand: `{cmd.strip()}` at commit `{source_commit()}`\n\n" + markdown_table(summary, PAPER_TABLE1) + "\n"
     (args.out / "table1.md").write_text(md)
     print(md)
     return 0

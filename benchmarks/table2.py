@@ -16,6 +16,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from provenance import source_commit  # noqa: E402
 from table1 import add_common_args, check_args, run_cells  # noqa: E402
 
 from torchrl_ctfde.evaluation import PAPER_TABLE2, ROW_FIELDS, SUMMARY_FIELDS, markdown_table, write_csv  # noqa: E402
@@ -36,7 +37,7 @@ def main(argv=None) -> int:
     write_csv(summary, args.out / f"{args.name}.csv", SUMMARY_FIELDS)
     cmd = "python benchmarks/table2.py " + " ".join(argv if argv is not None else sys.argv[1:])
     md = (
-        f"# Table II (generalisation)\n\nCommand: `{cmd.strip()}`\n\n"
+        f"# Table II (generalisation)\n\nCommand: `{cmd.strip()}` at commit `{source_commit()}`\n\n"
         + markdown_table(summary, PAPER_TABLE2, paper_key=("V", "method", "n_uavs"))
         + "\n"
     )
