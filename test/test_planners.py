@@ -12,6 +12,7 @@ from torchrl_ctfde.evaluation import (
     evaluate,
     evaluate_instance,
     load_policy,
+    CO_NOTE,
     markdown_table,
     summarize,
 )
@@ -296,6 +297,7 @@ def test_load_policy_and_evaluate_a_learned_ctfde_actor(tmp_path):
     assert row["error"] == "" and row["steps"] == 10 and row["time"] > 0
     md = markdown_table(summarize([row]))
     assert "| U3 | V5 | CTFDE |" in md
+    assert md.endswith(CO_NOTE) and "pair contact counted once" in CO_NOTE  # the tables say what Co. counts
 
 
 def test_bad_parameters_name_themselves():

@@ -10,6 +10,7 @@ __all__ = [
     "PAPER_TABLE1",
     "PAPER_TABLE2",
     "SUMMARY_FIELDS",
+    "CO_NOTE",
     "markdown_table",
     "not_trained_row",
     "read_csv",
@@ -129,6 +130,13 @@ def _fmt(x, digits: int) -> str:
     return f"{v:.{digits}f}"
 
 
+#: What the tables' Co. column counts (printed under every table).
+CO_NOTE = (
+    "Co.: contacts per instance, each UAV-UAV pair contact counted once and each UAV-hazard contact "
+    "once (the sum over UAVs of the env's (\"agents\", \"info\", \"collisions\"))."
+)
+
+
 def markdown_table(
     summary: Sequence[Mapping], paper: Mapping[tuple, tuple] | None = None, paper_key=("V", "method")
 ) -> str:
@@ -155,4 +163,4 @@ def markdown_table(
             f"{_fmt(r.get('success_rate'), 2)} | {_fmt(r.get('path_length'), 2)} | {_fmt(r.get('steps'), 1)} | "
             f"{_fmt(r.get('failed_plans'), 1)} | {ref_s} | {r.get('status', '')} |"
         )
-    return "\n".join(lines)
+    return "\n".join(lines) + "\n\n" + CO_NOTE
