@@ -20,7 +20,11 @@ from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 from torchrl_ctfde.planners.fixed_ifds import FixedIFDSPolicy
 
-__all__ = ["TunedIFDSPolicy", "action_grid"]
+__all__ = ["COLLISION_PENALTY", "TunedIFDSPolicy", "action_grid"]
+
+#: Return per UAV that one collision per instance costs in a score (tuning, and the trainer's
+#: validation selection of the saved actor).
+COLLISION_PENALTY = 2.0
 
 
 def action_grid(points: int = 5, low: float = ACTION_LOW, high: float = ACTION_HIGH) -> torch.Tensor:
@@ -90,7 +94,7 @@ class TunedIFDSPolicy(FixedIFDSPolicy):
         n_targets: int = 4,
         mode: str = "ctfde",
         points: int = 5,
-        collision_penalty: float = 2.0,
+        collision_penalty: float = COLLISION_PENALTY,
         max_steps: int = 500,
         n_hazards: Sequence[int] = (3, 5),
         scenario: ScenarioConfig | None = None,

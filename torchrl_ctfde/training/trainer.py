@@ -28,8 +28,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers.csv import CSVLogger
 
 from torchrl_ctfde.config import TrainConfig
-from torchrl_ctfde.evaluation import episode_summary, reset_instances
+from torchrl_ctfde.evaluation import episode_summary, load_policy, reset_instances
 from torchrl_ctfde.planners import FixedIFDSPolicy
+from torchrl_ctfde.planners.tuned_ifds import COLLISION_PENALTY
 from torchrl_ctfde.modules.actor_critic import start_actor_at
 from torchrl_ctfde.training.builders import build_collector, build_components, build_env
 from torchrl_ctfde.training.plots import plot_run, plot_seeds
@@ -248,17 +249,12 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
 #: at ``logger.eval_seed`` and from the benchmarks' held-out 10,000+ and tuning 20,000+).
 TUNE_SEED_BASE = 50_000
 #: Validation score of the actor selection: return per UAV minus this per collision (as the tuned constant's).
-SELECTION_COLLISION_PENALTY = 2.0
+SELECTION_COLLISION_PENALTY = COLLISION_PENALTY
 
 
 def _evaluate_file(path: Path, eval_env, seed: int) -> Dict[str, float]:
-    """Validation metrics of a saved actor file."""
-    from torchrl_ctfde.modules import make_actor
-
-    saved = torch.load(path, weights_only=False)
-    actor = make_actor(int(saved["config"]["observation_dim"]), num_cells=saved["config"]["num_cells"])
-    actor.load_state_dict(saved["actor"])
-    return evaluate_policy(eval_env, actor.eval(), seed)
+    """Validation metrics of a saved actor file (rebuilt as the tables and benchmarks load it)."""
+    return evaluate_policy(eval_env, load_policy(path).policy, seed)
 
 
 def tune_start(cfg: TrainConfig, seed: int):
