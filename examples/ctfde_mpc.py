@@ -12,15 +12,24 @@ Each seed's directory (``<run>/seed_<s>/``) gets the CSVLogger files (``scalars/
 ``learning_curve.png`` (and ``world_model.png`` for CTFDE-MPC: L_lambda, L_mu, mean N),
 ``checkpoint.pt`` (everything to resume), ``actor.pt`` (the policy for evaluation/deployment: the
 actor of the best score on the validation instances) and ``actor_final.pt`` (the last actor).
+
+SIGTERM (a scheduler, ``timeout``) or Ctrl-C stops the run at its next safe point: it writes the
+checkpoint, prints ``stopped by SIGTERM at frame N; checkpoint at frame N; resume with
+resume=<run dir>`` and exits with status 0 (SIGTERM) or 130 (SIGINT).
 """
+import sys
 from pathlib import Path
 
-import hydra
-from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
+from torchrl_ctfde import stopping
 
-from torchrl_ctfde.config import register_configs
-from torchrl_ctfde.training import train_seeds
+stopping.install()  # first: a SIGTERM while torch is importing is a clean stop too
+
+import hydra  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+
+from torchrl_ctfde.config import register_configs  # noqa: E402
+from torchrl_ctfde.training import train_seeds  # noqa: E402
 
 register_configs()
 
@@ -31,7 +40,11 @@ def main(cfg: DictConfig) -> None:
     run_dir = Path(train_cfg.resume or train_cfg.output_dir or HydraConfig.get().runtime.output_dir)
     if train_cfg.resume and not run_dir.is_dir():
         raise ValueError(f"resume must be an existing run directory, got {train_cfg.resume!r}.")
-    results = train_seeds(train_cfg, run_dir)
+    try:
+        results = train_seeds(train_cfg, run_dir)
+    except stopping.TrainingStopped as stop:
+        print(stop.message(), file=sys.stderr, flush=True)
+        sys.exit(stop.exit_status)
     for seed, res in zip(train_cfg.seeds or [train_cfg.seed], results):
         print(
             f"{train_cfg.algo.name} seed {seed}: {res['frames']} frames in {res['wall_time']:.0f} s, "

@@ -55,7 +55,7 @@ def test_every_variant_smoke_run_writes_csvs_plot_checkpoint(tmp_path, variant):
 
 
 def test_resume_after_kill_continues_at_saved_iteration(tmp_path):
-    overrides = [*SMOKE, "collector.total_frames=1600", "logger.checkpoint_every=2"]
+    overrides = [*SMOKE, "collector.total_frames=1600", "checkpoint.interval_frames=160"]
     proc = subprocess.Popen(
         [sys.executable, str(ROOT / "examples" / "ctfde_mpc.py"), f"hydra.run.dir={tmp_path}", *overrides],
         cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
@@ -72,7 +72,7 @@ def test_resume_after_kill_continues_at_saved_iteration(tmp_path):
     saved = torch.load(ckpt, weights_only=False)
     k, frames = saved["iteration"], saved["frames"]
     assert 4 <= k < 20 and frames == 80 * k
-    assert saved["components"]["buffer"]["_storage"]["_len"] == frames  # the whole buffer is saved
+    assert saved["components"]["buffer"]["filled"].shape[0] == frames  # every collected frame is saved
     res = _run(*overrides, f"resume={tmp_path}", cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     final = torch.load(ckpt, weights_only=False)

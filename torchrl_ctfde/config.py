@@ -15,6 +15,7 @@ from torchrl_ctfde.envs import PointMassConfig, ScenarioConfig, UAVPathfindingEn
 
 __all__ = [
     "AlgoConfig",
+    "CheckpointConfig",
     "CollectorConfig",
     "EnvConfig",
     "LoggerConfig",
@@ -200,13 +201,31 @@ class LoggerConfig:
     # disjoint from the benchmarks' held-out instances (10,000+) and tuning instances (20,000+)
     eval_seed: int = 40_000
     select_best: bool = True
-    checkpoint_every: int = 5
     progress: bool = True
     plots: bool = True
 
     def __post_init__(self):
-        for key in ("eval_every", "eval_instances", "checkpoint_every"):
+        for key in ("eval_every", "eval_instances"):
             _require(getattr(self, key) >= 1, f"logger.{key}", ">= 1", getattr(self, key))
+
+
+@dataclass
+class CheckpointConfig:
+    """When the training loop writes ``checkpoint.pt`` and how many older ones it keeps.
+
+    A checkpoint is written each time the frames collected pass a multiple of
+    ``interval_frames``, at the end of the run and when a signal stops it. With ``keep > 1`` the
+    previous ones are kept as ``checkpoint_<frames>.pt`` (the newest ``keep - 1`` of them; older
+    ones are removed once the new ``checkpoint.pt`` is written). A checkpoint holds the filled part
+    of the replay buffer only, so its size grows with the frames collected.
+    """
+
+    interval_frames: int = 8000
+    keep: int = 1
+
+    def __post_init__(self):
+        _require(self.interval_frames >= 1, "checkpoint.interval_frames", ">= 1", self.interval_frames)
+        _require(self.keep >= 1, "checkpoint.keep", ">= 1", self.keep)
 
 
 @dataclass
@@ -217,6 +236,7 @@ class TrainConfig:
     algo: AlgoConfig = field(default_factory=AlgoConfig)
     collector: CollectorConfig = field(default_factory=CollectorConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     seed: int = 0
     seeds: Optional[List[int]] = None  # several seeds: one run each, then mean +- std plots
     resume: Optional[str] = None  # a previous run directory to continue

@@ -14,4 +14,5 @@ algo:
 logger:
   eval_every: 10
   eval_instances: 100
-  checkpoint_every: 10
+checkpoint:
+  interval_frames: 50000

@@ -20,5 +20,6 @@ algo:
 logger:
   eval_every: 2
   eval_instances: 2
-  checkpoint_every: 2
   progress: false
+checkpoint:
+  interval_frames: 160

@@ -5,6 +5,5 @@ eval_every: 5
 eval_instances: 32
 eval_seed: 40000
 select_best: true
-checkpoint_every: 5
 progress: true
 plots: true

@@ -15,6 +15,9 @@ variant        env mode    mean field  critic    value target
 from __future__ import annotations
 
 import functools
+import multiprocessing
+import signal
+import threading
 from dataclasses import dataclass
 from typing import Optional
 
@@ -39,7 +42,16 @@ from torchrl_ctfde.objectives import (
 )
 from torchrl_ctfde.transforms import MeanFieldTransform
 
-__all__ = ["VARIANTS", "Components", "build_env", "build_components", "build_collector", "variant_defaults"]
+__all__ = [
+    "VARIANTS",
+    "Components",
+    "build_env",
+    "build_components",
+    "build_collector",
+    "buffer_state_dict",
+    "load_buffer_state_dict",
+    "variant_defaults",
+]
 
 #: Per-variant settings of :class:`~torchrl_ctfde.config.AlgoConfig` (``conf/algo/*.yaml`` holds the same).
 VARIANTS = {
@@ -105,6 +117,50 @@ def build_env(env_cfg: EnvConfig, algo: AlgoConfig, *, num_envs: Optional[int] =
     return env
 
 
+def buffer_state_dict(buffer: TensorDictReplayBuffer) -> dict:
+    """The replay buffer's state with only the filled part of its storage (a copy).
+
+    TorchRL's ``ReplayBuffer.state_dict()`` holds the storage at its full capacity (a
+    200,000-frame ``LazyTensorStorage`` weighs about 1 GB however few frames it holds); here the
+    storage entry is replaced by the first ``len(buffer)`` frames, in storage order, so a
+    checkpoint grows with the frames collected. The writer's cursor is kept, so
+    :func:`load_buffer_state_dict` restores a buffer that samples the same batches.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=4)
+        >>> _ = rb.extend(TensorDict({"x": torch.arange(10.0)}, [10]))
+        >>> buffer_state_dict(rb)["filled"].shape
+        torch.Size([10])
+    """
+    state = buffer.state_dict()
+    n = len(buffer)
+    storage = buffer.storage
+    # a slice is a view of the whole storage, and torch.save writes a view's whole storage: clone
+    state["filled"] = storage._storage[:n].clone() if n else None
+    state["_storage"] = {k: v for k, v in state["_storage"].items() if k != "_storage"}
+    return state
+
+
+def load_buffer_state_dict(buffer: TensorDictReplayBuffer, state: dict) -> None:
+    """Restores :func:`buffer_state_dict` into an empty buffer of the same (or a larger) capacity."""
+    if "filled" not in state:  # a full-capacity state of TorchRL's own ReplayBuffer.state_dict()
+        buffer.load_state_dict(state)
+        return
+    if len(buffer):
+        raise ValueError(f"load_buffer_state_dict needs an empty buffer, this one holds {len(buffer)} frames.")
+    filled = state["filled"]
+    if filled is not None and filled.shape[0]:
+        if filled.shape[0] > buffer.storage.max_size:
+            raise ValueError(
+                f"the saved buffer holds {filled.shape[0]} frames, more than algo.buffer_size={buffer.storage.max_size}."
+            )
+        buffer.extend(filled)
+    buffer._writer.load_state_dict(state["_writer"])
+
+
 @dataclass
 class Components:
     """Everything one training run updates: networks, losses, optimisers, buffer, exploration."""
@@ -129,13 +185,13 @@ class Components:
             self.loss.make_value_estimator(self.model_estimator)
 
     def state_dict(self) -> dict:
-        """Networks, targets, optimisers, exploration noise level and the replay buffer."""
+        """Networks, targets, optimisers, exploration noise level and the replay buffer's filled part."""
         out = {
             "loss": self.loss.state_dict(),
             "exploration": self.exploration.state_dict(),
             "actor_optim": self.actor_optim.state_dict(),
             "critic_optim": self.critic_optim.state_dict(),
-            "buffer": self.buffer.state_dict(),
+            "buffer": buffer_state_dict(self.buffer),
         }
         if self.world_model is not None:
             out["world_model"] = self.world_model.state_dict()
@@ -147,7 +203,7 @@ class Components:
         self.exploration.load_state_dict(state["exploration"])
         self.actor_optim.load_state_dict(state["actor_optim"])
         self.critic_optim.load_state_dict(state["critic_optim"])
-        self.buffer.load_state_dict(state["buffer"])
+        load_buffer_state_dict(self.buffer, state["buffer"])
         if self.world_model is not None:
             self.world_model.load_state_dict(state["world_model"])
             self.world_model_optim.load_state_dict(state["world_model_optim"])
@@ -243,6 +299,11 @@ def build_components(cfg: TrainConfig, env) -> Components:
 
 
 def _env_factory(env_cfg: EnvConfig, algo: AlgoConfig, seed: int):
+    if multiprocessing.parent_process() is not None and threading.current_thread() is threading.main_thread():
+        # a collector worker: SIGINT / SIGTERM are the main process's to handle (it stops at a safe
+        # point, then shuts the workers down); a Ctrl-C sent to the whole group must not kill them first
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
     return build_env(env_cfg, algo, seed=seed)
 
 

@@ -7,16 +7,18 @@ soft-update the targets. Every ``logger.eval_every`` iterations the deterministi
 evaluated on fixed validation instances (seeds ``logger.eval_seed`` on, disjoint from the
 benchmarks' held-out and tuning instances); with ``logger.select_best`` the actor of the best
 validation score (return per UAV minus 2 per collision) is the one saved as ``actor.pt``
-(``actor_final.pt`` is the last one). Every ``logger.checkpoint_every`` iterations everything
-needed to continue (networks, targets, optimisers, replay buffer, exploration noise, RNG states,
-counters) is written atomically to ``checkpoint.pt``.
+(``actor_final.pt`` is the last one). Every ``checkpoint.interval_frames`` frames everything
+needed to continue (networks, targets, optimisers, the filled part of the replay buffer,
+exploration noise, RNG states, counters) is written atomically to ``checkpoint.pt``
+(``checkpoint.keep`` of them are kept). SIGTERM / SIGINT stop the loop at its next safe point,
+after a checkpoint (:mod:`torchrl_ctfde.stopping`).
 """
 from __future__ import annotations
 
 import csv
 import os
 import random
-import signal
+import shutil
 import time
 from pathlib import Path
 from typing import Dict, List, Optional
@@ -27,6 +29,7 @@ from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers.csv import CSVLogger
 
+from torchrl_ctfde import stopping
 from torchrl_ctfde.config import TrainConfig
 from torchrl_ctfde.evaluation import episode_summary, load_policy, reset_instances
 from torchrl_ctfde.planners import FixedIFDSPolicy
@@ -85,18 +88,6 @@ def _truncate_scalars(log_dir: Path, max_step: int) -> None:
             csv.writer(fd).writerows(rows)
 
 
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
-def _install_sigterm():
-    """Turns SIGTERM into KeyboardInterrupt so a terminated run checkpoints first (main thread only)."""
-    try:
-        return signal.signal(signal.SIGTERM, _raise_interrupt)
-    except ValueError:  # not the main thread
-        return None
-
-
 def _episode_stats(batch) -> Dict[str, float]:
     done = batch.get(("next", "done"))[..., 0]
     if not bool(done.any()):
@@ -115,13 +106,28 @@ def _episode_stats(batch) -> Dict[str, float]:
 def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> Dict[str, float]:
     """Trains one variant for one seed in ``run_dir``; resumes from ``run_dir/checkpoint.pt`` if present.
 
+    SIGTERM and SIGINT stop the run cleanly (:mod:`torchrl_ctfde.stopping`): the loop finishes the
+    update or collection step it is in, writes the checkpoint and raises
+    :class:`~torchrl_ctfde.stopping.TrainingStopped`, whose message says where to resume from.
+
     Returns:
         the final evaluation metrics (``success``, ``return``, ``collisions``, ...), plus
         ``frames``, ``iterations`` and ``wall_time``.
+
+    Raises:
+        TrainingStopped: after a signal, once the checkpoint is written.
     """
     seed = cfg.seed if seed is None else seed
+    owns_handlers = not stopping.installed() and stopping.install()
+    try:
+        return _train(cfg, Path(run_dir), seed)
+    finally:
+        if owns_handlers:
+            stopping.uninstall()
+
+
+def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
     torch.set_num_threads(cfg.threads)
-    run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     random.seed(seed)
@@ -136,10 +142,12 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
     # the actor with the best validation score so far (what actor.pt holds with logger.select_best)
     best = {"score": -float("inf"), "frames": 0, "actor": None}
     ckpt_path = run_dir / CHECKPOINT
+    saved = {"frames": None}  # frames of the checkpoint.pt on disk
     if ckpt_path.exists():
         state = torch.load(ckpt_path, weights_only=False)
         parts.load_state_dict(state["components"])
         iteration, frames, wall_before = state["iteration"], state["frames"], state["wall_time"]
+        saved["frames"] = frames
         best = state.get("best", best)
         _set_rng_state(state["rng"], env)
         _truncate_scalars(run_dir, frames)
@@ -160,23 +168,28 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
     t_start = time.perf_counter()
 
     def checkpoint():
-        _save_atomic(
-            {
-                "iteration": iteration,
-                "frames": frames,
-                "wall_time": wall_before + time.perf_counter() - t_start,
-                "components": parts.state_dict(),
-                "rng": _rng_state(env),
-                "config": OmegaConf.to_container(OmegaConf.structured(cfg)),
-                "best": best,
-            },
-            ckpt_path,
-        )
+        state = {
+            "iteration": iteration,
+            "frames": frames,
+            "wall_time": wall_before + time.perf_counter() - t_start,
+            "components": parts.state_dict(),
+            "rng": _rng_state(env),
+            "config": OmegaConf.to_container(OmegaConf.structured(cfg)),
+            "best": best,
+        }
+        _write_checkpoint(state, run_dir, keep=cfg.checkpoint.keep, previous_frames=saved["frames"])
+        saved["frames"] = frames
         last = parts.actor.state_dict()
         chosen = best["actor"] if cfg.logger.select_best and best["actor"] is not None else last
         _save_atomic({"actor": chosen, "config": {**actor_config(cfg, env), "frames": best["frames"] if chosen is not last
                                                  else frames}}, run_dir / ACTOR_FILE)
         _save_atomic({"actor": last, "config": {**actor_config(cfg, env), "frames": frames}}, run_dir / FINAL_ACTOR_FILE)
+
+    def stop_here():
+        """Writes the checkpoint (unless it is current) and raises TrainingStopped."""
+        if saved["frames"] != frames:
+            checkpoint()
+        raise stopping.TrainingStopped(stopping.requested(), frames, run_dir)
 
     def evaluate_and_select() -> Dict[str, float]:
         metrics = evaluate_policy(eval_env, parts.actor, cfg.logger.eval_seed)
@@ -187,6 +200,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
             best.update(score=score, frames=frames, actor={k: v.detach().clone() for k, v in parts.actor.state_dict().items()})
         return metrics
 
+    if stopping.requested() is not None:  # stopped while starting: the run exists from frame 0 on
+        stop_here()
+    interval = cfg.checkpoint.interval_frames
     if remaining >= col.frames_per_batch:
         cfg_run = cfg
         if frames:
@@ -198,17 +214,18 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
             from tqdm.auto import tqdm
 
             bar = tqdm(total=col.total_frames, initial=frames, desc=f"{cfg.algo.name} seed {seed}", unit="frames")
-        previous = _install_sigterm()
         try:
             for batch in collector:
                 iteration += 1
                 frames += batch.numel()
                 parts.buffer.extend(batch.reshape(-1))
                 stats = _episode_stats(batch)
-                if frames > col.init_random_frames:
+                # a signal during collection: this batch is kept (buffer, frames, logs), no update
+                if frames > col.init_random_frames and stopping.requested() is None:
                     if frames >= cfg.algo.model_warmup_frames:
                         parts.use_model_targets()
-                    stats.update(_update(cfg, parts, train_actor=frames > cfg.algo.actor_delay_frames))
+                    stats.update(_update(cfg, parts, train_actor=frames > cfg.algo.actor_delay_frames,
+                                         should_stop=stopping.requested))
                     parts.exploration.step(batch.numel())
                     if col.kind == "multi":
                         collector.update_policy_weights_()
@@ -216,24 +233,25 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
                 stats["time/wall"] = wall_before + time.perf_counter() - t_start
                 for k, v in stats.items():
                     log(k, v, step=frames)
-                if iteration % cfg.logger.eval_every == 0:
-                    evaluate_and_select()
-                if iteration % cfg.logger.checkpoint_every == 0:
-                    checkpoint()
                 if bar is not None:
                     bar.update(batch.numel())
                     bar.set_postfix(
                         {k.split("/")[-1]: f"{v:.3g}" for k, v in stats.items() if k in ("train/episode_return", "loss/value")}
                     )
-        except KeyboardInterrupt:
-            checkpoint()
-            raise
+                if stopping.requested() is not None:
+                    break
+                if iteration % cfg.logger.eval_every == 0:
+                    evaluate_and_select()
+                if frames // interval > (saved["frames"] or 0) // interval:
+                    checkpoint()
+                if stopping.requested() is not None:
+                    break
         finally:
-            if previous is not None:
-                signal.signal(signal.SIGTERM, previous)
             collector.shutdown()
             if bar is not None:
                 bar.close()
+    if stopping.requested() is not None:
+        stop_here()
     if iteration % cfg.logger.eval_every or best["actor"] is None:  # else the loop has just evaluated it
         evaluate_and_select()
     checkpoint()
@@ -242,7 +260,32 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
     if cfg.logger.plots:
         plot_run(run_dir, title=f"{cfg.algo.name}, seed {seed}")
     final.update(frames=frames, iterations=iteration, wall_time=wall_before + time.perf_counter() - t_start)
+    if stopping.requested() is not None:  # a signal during the final evaluation: the run is complete
+        raise stopping.TrainingStopped(stopping.requested(), frames, run_dir)
     return final
+
+
+def _write_checkpoint(state: dict, run_dir: Path, keep: int, previous_frames: Optional[int]) -> None:
+    """Writes ``checkpoint.pt`` atomically; with ``keep > 1`` the one it replaces stays as ``checkpoint_<frames>.pt``.
+
+    The previous file is hard-linked under its frame count before the new one replaces it, so a
+    kill at any moment leaves a complete ``checkpoint.pt``. Numbered files beyond the newest
+    ``keep - 1`` are removed after the new checkpoint is in place.
+    """
+    path = run_dir / CHECKPOINT
+    tmp = path.with_suffix(".pt.tmp")
+    torch.save(state, tmp)
+    if keep > 1 and previous_frames is not None and path.exists() and previous_frames != state["frames"]:
+        older = run_dir / f"checkpoint_{previous_frames}.pt"
+        if not older.exists():
+            try:
+                os.link(path, older)
+            except OSError:  # no hard links on this filesystem
+                shutil.copyfile(path, older)
+    os.replace(tmp, path)
+    numbered = sorted(run_dir.glob("checkpoint_*.pt"), key=lambda f: int(f.stem.split("_")[-1]))
+    for f in numbered[: max(0, len(numbered) - (keep - 1))]:
+        f.unlink()
 
 
 #: Instance seeds from which training-side tuning draws (disjoint from the validation instances
@@ -275,11 +318,13 @@ def tune_start(cfg: TrainConfig, seed: int):
     )
 
 
-def _update(cfg: TrainConfig, parts, train_actor: bool = True) -> Dict[str, float]:
+def _update(cfg: TrainConfig, parts, train_actor: bool = True, should_stop=None) -> Dict[str, float]:
     """``updates_per_iteration`` gradient steps; returns the mean of the logged losses.
 
     With ``train_actor=False`` (the first ``algo.actor_delay_frames`` frames) only the critic (and
     the world model) learn: the actor follows the critic's gradient once that has seen some data.
+    ``should_stop`` (a callable) is polled after each gradient step; when it returns something
+    other than ``None`` the remaining steps are skipped (a signal's safe point).
     """
     algo = cfg.algo
     logs: Dict[str, List[float]] = {}
@@ -318,6 +363,8 @@ def _update(cfg: TrainConfig, parts, train_actor: bool = True) -> Dict[str, floa
         if parts.world_model is not None:  # 1 while the targets are still TD(0)
             n = float(out["horizon_mean"]) if "horizon_mean" in out.keys() else 1.0
             logs.setdefault("train/horizon_mean", []).append(n)
+        if should_stop is not None and should_stop() is not None:
+            break
     return {k: float(np.mean(v)) for k, v in logs.items()}
 
 
@@ -351,10 +398,24 @@ def actor_config(cfg: TrainConfig, env) -> dict:
 
 
 def train_seeds(cfg: TrainConfig, output_dir: str | Path) -> List[Dict[str, float]]:
-    """Runs :func:`train` for ``cfg.seeds`` (or ``cfg.seed``) in ``output_dir/seed_<s>``; plots mean +- std."""
+    """Runs :func:`train` for ``cfg.seeds`` (or ``cfg.seed``) in ``output_dir/seed_<s>``; plots mean +- std.
+
+    A signal stops the seed that is running (:func:`train`); the
+    :class:`~torchrl_ctfde.stopping.TrainingStopped` it raises names ``output_dir`` as the
+    directory to resume, which continues that seed and runs the ones after it.
+    """
     output_dir = Path(output_dir)
     seeds = list(cfg.seeds) if cfg.seeds else [cfg.seed]
-    results = [train(cfg, output_dir / f"seed_{s}", seed=s) for s in seeds]
+    owns_handlers = not stopping.installed() and stopping.install()
+    try:
+        results = [train(cfg, output_dir / f"seed_{s}", seed=s) for s in seeds]
+    except stopping.TrainingStopped as stop:
+        stop.run_dir = output_dir
+        stop.args = (stop.message(),)
+        raise
+    finally:
+        if owns_handlers:
+            stopping.uninstall()
     if cfg.logger.plots and len(seeds) > 1:
         plot_seeds([output_dir / f"seed_{s}" for s in seeds], output_dir / "learning_curve.png", title=cfg.algo.name)
     return results

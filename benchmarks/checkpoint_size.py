@@ -1,0 +1,108 @@
+"""Checkpoint size of the README's main job against the frames it holds, beside TorchRL's full-capacity state.
+
+    python benchmarks/checkpoint_size.py                  # 16,000 and 96,000 frames
+    python benchmarks/checkpoint_size.py --frames 1600 8000
+
+Builds the main job's components (``examples/ctfde_mpc.py`` defaults: CTFDE-MPC, U6/V15,
+16 envs, a 200,000-frame replay buffer), fills the buffer with ``--frames`` frames of real
+rollouts of the exploring policy, and writes the checkpoint the trainer writes
+(``trainer._write_checkpoint`` of ``Components.state_dict()``, the buffer's filled part only). The
+baseline, in the same run, is the checkpoint TorchRL's own ``ReplayBuffer.state_dict()`` gives
+(the storage at its full capacity; what every checkpoint weighed before). Prints a table and
+writes ``benchmarks/results/checkpoint_size.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from provenance import source_commit
+from torchrl.collectors import Collector
+
+from torchrl_ctfde.config import register_configs
+from torchrl_ctfde.training import build_components, build_env
+from torchrl_ctfde.training.trainer import CHECKPOINT, _write_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = Path(__file__).parent / "results"
+MB = 1e6
+
+
+def _tensor_bytes(td) -> int:
+    return sum(v.numel() * v.element_size() for v in td.values(include_nested=True, leaves_only=True))
+
+
+def _nbytes(obj) -> int:
+    """Bytes of the tensors in a (nested) state dict: networks, targets, optimiser moments."""
+    if isinstance(obj, torch.Tensor):
+        return obj.numel() * obj.element_size()
+    if isinstance(obj, dict):
+        return sum(_nbytes(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(_nbytes(v) for v in obj)
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--frames", type=int, nargs="+", default=[16_000, 96_000])
+    p.add_argument("--out", type=Path, default=RESULTS / "checkpoint_size.json")
+    args = p.parse_args(argv)
+    if min(args.frames) < 16:
+        p.error("--frames must be >= 16 (one step of the 16 envs)")
+    torch.set_num_threads(1)
+    register_configs()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = OmegaConf.to_object(compose("ctfde_mpc"))
+    if max(args.frames) > cfg.algo.buffer_size:
+        p.error(f"--frames must be <= algo.buffer_size ({cfg.algo.buffer_size})")
+    torch.manual_seed(0)
+    env = build_env(cfg.env, cfg.algo, seed=0)
+    parts = build_components(cfg, env)
+    collector = Collector(env, parts.policy, frames_per_batch=1600, total_frames=-1)
+    batches, rows, filled = iter(collector), [], 0
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for k in sorted(args.frames):
+            while filled < k:
+                parts.buffer.extend(next(batches).reshape(-1)[: k - filled])
+                filled = len(parts.buffer)
+            state = parts.state_dict()
+            t0 = time.perf_counter()
+            _write_checkpoint({"frames": filled, "components": state}, tmp, keep=1, previous_frames=None)
+            write_s = time.perf_counter() - t0
+            size = (tmp / CHECKPOINT).stat().st_size
+            frame_bytes = _tensor_bytes(parts.buffer[:filled])
+            rest = _nbytes({k: v for k, v in state.items() if k != "buffer"})
+            rows.append({"frames": filled, "checkpoint_mb": size / MB, "buffer_frames_mb": frame_bytes / MB,
+                         "networks_optimisers_mb": rest / MB, "ratio_to_content": size / (frame_bytes + rest),
+                         "write_s": write_s})
+        full = tmp / "full.pt"
+        t0 = time.perf_counter()
+        torch.save({**parts.state_dict(), "buffer": parts.buffer.state_dict()}, full)
+        full_s = time.perf_counter() - t0
+        full_mb = full.stat().st_size / MB
+    collector.shutdown()
+    print(f"{'frames':>8} {'ckpt MB':>9} {'buffer MB':>10} {'nets+opt MB':>12} {'ckpt/content':>13} "
+          f"{'write s':>8} {'full-capacity MB':>17} {'full/ckpt':>10}")
+    for r in rows:
+        print(f"{r['frames']:>8} {r['checkpoint_mb']:>9.1f} {r['buffer_frames_mb']:>10.1f} "
+              f"{r['networks_optimisers_mb']:>12.1f} {r['ratio_to_content']:>13.2f} {r['write_s']:>8.2f} "
+              f"{full_mb:>17.1f} {full_mb / r['checkpoint_mb']:>10.1f}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"source_commit": source_commit(), "buffer_size": cfg.algo.buffer_size,
+                                    "full_capacity_mb": full_mb, "full_capacity_write_s": full_s, "rows": rows},
+                                   indent=2))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
