@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from provenance import source_commit
-from torchrl_ctfde.evaluation import InstanceSpec, evaluate_instance, load_policy, plot_trajectories_3d, read_csv
+from torchrl_ctfde.evaluation import InstanceSpec, evaluate_instance, load_actor_checkpoint, plot_trajectories_3d, read_csv
 from torchrl_ctfde.planners import ACOPlanner, FixedIFDSPolicy, ORCAPlanner, RRTStarPlanner
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -29,7 +29,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 def fig3(args) -> list[Path]:
     spec = InstanceSpec(n_uavs=6, change_interval=args.interval, seed=args.seed, max_steps=args.max_steps)
     ckpt = args.checkpoint_dir / "ctfde.pt"
-    first = ("CTFDE", load_policy(ckpt, name="CTFDE")) if ckpt.is_file() else ("IFDS (fixed)", FixedIFDSPolicy())
+    first = ("CTFDE", load_actor_checkpoint(ckpt, name="CTFDE")) if ckpt.is_file() else ("IFDS (fixed)", FixedIFDSPolicy())
     methods = [first, ("RRT*", RRTStarPlanner(seed=args.seed)), ("ACO", ACOPlanner(seed=args.seed)),
                ("ORCA-3D", ORCAPlanner())]
     out = []

@@ -45,7 +45,7 @@ from torchrl_ctfde.evaluation import (
     InstanceSpec,
     episode_summary,
     evaluate,
-    load_policy,
+    load_actor_checkpoint,
     make_instances,
     reset_instances,
 )
@@ -175,7 +175,7 @@ def main(argv=None):
         rows = []
         for seed in args.seeds:
             run = out / variant / f"seed_{seed}"
-            method = load_policy(run / "actor.pt", name=variant)
+            method = load_actor_checkpoint(run / "actor.pt", name=variant)
             env = method.make_env(spec, num_envs=len(seeds))
             got = _fly(env, method.policy, seeds, record_actions=True)
             diff = got["return"] - base

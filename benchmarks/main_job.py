@@ -23,7 +23,7 @@ import torch
 from learning import RESULTS, ROOT, _fly, _tuned, ci95
 from provenance import source_commit
 from torchrl_ctfde.envs import UAVPathfindingEnv
-from torchrl_ctfde.evaluation import InstanceSpec, load_policy
+from torchrl_ctfde.evaluation import InstanceSpec, load_actor_checkpoint
 
 
 def main(argv=None) -> int:
@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     run = args.run / "seed_0"
     state = torch.load(run / "checkpoint.pt", weights_only=False)
     seeds = list(range(args.eval_seed, args.eval_seed + args.instances))
-    method = load_policy(run / "actor.pt", name="CTFDE-MPC")
+    method = load_actor_checkpoint(run / "actor.pt", name="CTFDE-MPC")
     spec = InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=int(state["config"]["env"]["max_steps"]))
     ref_env = UAVPathfindingEnv(num_envs=len(seeds), mode="ctfde", **{
         k: v for k, v in spec.env_kwargs().items() if k not in ("num_envs", "seed")}, seed=0)
@@ -57,7 +57,7 @@ def main(argv=None) -> int:
            "train_wall_s": float(state["wall_time"]), "frames": int(state["frames"]),
            "tuned": {"action": tuned.action.tolist(), "return": ci95(base)}}
     for name in ("actor.pt", "actor_final.pt"):
-        m = load_policy(run / name, name=name)
+        m = load_actor_checkpoint(run / name, name=name)
         got = _fly(m.make_env(spec, num_envs=len(seeds)), m.policy, seeds, record_actions=True)
         diff = got["return"] - base
         out[name] = {"return": ci95(got["return"]), "success": float(got["success"].mean()),

@@ -6,7 +6,7 @@ the best constant of a 5x5x5 grid on ``--tune-instances`` instances disjoint fro
 tuned per cell and cached under ``--out/tuned_ifds/``; lookahead: the privileged per-step search,
 the ceiling), and the learned Dec-DDPG, CTPDE, CTFDE, CTFDE-MPC when their
 checkpoints exist (``<checkpoint-dir>/{dec_ddpg,ctpde,ctfde,ctfde_mpc}.pt``, see
-``torchrl_ctfde.evaluation.load_policy``); otherwise those rows say "not trained yet".
+``torchrl_ctfde.evaluation.load_actor_checkpoint``); otherwise those rows say "not trained yet".
 
 Writes ``table1_instances.csv`` (one row per method and instance), ``table1.csv`` (means) and
 ``table1.md`` (with the paper's numbers alongside) under ``--out``.
@@ -31,7 +31,7 @@ from torchrl_ctfde.evaluation import (
     PolicyMethod,
     SUMMARY_FIELDS,
     evaluate,
-    load_policy,
+    load_actor_checkpoint,
     make_instances,
     markdown_table,
     not_trained_row,
@@ -121,7 +121,7 @@ def build_method(name: str, args, n_uavs: int = 6, V: int = 15):
     if name == "IFDS (lookahead)":
         return PolicyMethod(LookaheadIFDSPolicy(mode="ctfde"), name=name, mode="ctfde")
     path = args.checkpoint_dir / f"{LEARNED[name]}.pt"
-    return load_policy(path, name=name) if path.is_file() else None
+    return load_actor_checkpoint(path, name=name) if path.is_file() else None
 
 
 def run_cells(args, sizes: List[int]) -> tuple[list, list]:

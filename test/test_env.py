@@ -5,6 +5,8 @@ import math
 import numpy as np
 import pytest
 import torch
+
+from torchrl_ctfde.evaluation import reset_scene
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from torchrl.envs.utils import check_env_specs
@@ -313,7 +315,7 @@ def test_reward_matches_paper_formulas_hand_built():
     goal = torch.tensor([[4.0, 0.0, 2.0], [4.0, 0.3, 2.0], [4.0, 2.0, 2.0]])
     # hazard 0.9 ahead of UAV 0 (inside its threat zone 0.7 + 0.4), hazard 2 far away
     hazards = torch.tensor([[[-3.1, -0.2, 2.0], [0.0, -4.0, 2.0]]])
-    td = env.set_instance(start=start, goal=goal, hazard_position=hazards)
+    td = reset_scene(env, start=start, goal=goal, hazard_position=hazards)
     action = torch.full((1, 3, 3), 1.0)
     out = env.step(td.set(("agents", "action"), action))
     nxt = out["next"]
@@ -360,7 +362,7 @@ def test_constraint_penalty_altitude_and_budget():
     env = UAVPathfindingEnv(num_envs=1, n_uavs=2, n_targets=1, n_hazards=(0, 1), scenario=cfg, seed=0)
     start = torch.tensor([[-4.0, -2.0, 0.2], [-4.0, 2.0, 2.0]])  # UAV 0 below h_min
     goal = torch.tensor([[4.0, -2.0, 0.2], [4.0, 2.0, 2.0]])
-    td = env.set_instance(start=start, goal=goal)
+    td = reset_scene(env, start=start, goal=goal)
     a = torch.full((1, 2, 3), 1.0)
     nxt = env.step(td.set(("agents", "action"), a))["next"]
     assert nxt["agents", "info", "violation"][0, :, 0].tolist() == [True, False]
@@ -380,7 +382,7 @@ def test_collision_counts_hand_built():
     start = torch.tensor([[-2.0, 0.0, 2.0], [0.0, 3.0, 2.0], [0.0, 3.35, 2.0]])
     goal = torch.tensor([[4.0, 0.0, 2.0], [0.0, 3.0, 2.0], [0.0, 3.35, 2.0]])
     hazard = torch.tensor([[[-2.0 + rho_ik + 0.05, 0.0, 2.0]]])
-    td = env.set_instance(start=start, goal=goal, hazard_position=hazard)
+    td = reset_scene(env, start=start, goal=goal, hazard_position=hazard)
     # UAVs 1 and 2 start 0.35 apart (< 2 rho_u = 0.4): in contact from the start, not an onset
     assert env._contact_u[0, 1, 2]
     a = torch.full((1, 3, 3), 0.1)
@@ -403,7 +405,7 @@ def test_one_uav_contact_adds_one_to_co():
                             scenario=ScenarioConfig(surface_floor=0.0))
     start = torch.tensor([[-1.0, 0.0, 2.0], [1.0, 0.0, 2.0], [0.0, 4.0, 2.0]])
     goal = torch.tensor([[3.0, 0.0, 2.0], [-3.0, 0.0, 2.0], [0.0, 4.0, 2.0]])
-    td = env.set_instance(start=start, goal=goal)
+    td = reset_scene(env, start=start, goal=goal)
     flags, co, touching = [], [], []
     for _ in range(12):
         td = env.step(td.set(("agents", "action"), torch.full((1, 3, 3), 0.1)))["next"]
@@ -565,7 +567,7 @@ def test_starts_and_goals_are_separated(n_uavs, n_targets):
 def test_termination_truncation_and_partial_reset():
     env = UAVPathfindingEnv(num_envs=3, n_uavs=2, n_targets=1, n_hazards=(0, 1), max_steps=5, seed=0)
     start = torch.tensor([[-4.0, -1.0, 2.0], [-4.0, 1.0, 2.0]])
-    td = env.set_instance(start=start.expand(3, 2, 3), goal=start + torch.tensor([0.3, 0.0, 0.0]))
+    td = reset_scene(env, start=start.expand(3, 2, 3), goal=start + torch.tensor([0.3, 0.0, 0.0]))
     td = env.step(td.set(("agents", "action"), torch.ones(3, 2, 3)))["next"]
     assert td["terminated"].all() and td["agents", "terminated"].all()
     env2 = UAVPathfindingEnv(num_envs=3, n_uavs=2, n_targets=1, max_steps=5, seed=0)
@@ -588,7 +590,7 @@ def test_ctfde_ignores_far_uavs_ctpde_does_not():
 
     def first_step(mode):
         env = UAVPathfindingEnv(num_envs=1, n_uavs=2, n_targets=1, n_hazards=(0, 1), mode=mode, seed=0)
-        td = env.set_instance(start=start, goal=goal)
+        td = reset_scene(env, start=start, goal=goal)
         return env.step(td.set(("agents", "action"), torch.full((1, 2, 3), 3.0)))["next", "agents", "position"]
 
     p_pde, p_fde = first_step("ctpde"), first_step("ctfde")
@@ -601,7 +603,7 @@ def test_planner_dropout_falls_back_to_local_sensing():
     start = torch.tensor([[-4.0, 0.0, 2.0], [-4.0, 2.5, 2.0]])
     goal = torch.tensor([[4.0, 2.5, 2.0], [4.0, 0.0, 2.0]])
     env = UAVPathfindingEnv(num_envs=1, n_uavs=2, n_targets=1, n_hazards=(0, 1), planner_dropout=1.0, seed=0)
-    td = env.set_instance(start=start, goal=goal)
+    td = reset_scene(env, start=start, goal=goal)
     p = env.step(td.set(("agents", "action"), torch.full((1, 2, 3), 3.0)))["next", "agents", "position"]
     free = start + 0.1 * (goal - start) / (goal - start).norm(dim=-1, keepdim=True)
     torch.testing.assert_close(p[0], free)

@@ -10,10 +10,12 @@ import torch
 from torchrl_ctfde.envs import UAVPathfindingEnv
 from torchrl_ctfde.evaluation import (
     InstanceSpec,
+    PolicyMethod,
     episode_metrics,
     evaluate_instance,
     plot_trajectories_3d,
     read_csv,
+    reset_scene,
     rollout_episodes,
 )
 from torchrl_ctfde.planners import FixedIFDSPolicy
@@ -28,7 +30,7 @@ def test_metrics_equal_hand_computation_on_scripted_two_uav_instance():
     goal = torch.stack(
         [start + torch.tensor([1.05, 0.0, 0.0]), start + torch.tensor([[1.05, 0.0, 0.0], [30.0, 0.0, 0.0]])]
     )
-    td = env.set_instance(start=start.expand(2, 2, 3), goal=goal)
+    td = reset_scene(env, start=start.expand(2, 2, 3), goal=goal)
     rollout = rollout_episodes(env, FixedIFDSPolicy(), tensordict=td)
     rows = episode_metrics(rollout)
     # hand computation: straight flight at V0 dt = 0.1 per step (CTFDE, the UAVs are 3.0 > d_nei
@@ -106,3 +108,110 @@ def test_committed_table_rows_replay_with_this_code(table):
         for key in ("steps", "collisions", "success"):
             assert got[key] == pytest.approx(float(r[key]), abs=1e-6), (name, key)
         assert got["return"] == pytest.approx(float(r["return"]), abs=1e-3), name
+
+
+_SCENE = dict(
+    start=torch.tensor([[-4.0, -1.0, 2.0], [-4.0, 0.0, 2.0], [-4.0, 1.0, 2.0]]),
+    goal=torch.tensor([[4.0, -1.0, 2.0], [4.0, 0.0, 2.0], [4.0, 1.0, 2.0]]),
+    hazard_position=torch.tensor([[0.0, 0.5, 2.0], [1.0, -0.5, 2.5]]),
+)
+
+
+def _mean_field_env(num_envs=2):
+    from torchrl_ctfde.envs.make import make_uav_env
+
+    return make_uav_env(num_envs=num_envs, n_uavs=3, n_targets=1, n_hazards=(2, 5), max_steps=20, seed=0)
+
+
+def test_scripted_scene_goes_through_a_mean_field_transformed_env():
+    env = _mean_field_env()
+    width = env.observation_spec["agents", "observation"].shape[-1]
+    assert width == 2 * env.base_env.observation_spec["agents", "observation"].shape[-1] + 1  # 65 at 6 UAVs, 5 hazards
+    td = reset_scene(env, **_SCENE)
+    assert td["agents", "observation"].shape == (2, 3, width)
+    torch.testing.assert_close(td["agents", "position"], _SCENE["start"].expand(2, 3, 3))
+    # the extended observation of the scene equals the transform applied to the scene's base observation
+    base = env.base_env
+    raw = reset_scene(base, **_SCENE)
+    torch.testing.assert_close(td["agents", "observation"], env.transform._call(raw.clone())["agents", "observation"])
+    torch.testing.assert_close(td["hazards", "position"][:, :2], _SCENE["hazard_position"].expand(2, 2, 3))
+    assert td["hazards", "mask"][:, :2].all() and not td["hazards", "mask"][:, 2:].any()
+
+
+def test_scripted_scene_goes_through_a_collector_reset():
+    from torchrl.collectors import Collector
+    from torchrl_ctfde.planners import FixedIFDSPolicy as Fixed
+
+    env = _mean_field_env()
+    width = env.observation_spec["agents", "observation"].shape[-1]
+    collector = Collector(env, Fixed(), frames_per_batch=4, total_frames=4)
+    from tensordict import TensorDict
+
+    keys = UAVPathfindingEnv.SCENE_KEYS
+    scene = TensorDict({keys[k]: v.expand(2, *v.shape).clone() for k, v in _SCENE.items()}, batch_size=[2])
+    collector.reset(tensordict=scene, set_state=True)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch["agents", "observation"].shape[-1] == width
+    torch.testing.assert_close(batch["agents", "position"][:, 0], _SCENE["start"].expand(2, 3, 3))
+
+
+def test_scripted_scene_partial_reset_leaves_other_envs():
+    env = UAVPathfindingEnv(num_envs=2, n_uavs=3, n_targets=1, seed=0)
+    first = env.reset()
+    keys = UAVPathfindingEnv.SCENE_KEYS
+    # as a collector does: the current tensordict, env 1 marked for reset and given its scene
+    td = first.clone()
+    td["_reset"] = torch.tensor([[False], [True]])
+    td[keys["start"]][1] = _SCENE["start"]
+    td[keys["position"]][1] = _SCENE["start"]  # a carried tensordict holds the old position and velocity too
+    td[keys["velocity"]][1] = 0.0
+    td[keys["goal"]][1] = _SCENE["goal"]
+    td[keys["hazard_position"]][1] = 0.0
+    td[keys["hazard_position"]][1, :2] = _SCENE["hazard_position"]
+    td[keys["hazard_mask"]][1] = False
+    td[keys["hazard_mask"]][1, :2] = True
+    out = env.reset(td, set_state=True)
+    torch.testing.assert_close(out["agents", "position"][0], first["agents", "position"][0])
+    torch.testing.assert_close(out["agents", "position"][1], _SCENE["start"])
+    torch.testing.assert_close(out["hazards", "position"][1, :2], _SCENE["hazard_position"])
+    torch.testing.assert_close(out["hazards", "position"][0], first["hazards", "position"][0])
+    # the env's own state moved for env 1 only
+    nxt = env.step(out.set(("agents", "action"), torch.full((2, 3, 3), 1.5)))["next"]
+    assert (nxt["agents", "position"][1] - _SCENE["start"]).norm(dim=-1).max() < 0.2
+    assert (nxt["agents", "position"][0] - first["agents", "position"][0]).norm(dim=-1).max() < 0.2
+
+
+def test_scripted_scene_bad_entries_name_the_field():
+    from tensordict import TensorDict
+
+    env = UAVPathfindingEnv(num_envs=1, n_uavs=3, n_targets=1, seed=0)
+    with pytest.raises(ValueError, match="scene 'goal' must have shape \\(1, 3, 3\\)"):
+        reset_scene(env, start=_SCENE["start"], goal=torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="needs 'goal'"):
+        reset_scene(env, start=_SCENE["start"], goal=None)
+    with pytest.raises(ValueError, match="needs 'start'"):
+        env.reset(TensorDict({("agents", "goal"): _SCENE["goal"].unsqueeze(0)}, [1]), set_state=True)
+    with pytest.raises(ValueError, match="scene 'start' must be finite"):
+        reset_scene(env, start=torch.full((3, 3), float("nan")), goal=_SCENE["goal"])
+    assert not hasattr(env, "set_instance")
+
+
+def test_scripted_instance_spec_on_a_mean_field_policy_is_flown_not_recorded_as_error():
+    from torchrl_ctfde.policy_spec import MeanFieldSpec, PolicySpec
+
+    spec = PolicySpec(observation_dim=65, num_cells=(8,), mode="ctfde", mean_field=MeanFieldSpec(radius=2.0))
+    method = PolicyMethod(spec.make_actor(), name="mf", spec=spec)
+    spec = InstanceSpec(n_uavs=3, n_targets=1, change_interval=5, seed=0, max_steps=10, instance=dict(_SCENE))
+    row = evaluate_instance(method, spec, raise_errors=True)
+    assert row["error"] == "" and row["steps"] == 10
+
+
+def test_evaluate_instance_raise_errors_reraises():
+    def broken(td):
+        raise RuntimeError("boom")
+
+    spec = InstanceSpec(n_uavs=2, change_interval=5, seed=0, max_steps=5)
+    assert "boom" in evaluate_instance(broken, spec)["error"]
+    with pytest.raises(RuntimeError, match="boom"):
+        evaluate_instance(broken, spec, raise_errors=True)

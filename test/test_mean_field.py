@@ -776,6 +776,8 @@ def test_make_uav_env():
     assert uniform.observation_spec[OBS_KEY].shape == (2, 3, f)
     local = make_uav_env(num_envs=2, n_uavs=3, n_targets=2, radius="d_nei")
     assert local.transform.radius == local.base_env.scenario.d_nei
+    # the default is the training's radius (build_env / make_policy_env), not every other UAV
+    assert make_uav_env(num_envs=2, n_uavs=3, n_targets=2).transform.radius == local.base_env.scenario.d_nei
     with pytest.raises(ValueError, match="radius"):
         make_uav_env(num_envs=2, n_uavs=3, n_targets=2, radius="far")
     with pytest.raises(ValueError, match="mean_field_kwargs"):

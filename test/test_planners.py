@@ -5,13 +5,15 @@ import sys
 import pytest
 import torch
 
+from torchrl_ctfde.evaluation import reset_scene
+
 from torchrl_ctfde.envs import ScenarioConfig, UAVPathfindingEnv
 from torchrl_ctfde.evaluation import (
     InstanceSpec,
     PolicyMethod,
     evaluate,
     evaluate_instance,
-    load_policy,
+    load_actor_checkpoint,
     CO_NOTE,
     markdown_table,
     summarize,
@@ -70,7 +72,7 @@ def test_path_planners_return_collision_free_finite_paths(planner):
 
 def _fly(planner, hazards, steps=150):
     env = PositionCommandEnv(num_envs=1, n_uavs=2, n_targets=1, change_interval=10_000, max_steps=steps, seed=0)
-    td = env.set_instance(start=torch.tensor(STARTS), goal=torch.tensor(GOALS), hazard_position=torch.tensor([hazards]))
+    td = reset_scene(env, start=torch.tensor(STARTS), goal=torch.tensor(GOALS), hazard_position=torch.tensor([hazards]))
     ctrl = PlannerController(planner, env.scenario)
     for _ in range(steps):
         td["agents", "position_command"] = ctrl(td)
@@ -283,17 +285,17 @@ def test_load_policy_and_evaluate_a_learned_ctfde_actor(tmp_path):
     from torchrl_ctfde.modules.actor_critic import make_actor
 
     with pytest.raises(FileNotFoundError):
-        load_policy(tmp_path / "missing.pt")
+        load_actor_checkpoint(tmp_path / "missing.pt")
     torch.save({"weights": 1}, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="actor"):
-        load_policy(tmp_path / "bad.pt")
+        load_actor_checkpoint(tmp_path / "bad.pt")
     dim = make_uav_env(num_envs=1, n_uavs=3, n_targets=2, seed=0).observation_spec["agents", "observation"].shape[-1]
     actor = make_actor(dim, num_cells=(16,))
     torch.save({"actor": actor.state_dict(), "config": {"observation_dim": dim, "num_cells": [16], "mode": "ctfde",
                                                         "mean_field": True, "name": "CTFDE"}}, tmp_path / "ctfde.pt")
-    method = load_policy(tmp_path / "ctfde.pt")
-    assert isinstance(method, PolicyMethod) and method.name == "CTFDE" and method.mean_field
-    row = evaluate_instance(method, InstanceSpec(n_uavs=3, n_targets=2, change_interval=5, seed=0, max_steps=10))
+    method = load_actor_checkpoint(tmp_path / "ctfde.pt")
+    assert isinstance(method, PolicyMethod) and method.name == "CTFDE" and method.spec.mean_field is not None
+    row = evaluate_instance(method, InstanceSpec(n_uavs=3, n_targets=2, change_interval=5, seed=0, max_steps=10), raise_errors=True)
     assert row["error"] == "" and row["steps"] == 10 and row["time"] > 0
     md = markdown_table(summarize([row]))
     assert "| U3 | V5 | CTFDE |" in md

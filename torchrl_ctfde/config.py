@@ -21,12 +21,10 @@ __all__ = [
     "LoggerConfig",
     "RolloutConfig",
     "TrainConfig",
+    "env_kwargs",
     "make_env",
     "register_configs",
 ]
-
-_VARIANTS = ("ctpde", "ctfde", "ctfde_mpc", "dec_ddpg")
-
 
 def _require(cond: bool, key: str, allowed: str, value) -> None:
     if not cond:
@@ -42,7 +40,8 @@ class EnvConfig:
     n_targets: int = 4
     n_hazards: List[int] = field(default_factory=lambda: [3, 5])
     change_interval: int = 15
-    mode: str = "ctpde"
+    # the planning mode; null: the training variant's (algo.env_mode), the env's default (ctpde) elsewhere
+    mode: Optional[str] = None
     dynamics: str = "kinematic"
     max_steps: int = 500
     planner_dropout: float = 0.0
@@ -64,6 +63,9 @@ class RolloutConfig:
 @dataclass
 class AlgoConfig:
     """One training variant: CTPDE, CTFDE, CTFDE-MPC or Dec-DDPG, and its hyper-parameters.
+
+    ``name`` is a free label (each ``conf/algo/*.yaml`` sets its own: ``ctfde_uniform`` logs,
+    plots and saves as ``ctfde_uniform``); what the variant does is set by the flags below.
 
     ``env_mode`` sets the env's planning mode, ``mean_field`` the CTFDE extended observation,
     ``critic`` MADDPG's centralised critic or Dec-DDPG's local one, ``model_based`` the world model
@@ -129,7 +131,7 @@ class AlgoConfig:
     tune_points: int = 5
 
     def __post_init__(self):
-        _require(self.name in _VARIANTS, "algo.name", f"one of {_VARIANTS}", self.name)
+        _require(isinstance(self.name, str) and bool(self.name), "algo.name", "a non-empty label", self.name)
         _require(self.env_mode in ("ctpde", "ctfde"), "algo.env_mode", "'ctpde' or 'ctfde'", self.env_mode)
         _require(self.weighting in ("inverse_distance", "uniform"), "algo.weighting",
                  "'inverse_distance' or 'uniform'", self.weighting)
@@ -246,6 +248,11 @@ class TrainConfig:
     threads: int = 1
 
     def __post_init__(self):
+        if self.env.mode is not None and self.env.mode != self.algo.env_mode:
+            raise ValueError(
+                f"env.mode={self.env.mode!r} conflicts with algo.env_mode={self.algo.env_mode!r} (the variant "
+                f"{self.algo.name!r} sets the planning mode): drop env.mode or choose a variant in that mode."
+            )
         _require(self.collector.frames_per_batch % self.env.num_envs == 0, "collector.frames_per_batch",
                  f"a multiple of env.num_envs ({self.env.num_envs})", self.collector.frames_per_batch)
         _require(self.seeds is None or len(self.seeds) >= 1, "seeds", "a non-empty list or null", self.seeds)
@@ -261,14 +268,27 @@ def make_env(cfg: EnvConfig | DictConfig, **overrides) -> UAVPathfindingEnv:
         >>> env.batch_size, env.n_uavs
         (torch.Size([2]), 4)
     """
+    return UAVPathfindingEnv(**env_kwargs(cfg, **overrides))
+
+
+def env_kwargs(cfg: EnvConfig | DictConfig, **overrides) -> dict:
+    """The :class:`UAVPathfindingEnv` keyword arguments of an :class:`EnvConfig` (``mode`` left out when null).
+
+    Examples:
+        >>> from torchrl_ctfde.config import EnvConfig, env_kwargs
+        >>> env_kwargs(EnvConfig(num_envs=2), seed=3)["seed"], "mode" in env_kwargs(EnvConfig())
+        (3, False)
+    """
     if isinstance(cfg, DictConfig):
         cfg = OmegaConf.to_object(cfg)
     kwargs = {k: getattr(cfg, k) for k in EnvConfig.__dataclass_fields__}
     kwargs["n_hazards"] = tuple(kwargs["n_hazards"])
     if kwargs["dynamics"] != "point_mass":
         kwargs.pop("point_mass")
+    if kwargs["mode"] is None:
+        kwargs.pop("mode")
     kwargs.update(overrides)
-    return UAVPathfindingEnv(**kwargs)
+    return kwargs
 
 
 def register_configs() -> None:

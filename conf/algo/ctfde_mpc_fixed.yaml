@@ -2,3 +2,4 @@
 defaults:
   - ctfde_mpc
 horizon: 5
+name: ctfde_mpc_fixed

@@ -2,3 +2,4 @@
 defaults:
   - ctfde
 weighting: uniform
+name: ctfde_uniform

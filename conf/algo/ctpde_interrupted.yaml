@@ -2,6 +2,8 @@
 # Fig. 5 ablation: CTPDE whose planner link is down on half of the steps (the UAV then falls back
 # to the UAVs it senses itself), to compare against CTFDE
 defaults:
-  - ctpde
+  - /algo/ctpde@algo   # the group's package (this file is global: it also sets env)
+algo:
+  name: ctpde_interrupted
 env:
   planner_dropout: 0.5

@@ -5,7 +5,7 @@ n_uavs: 6
 n_targets: 4
 n_hazards: [3, 5]
 change_interval: 15
-mode: ctpde
+mode: null   # the variant's (algo.env_mode) in training; ctpde in examples/rollout.py
 dynamics: kinematic
 max_steps: 500
 seed: 0

@@ -10,7 +10,7 @@ Checkpoint (what training saves, what :func:`export_policy` reads): a dict, or a
             "num_cells": [256, 256],               # hidden widths given to make_actor
             "mean_field": {"radius": 2.0, ...} or None,   # MeanFieldTransform keyword arguments
             "scenario": dataclasses.asdict(ScenarioConfig(...)),   # tangent frame, observation layout
-                                                   # included (absent: LEGACY_SCENARIO)
+                                                   # included (absent: policy_spec.LEGACY_SCENARIO)
             "n_observed_hazards": 5,               # optional: inferred from observation_dim
             "mode": "ctfde",                       # optional: "ctfde" (default) or "ctpde"
         },
@@ -27,7 +27,6 @@ observations to ``[n, 3]`` actions with ``n`` dynamic, plus the config as the ex
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 from pathlib import Path
@@ -36,10 +35,10 @@ from typing import Any, Mapping, NamedTuple
 import torch
 from torch import nn
 
+from torchrl_ctfde.policy_spec import PolicySpec
+
 __all__ = [
     "FORMAT_VERSION",
-    "LEGACY_SCENARIO",
-    "saved_scenario",
     "ExportedPolicy",
     "build_actor",
     "export_policy",
@@ -51,39 +50,7 @@ __all__ = [
 #: Version of the ``ctfde_policy.json`` metadata written by :func:`export_policy`.
 FORMAT_VERSION = 1
 _META_FILE = "ctfde_policy.json"
-_MEAN_FIELD_KEYS = ("radius", "weighting", "eps", "count_feature", "normalize_count")
-_MODES = ("ctfde", "ctpde")
 _MAX_UAVS = 1 << 16
-#: What a saved scenario without ``tangent_frame`` / ``observation`` (an actor saved before they
-#: existed) was trained with.
-LEGACY_SCENARIO = {"tangent_frame": "world", "observation": "absolute"}
-
-
-def saved_scenario(scenario: Mapping[str, Any]) -> dict:
-    """A scenario dict as a policy was trained with it.
-
-    A complete scenario saved before ``tangent_frame`` and ``observation`` existed (every other
-    :class:`~torchrl_ctfde.envs.ScenarioConfig` field present, those two absent) was trained with
-    :data:`LEGACY_SCENARIO`: it gets those values, not today's defaults. A partial dict (``{}``,
-    ``{"rho_o": 0.6}``) means today's defaults for what it leaves out.
-
-    Examples:
-        >>> import dataclasses
-        >>> from torchrl_ctfde.deploy.export import saved_scenario
-        >>> from torchrl_ctfde.envs import ScenarioConfig
-        >>> old = {k: v for k, v in dataclasses.asdict(ScenarioConfig()).items() if k not in ("tangent_frame", "observation")}
-        >>> saved_scenario(old)["tangent_frame"], saved_scenario({}).get("tangent_frame", "default")
-        ('world', 'default')
-    """
-    from torchrl_ctfde.envs.scenario import ScenarioConfig
-
-    scenario = dict(scenario)
-    older = [f.name for f in dataclasses.fields(ScenarioConfig) if f.name not in LEGACY_SCENARIO]
-    if all(k in scenario for k in older) and not any(k in scenario for k in LEGACY_SCENARIO):
-        scenario.update(LEGACY_SCENARIO)
-    return scenario
-
-
 class ExportedPolicy(NamedTuple):
     """A loaded policy file: the actor (``[n, observation_dim] -> [n, 3]``) and its config."""
 
@@ -91,18 +58,15 @@ class ExportedPolicy(NamedTuple):
     config: dict
 
 
-def _mean_field_extra(mean_field: Mapping | None) -> int:
-    return int(bool(mean_field.get("count_feature", True))) if mean_field is not None else 0
-
-
 def policy_config(config: Mapping[str, Any]) -> dict:
-    """Checks a checkpoint's ``"config"`` and returns it completed (``n_observed_hazards``, ``mode``).
+    """Checks a checkpoint's ``"config"`` and returns it completed: :class:`~torchrl_ctfde.policy_spec.PolicySpec`'s dict form.
 
     Args:
-        config: the ``"config"`` entry of a checkpoint (see the module docstring).
+        config: the ``"config"`` entry of a checkpoint (see the module docstring), today's form or
+            an older one (:meth:`PolicySpec.from_config <torchrl_ctfde.policy_spec.PolicySpec.from_config>`).
 
     Returns:
-        a JSON-serialisable dict with every field filled in.
+        a JSON-serialisable dict with every field filled in (:meth:`PolicySpec.to_config`).
 
     Raises:
         ValueError: a missing or inconsistent field, named in the message.
@@ -114,75 +78,7 @@ def policy_config(config: Mapping[str, Any]) -> dict:
         >>> cfg["n_observed_hazards"], cfg["mode"]
         (4, 'ctfde')
     """
-    from torchrl_ctfde.envs.scenario import ScenarioConfig
-
-    if not isinstance(config, Mapping):
-        raise ValueError(f"checkpoint['config'] must be a dict, got {type(config).__name__}.")
-    for key in ("observation_dim", "num_cells", "scenario"):
-        if key not in config:
-            raise ValueError(f"checkpoint['config'] is missing {key!r} (has {sorted(config)}).")
-    obs_dim = config["observation_dim"]
-    if isinstance(obs_dim, bool) or not isinstance(obs_dim, int) or obs_dim < 12:
-        raise ValueError(f"checkpoint['config']['observation_dim'] must be an int >= 12, got {obs_dim!r}.")
-    cells = config["num_cells"]
-    if not isinstance(cells, (list, tuple)) or not all(isinstance(c, int) and c > 0 for c in cells):
-        raise ValueError(f"checkpoint['config']['num_cells'] must be a list of positive ints, got {cells!r}.")
-    mean_field = config.get("mean_field")
-    if mean_field is not None:
-        if not isinstance(mean_field, Mapping):
-            raise ValueError(
-                f"checkpoint['config']['mean_field'] must be None or a dict, got {type(mean_field).__name__}."
-            )
-        unknown = sorted(set(mean_field) - set(_MEAN_FIELD_KEYS))
-        if unknown:
-            raise ValueError(
-                f"checkpoint['config']['mean_field'] has unknown keys {unknown} (allowed: {list(_MEAN_FIELD_KEYS)})."
-            )
-        mean_field = dict(mean_field)
-    scenario = config["scenario"]
-    if dataclasses.is_dataclass(scenario):
-        scenario = dataclasses.asdict(scenario)
-    if not isinstance(scenario, Mapping):
-        raise ValueError(f"checkpoint['config']['scenario'] must be a dict, got {type(scenario).__name__}.")
-    scenario = saved_scenario(scenario)
-    try:
-        scenario = dataclasses.asdict(ScenarioConfig(**scenario))
-    except TypeError as err:
-        raise ValueError(f"checkpoint['config']['scenario'] does not fit ScenarioConfig: {err}") from err
-    mode = config.get("mode", "ctfde")
-    if mode not in _MODES:
-        raise ValueError(f"checkpoint['config']['mode'] must be one of {_MODES}, got {mode!r}.")
-
-    extra = _mean_field_extra(mean_field)
-    factor = 2 if mean_field is not None else 1
-    slots = config.get("n_observed_hazards")
-    if slots is None:
-        base = (obs_dim - extra) / factor
-        slots = (base - 12) / 4
-        if not (slots >= 0 and float(slots).is_integer()):
-            raise ValueError(
-                f"checkpoint['config']['observation_dim']={obs_dim} is not 12 + 4 k"
-                + (f" extended by the mean field (2 (12 + 4 k) + {extra})" if mean_field is not None else "")
-                + "; give 'n_observed_hazards' or fix the dimension."
-            )
-        slots = int(slots)
-    elif isinstance(slots, bool) or not isinstance(slots, int) or slots < 0:
-        raise ValueError(f"checkpoint['config']['n_observed_hazards'] must be an int >= 0, got {slots!r}.")
-    expected = factor * (12 + 4 * slots) + extra
-    if expected != obs_dim:
-        raise ValueError(
-            f"checkpoint['config']['observation_dim']={obs_dim} does not match n_observed_hazards={slots}"
-            f" and mean_field={mean_field!r} (expected {expected})."
-        )
-    # through JSON, so that a config read back from an exported file compares equal
-    return json.loads(json.dumps({
-        "observation_dim": obs_dim,
-        "num_cells": list(cells),
-        "mean_field": mean_field,
-        "scenario": scenario,
-        "n_observed_hazards": slots,
-        "mode": mode,
-    }))
+    return PolicySpec.from_config(config).to_config()
 
 
 def make_checkpoint(actor: nn.Module, **config) -> dict:

@@ -17,7 +17,7 @@ def make_uav_env(
     mode: str = "ctfde",
     mean_field: bool = True,
     weighting: str = "inverse_distance",
-    radius: float | str | None = None,
+    radius: float | str | None = "d_nei",
     concat: bool = True,
     *,
     mean_field_kwargs: dict[str, Any] | None = None,
@@ -32,7 +32,7 @@ def make_uav_env(
     ``("agents", "mean_field_observation")`` (:math:`\\tilde z^i` plus the
     neighbour count over :data:`MEAN_FIELD_COUNT_SCALE`); with ``concat=True`` (default) the observation
     itself becomes the extended observation :math:`z^i_{ext} = (z^i, \\tilde z^i)`
-    of eq. ``equ71``, so an actor reading ``("agents", "observation")`` gets the
+    of eq. (7.1), so an actor reading ``("agents", "observation")`` gets the
     CTFDE input. With ``mean_field=False`` the env is wrapped in a
     ``TransformedEnv`` without transforms (same return type, so more transforms
     can be appended either way).
@@ -43,9 +43,9 @@ def make_uav_env(
         weighting (str, optional): ``"inverse_distance"`` (the paper, default) or
             ``"uniform"`` (plain mean field, for the ablation).
         radius (float or str, optional): neighbourhood radius of the mean field;
-            ``None`` (default) uses every other UAV; ``"d_nei"`` uses the env's
-            neighbourhood radius ``env.scenario.d_nei`` (the UAVs a UAV
-            communicates with).
+            ``"d_nei"`` (default) uses the env's neighbourhood radius
+            ``env.scenario.d_nei`` (the UAVs a UAV communicates with: what training and
+            :func:`~torchrl_ctfde.policy_spec.make_policy_env` use); ``None`` uses every other UAV.
         concat (bool, optional): replace the observation by the extended one.
             Defaults to ``True``.
 
@@ -67,9 +67,9 @@ def make_uav_env(
         >>> base_dim = env.base_env.observation_spec["agents", "observation"].shape[-1]
         >>> env.observation_spec["agents", "observation"].shape[-1] == 2 * base_dim + 1
         True
-        >>> local = make_uav_env(radius="d_nei", num_envs=4, n_uavs=6, n_targets=4)
-        >>> local.transform.radius == local.base_env.scenario.d_nei
+        >>> env.transform.radius == env.base_env.scenario.d_nei  # the default, as in training
         True
+        >>> everyone = make_uav_env(radius=None, num_envs=4, n_uavs=6, n_targets=4)
         >>> ablation = make_uav_env(weighting="uniform", num_envs=4, n_uavs=6, n_targets=4)
         >>> ctpde = make_uav_env(mode="ctpde", mean_field=False, num_envs=4, n_uavs=6, n_targets=4)
     """

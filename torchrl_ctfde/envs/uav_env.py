@@ -164,6 +164,15 @@ class UAVPathfindingEnv(EnvBase):
     * root ``instance_seed``: ``[num_envs]`` int64, the seeded instance each env replays (``-1``:
       drawn from the env's own generator).
 
+    Scripted scenes go through ``reset`` the same way (TorchRL's reset-with-state pattern: the
+    entries are in the state spec, so they pass through transforms, ``TransformedEnv`` and a
+    collector's ``reset``): ``("agents", "start")`` and ``("agents", "goal")`` (and optionally
+    ``("hazards", "position" | "mask")``, ``("agents", "position" | "velocity")``,
+    ``("targets", "position")``; :data:`SCENE_KEYS`) in ``env.reset(td, set_state=True)`` put
+    every env (or those of ``"_reset"``) into that scene, with the hazard redraws of
+    ``instance_seed`` if given, of the env's generator otherwise
+    (:func:`~torchrl_ctfde.evaluation.reset_scene`). A plain ``reset`` ignores them.
+
     Seeded instances: ``env.reset(TensorDict(instance_seed=seeds), set_state=True)`` (or
     :func:`~torchrl_ctfde.evaluation.reset_instances`) makes env ``b`` fly instance ``seeds[b]``
     exactly as ``UAVPathfindingEnv(num_envs=1, seed=seeds[b])`` does: same starts, goals and first
@@ -353,7 +362,15 @@ class UAVPathfindingEnv(EnvBase):
             shape=(B,),
             device=dev,
         )
-        self.state_spec = Composite(instance_seed=seed_spec.clone(), shape=(B,), device=dev)
+        # the reset-with-state entries (TorchRL's pattern): a seeded instance, or a scripted scene
+        # read from the same keys the env writes (so they pass TransformedEnv's selection of state keys)
+        obs = self.observation_spec
+        state = Composite(instance_seed=seed_spec.clone(), shape=(B,), device=dev)
+        for group in {key[0] for key in self.SCENE_KEYS.values()}:  # sub-composites keep their batch dims
+            state[group] = Composite(shape=obs[group].shape, device=dev)
+        for key in self.SCENE_KEYS.values():
+            state[key] = obs[key].clone()
+        self.state_spec = state
         self._not_self = ~torch.eye(n, dtype=torch.bool, device=dev)
 
     def _init_state(self) -> None:
@@ -392,15 +409,20 @@ class UAVPathfindingEnv(EnvBase):
                     mask = agent_reset.reshape(self.num_envs, -1).any(-1)
             else:
                 mask = mask.reshape(self.num_envs)
-        seeds = None
+        seeds = scene = None
         if set_state:
             seeds = None if tensordict is None else tensordict.get("instance_seed", None)
-            if seeds is None:
+            if tensordict is not None and any(k in tensordict.keys(True) for k in self.SCENE_KEYS.values()):
+                scene = tensordict
+            if seeds is None and scene is None:
                 raise ValueError(
-                    "reset(set_state=True) needs an 'instance_seed' entry ([num_envs] int64): the seed of the "
-                    "instance each env replays."
+                    "reset(set_state=True) needs an 'instance_seed' entry ([num_envs] int64: the seed of the "
+                    "instance each env replays) or a scripted scene (('agents', 'start'), ('agents', 'goal'), ...)."
                 )
-            seeds = self._check_seeds(seeds)
+            if seeds is not None and scene is not None and bool((torch.as_tensor(seeds) == -1).all()):
+                seeds = None  # a scene in a carried-over tensordict of unseeded instances: redraws from the generator
+            if seeds is not None:
+                seeds = self._check_seeds(seeds)
         if mask is None or bool(mask.all()):
             idx = None
             m = self.num_envs
@@ -408,10 +430,12 @@ class UAVPathfindingEnv(EnvBase):
             idx = mask.nonzero().squeeze(-1)
             m = idx.numel()
         if m:
-            if seeds is None:
-                self._draw_instances(idx, m)
-            else:
+            if seeds is not None:
                 self._replay_instances(idx, seeds if idx is None else seeds[idx])
+            elif scene is None:
+                self._draw_instances(idx, m)
+            if scene is not None:
+                self._script_instances(idx, scene, keep_seeds=seeds is not None)
         hz_dist = self._hazard_distance(self._pos)
         zeros_b = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
         reached = self._arrived
@@ -503,91 +527,81 @@ class UAVPathfindingEnv(EnvBase):
         r = (self._steps[idx] // self.change_interval - 1).clamp(0, self._redraws_per_episode - 1)
         return self._table_candidates[row, r], self._table_count[row, r]
 
-    def set_instance(
-        self,
-        start: torch.Tensor,
-        goal: torch.Tensor,
-        hazard_position: torch.Tensor | None = None,
-        hazard_mask: torch.Tensor | None = None,
-        position: torch.Tensor | None = None,
-        velocity: torch.Tensor | None = None,
-        targets: torch.Tensor | None = None,
-    ) -> TensorDictBase:
-        """Replaces the current instance of every env by a given one and returns its first observation.
+    #: Entries of a scripted scene (names of :func:`~torchrl_ctfde.evaluation.reset_scene`) and the
+    #: keys they have in the ``reset(..., set_state=True)`` input: the keys the env itself writes.
+    SCENE_KEYS = {
+        "start": ("agents", "start"),
+        "goal": ("agents", "goal"),
+        "position": ("agents", "position"),
+        "velocity": ("agents", "velocity"),
+        "hazard_position": ("hazards", "position"),
+        "hazard_mask": ("hazards", "mask"),
+        "targets": ("targets", "position"),
+    }
 
-        Used to replay fixed evaluation instances, to hand-build scenes in tests and to mirror a
-        real swarm. Counters (steps, path lengths, collisions, arrivals) restart from zero; the
-        hazard schedule continues to re-draw every ``change_interval`` steps from the env's
-        generator.
+    def _script_instances(self, idx: torch.Tensor | None, scene: TensorDictBase, keep_seeds: bool) -> None:
+        """Puts the envs ``idx`` (all when ``None``) into the scripted scene held by ``scene``.
 
-        Args:
-            start: ``[num_envs, n_uavs, 3]`` (or ``[n_uavs, 3]``, broadcast) starts.
-            goal: goals, same shape.
-            hazard_position: ``[num_envs, K, 3]`` hazard centres with ``K <= k_max`` (default: none).
-            hazard_mask: ``[num_envs, K]`` bool, slots in use (default: all given slots).
-            position: current positions (default: ``start``).
-            velocity: current velocities (default: zero).
-            targets: ``[num_envs, n_targets, 3]`` target area centres, for plots (default: kept).
-
-        Examples:
-            >>> import torch
-            >>> from torchrl_ctfde.envs import UAVPathfindingEnv
-            >>> env = UAVPathfindingEnv(num_envs=1, n_uavs=2, n_targets=1, seed=0)
-            >>> td = env.set_instance(
-            ...     start=torch.tensor([[-4.0, 0.0, 2.0], [-4.0, 1.0, 2.0]]),
-            ...     goal=torch.tensor([[4.0, 0.0, 2.0], [4.0, 1.0, 2.0]]),
-            ...     hazard_position=torch.tensor([[[0.0, 0.0, 2.0]]]))
-            >>> td["agents", "position"][0, 0].tolist()
-            [-4.0, 0.0, 2.0]
+        ``scene`` holds ``("agents", "start")`` and ``("agents", "goal")`` (``[num_envs, n_uavs, 3]``)
+        and optionally ``("hazards", "position")`` (``[num_envs, k, 3]``, ``k <= k_max``),
+        ``("hazards", "mask")`` (``[num_envs, k]``, default all given slots),
+        ``("agents", "position")`` (default the start), ``("agents", "velocity")`` (default zero)
+        and ``("targets", "position")`` (default kept): :data:`SCENE_KEYS`. Counters restart from
+        zero; the hazard redraws come from the seed replayed with it (``keep_seeds``) or from the
+        env's generator.
         """
-        B, n, K = self.num_envs, self.n_uavs, self.n_hazards[1]
-        dev = self.device
+        B, n, K, dev = self.num_envs, self.n_uavs, self.n_hazards[1], self.device
 
-        def per_env(x, name, tail):
-            x = torch.as_tensor(x, dtype=torch.float32, device=dev)
-            if x.dim() == len(tail):
-                x = x.expand(B, *x.shape)
-            if tuple(x.shape[1:]) != tuple(tail) or x.shape[0] != B:
-                raise ValueError(f"{name} must have shape ({B}, {', '.join(map(str, tail))}), got {tuple(x.shape)}.")
+        def get(name, tail, required=False):
+            x = scene.get(self.SCENE_KEYS[name], None)
+            if x is None:
+                if required:
+                    raise ValueError(f"reset: the scripted scene needs {name!r} {self.SCENE_KEYS[name]} of shape "
+                                     f"({B}, {', '.join(map(str, tail))}).")
+                return None
+            x = torch.as_tensor(x, dtype=torch.float32, device=dev).clone()  # the env's own copy
+            if tuple(x.shape) != (B, *tail):
+                raise ValueError(f"reset: scene {name!r} must have shape ({B}, {', '.join(map(str, tail))}), got {tuple(x.shape)}.")
             if not bool(torch.isfinite(x).all()):
-                raise ValueError(f"{name} must be finite.")
-            return x.clone()
+                raise ValueError(f"reset: scene {name!r} must be finite.")
+            return x
 
-        self._start = per_env(start, "start", (n, 3))
-        self._goal = per_env(goal, "goal", (n, 3))
-        self._pos = per_env(position, "position", (n, 3)) if position is not None else self._start.clone()
-        self._vel = per_env(velocity, "velocity", (n, 3)) if velocity is not None else torch.zeros_like(self._pos)
-        if targets is not None:
-            self._targets = per_env(targets, "targets", (self.n_targets, 3))
-        self._hz_pos = torch.zeros(B, K, 3, device=dev)
-        self._hz_mask = torch.zeros(B, K, dtype=torch.bool, device=dev)
-        if hazard_position is not None:
-            hp = torch.as_tensor(hazard_position, dtype=torch.float32, device=dev)
-            if hp.dim() == 2:
-                hp = hp.expand(B, *hp.shape)
+        start, goal = get("start", (n, 3), True), get("goal", (n, 3), True)
+        position, velocity = get("position", (n, 3)), get("velocity", (n, 3))
+        targets = get("targets", (self.n_targets, 3))
+        hz_pos = torch.zeros(B, K, 3, device=dev)
+        hz_mask = torch.zeros(B, K, dtype=torch.bool, device=dev)
+        hp = scene.get(self.SCENE_KEYS["hazard_position"], None)
+        if hp is not None:
+            hp = torch.as_tensor(hp, dtype=torch.float32, device=dev)
             if hp.dim() != 3 or hp.shape[0] != B or hp.shape[-1] != 3 or hp.shape[1] > K:
                 raise ValueError(
-                    f"hazard_position must have shape ({B}, k, 3) with k <= n_hazards max ({K}), got {tuple(hp.shape)}."
+                    f"reset: scene 'hazard_position' must have shape ({B}, k, 3) with k <= n_hazards max ({K}), "
+                    f"got {tuple(hp.shape)}."
                 )
+            if not bool(torch.isfinite(hp).all()):
+                raise ValueError("reset: scene 'hazard_position' must be finite.")
             k = hp.shape[1]
-            hm = (
-                torch.ones(B, k, dtype=torch.bool, device=dev)
-                if hazard_mask is None
-                else torch.as_tensor(hazard_mask, dtype=torch.bool, device=dev).expand(B, k)
-            )
-            self._hz_pos[:, :k] = torch.where(hm.unsqueeze(-1), hp, torch.zeros_like(hp))  # fresh tensors
-            self._hz_mask[:, :k] = hm
-        for name in ("_path_len", "_steps", "_contact_h", "_contact_u", "_collisions", "_arrived"):
-            setattr(self, name, torch.zeros_like(getattr(self, name)))
-        self._instance_seed = torch.full_like(self._instance_seed, -1)
-        self._contact_h = self._hz_mask.unsqueeze(-2) & (self._hazard_distance(self._pos) < self.scenario.rho_ik)
+            hm = scene.get(self.SCENE_KEYS["hazard_mask"], None)
+            hm = torch.ones(B, k, dtype=torch.bool, device=dev) if hm is None else hm.to(dev, torch.bool).reshape(B, k)
+            hz_pos[:, :k] = torch.where(hm.unsqueeze(-1), hp, torch.zeros_like(hp))
+            hz_mask[:, :k] = hm
+        rows = slice(None) if idx is None else idx
+        seeds = self._instance_seed[rows] if keep_seeds else torch.full((start[rows].shape[0],), -1, device=dev)
+        self._commit_instances(idx, start[rows], goal[rows], (self._targets if targets is None else targets)[rows],
+                               hz_pos[rows], hz_mask[rows], seeds)
+        pos = start if position is None else position
+        self._pos = self._pos.index_put((idx,), pos[idx]) if idx is not None else pos.clone()
+        if velocity is not None:
+            self._vel = self._vel.index_put((idx,), velocity[idx]) if idx is not None else velocity.clone()
+        contact_h = self._hz_mask.unsqueeze(-2) & (self._hazard_distance(self._pos) < self.scenario.rho_ik)
         dist = (self._pos.unsqueeze(-2) - self._pos.unsqueeze(-3)).norm(dim=-1)
-        self._contact_u = self._not_self & (dist < self.scenario.rho_ij)
-        zeros_b = torch.zeros(B, 1, dtype=torch.bool, device=dev)
-        return self._output(
-            self._observe(self._hazard_distance(self._pos)), self._arrived, torch.zeros_like(self._collisions),
-            torch.zeros_like(self._arrived), None, zeros_b, zeros_b,
-        )
+        contact_u = self._not_self & (dist < self.scenario.rho_ij)
+        if idx is None:
+            self._contact_h, self._contact_u = contact_h, contact_u
+        else:
+            self._contact_h = self._contact_h.index_put((idx,), contact_h[idx])
+            self._contact_u = self._contact_u.index_put((idx,), contact_u[idx])
 
     # ------------------------------------------------------------------ step
     def _check_action(self, action: torch.Tensor) -> None:
@@ -703,9 +717,10 @@ class UAVPathfindingEnv(EnvBase):
             "start": self._start,
             "goal": self._goal,
             "info": info,
-            "done": done.unsqueeze(-1).expand(flags),
-            "terminated": terminated.unsqueeze(-1).expand(flags),
-            "truncated": truncated.unsqueeze(-1).expand(flags),
+            # materialised, not expanded: a collector's reset writes into these in place
+            "done": done.unsqueeze(-1).expand(flags).clone(),
+            "terminated": terminated.unsqueeze(-1).expand(flags).clone(),
+            "truncated": truncated.unsqueeze(-1).expand(flags).clone(),
         }
         if reward is not None:
             agents["reward"] = reward.unsqueeze(-1)

@@ -5,12 +5,12 @@ from torchrl_ctfde.evaluation.instances import (
     PolicyMethod,
     evaluate,
     evaluate_instance,
-    load_policy,
+    load_actor_checkpoint,
     make_instances,
 )
 from torchrl_ctfde.evaluation.metrics import METRIC_NAMES, episode_metrics
 from torchrl_ctfde.evaluation.plots import plot_trajectories_3d
-from torchrl_ctfde.evaluation.runner import episode_summary, reset_instances, rollout_episodes
+from torchrl_ctfde.evaluation.runner import episode_summary, reset_instances, reset_scene, rollout_episodes
 from torchrl_ctfde.evaluation.tables import (
     PAPER_TABLE1,
     PAPER_TABLE2,
@@ -35,7 +35,7 @@ __all__ = [
     "episode_summary",
     "evaluate",
     "evaluate_instance",
-    "load_policy",
+    "load_actor_checkpoint",
     "make_instances",
     "CO_NOTE",
     "markdown_table",
@@ -43,6 +43,7 @@ __all__ = [
     "plot_trajectories_3d",
     "read_csv",
     "reset_instances",
+    "reset_scene",
     "rollout_episodes",
     "summarize",
     "write_csv",

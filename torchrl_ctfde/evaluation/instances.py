@@ -20,7 +20,6 @@ Per instance the runner measures:
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -31,7 +30,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import step_mdp
 
-from torchrl_ctfde.deploy.export import LEGACY_SCENARIO, saved_scenario
+from torchrl_ctfde.policy_spec import PolicySpec, make_policy_env, read_actor_file
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.evaluation.metrics import METRIC_NAMES, episode_metrics
 
@@ -41,7 +40,7 @@ __all__ = [
     "ROW_FIELDS",
     "evaluate",
     "evaluate_instance",
-    "load_policy",
+    "load_actor_checkpoint",
     "make_instances",
 ]
 
@@ -64,9 +63,9 @@ class InstanceSpec:
         dynamics: ``"kinematic"`` or ``"point_mass"``.
         scenario: scenario constants (default ``ScenarioConfig()``).
         n_hazards: ``(k_min, k_max)`` hazards per draw.
-        instance: optional ``env.set_instance`` arguments (``start``, ``goal``,
-            ``hazard_position``...) replacing the seeded draw of the first scene (scripted
-            instances, recorded scenes); the hazard redraws still come from the seed.
+        instance: optional :func:`~torchrl_ctfde.evaluation.reset_scene` arguments (``start``,
+            ``goal``, ``hazard_position``...) replacing the seeded draw of the first scene
+            (scripted instances, recorded scenes); the hazard redraws still come from the seed.
     """
 
     n_uavs: int
@@ -88,16 +87,12 @@ class InstanceSpec:
         )
 
     def first_tensordict(self, env) -> TensorDictBase:
-        """The env's first tensordict for this instance (a reset, or the scripted scene)."""
-        td = env.reset()
+        """The env's first tensordict for this instance (a reset, or the scripted scene through ``reset``)."""
         if self.instance is None:
-            return td
-        if not hasattr(env, "set_instance"):
-            raise ValueError(
-                "InstanceSpec.instance (a scripted scene) needs an env with set_instance; "
-                f"{type(env).__name__} (a transformed env?) has none."
-            )
-        return env.set_instance(**self.instance)
+            return env.reset()
+        from torchrl_ctfde.evaluation.runner import reset_scene
+
+        return reset_scene(env, **self.instance, seeds=[self.seed] * env.batch_size.numel())
 
 
 def make_instances(
@@ -116,97 +111,70 @@ def make_instances(
 
 @dataclass
 class PolicyMethod:
-    """A TensorDict policy writing ``("agents", "action")`` and the env it was trained on.
+    """A TensorDict policy writing ``("agents", "action")`` and the env it flies in.
 
     Args:
         policy: the policy (e.g. :class:`~torchrl_ctfde.planners.FixedIFDSPolicy` or a trained actor).
         name: name in tables.
-        mode: env mode, ``"ctpde"`` or ``"ctfde"``.
-        mean_field: wrap the env with the CTFDE mean-field observation (``make_uav_env``).
-        env_kwargs: further :func:`~torchrl_ctfde.envs.make.make_uav_env` arguments
-            (``weighting``, ``radius``...).
-        scenario: :class:`~torchrl_ctfde.envs.ScenarioConfig` fields the policy was trained with
-            that the instance's scenario must take (``tangent_frame``, ``observation``).
+        mode: env mode, ``"ctpde"`` or ``"ctfde"``, of a policy without ``spec``.
+        spec: a trained actor's :class:`~torchrl_ctfde.policy_spec.PolicySpec`: its env is
+            :func:`~torchrl_ctfde.policy_spec.make_policy_env` of the spec on the instance (the
+            policy's mode, tangent frame, observation layout and mean field; the instance's scene).
     """
 
     policy: Callable[[TensorDictBase], TensorDictBase]
     name: str = "policy"
     mode: str = "ctpde"
-    mean_field: bool = False
-    env_kwargs: Dict[str, Any] = field(default_factory=dict)
-    scenario: Dict[str, Any] = field(default_factory=dict)
+    spec: Optional[PolicySpec] = None
 
     def make_env(self, spec: InstanceSpec, **overrides):
         """The env that flies ``spec`` for this policy (``overrides``: env arguments, e.g. ``num_envs``)."""
         from torchrl_ctfde.envs import UAVPathfindingEnv
 
         kwargs = {**spec.env_kwargs(), **overrides}
-        if self.scenario:  # the policy's own tangent frame / observation layout on the instance's scene
-            kwargs["scenario"] = dataclasses.replace(kwargs["scenario"], **self.scenario)
-        if not self.mean_field and not self.env_kwargs:
+        if self.spec is None:
             return UAVPathfindingEnv(mode=self.mode, **kwargs)
-        from torchrl_ctfde.envs.make import make_uav_env
-
-        return make_uav_env(mode=self.mode, mean_field=self.mean_field, **self.env_kwargs, **kwargs)
+        return make_policy_env(self.spec, **kwargs)
 
 
-def load_policy(path: str | Path, name: str | None = None) -> PolicyMethod:
-    """Loads a trained actor saved as ``{"actor": state_dict, "config": {...}}``.
+def load_actor_checkpoint(path: str | Path, name: str | None = None) -> PolicyMethod:
+    """Loads a trained actor file (``actor.pt``: ``{"actor": state_dict, "config": PolicySpec dict}``).
 
-    ``config`` keys: ``observation_dim`` (required), ``num_cells`` (default ``(256, 256)``),
-    ``mode`` (``"ctpde"``/``"ctfde"``), ``mean_field`` (bool, or the ``MeanFieldTransform``
-    kwargs ``{"weighting", "radius"}`` as the training's ``actor.pt`` holds them), ``env_kwargs`` (dict for
-    ``make_uav_env``, e.g. ``{"weighting": "inverse_distance", "radius": "d_nei"}``), ``name``.
+    The config is read by :meth:`~torchrl_ctfde.policy_spec.PolicySpec.from_config`, which
+    converts the older forms (a ``mean_field`` flag with ``env_kwargs``, a scenario saved before
+    the tangent frame and observation layout existed);
+    :func:`~torchrl_ctfde.policy_spec.convert_actor_file` rewrites such a file in today's form.
     ``"actor_state_dict"`` or ``"state_dict"`` are accepted for ``"actor"``.
 
     Args:
-        path: checkpoint file.
+        path: the actor file.
         name: table name (default ``config["name"]`` or the file stem).
 
     Raises:
-        FileNotFoundError: no such file. ValueError: the file lacks an actor or its config.
+        FileNotFoundError: no such file. ValueError: the file lacks an actor or its config, or the
+        config is inconsistent (the field named, and how to convert).
 
     Examples:
         >>> import os, tempfile, torch
         >>> from torchrl_ctfde.modules.actor_critic import make_actor
         >>> actor = make_actor(32, num_cells=(8,))
         >>> path = os.path.join(tempfile.mkdtemp(), "ctpde.pt")
-        >>> torch.save({"actor": actor.state_dict(), "config": {"observation_dim": 32, "num_cells": [8]}}, path)
-        >>> load_policy(path).name
-        'ctpde'
+        >>> torch.save({"actor": actor.state_dict(), "config": {"observation_dim": 32, "num_cells": [8], "mode": "ctpde"}}, path)
+        >>> method = load_actor_checkpoint(path)
+        >>> method.name, method.spec.mode, method.spec.n_observed_hazards
+        ('ctpde', 'ctpde', 5)
     """
-    from torchrl_ctfde.modules.actor_critic import make_actor
-
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"load_policy: no checkpoint at {str(path)!r}.")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(ckpt, dict):
-        raise ValueError(f"load_policy: {path} must hold a dict with 'actor' and 'config', got {type(ckpt).__name__}.")
-    state = next((ckpt[k] for k in ("actor", "actor_state_dict", "state_dict") if k in ckpt), None)
-    cfg = ckpt.get("config")
-    if state is None or not isinstance(cfg, dict) or "observation_dim" not in cfg:
-        raise ValueError(
-            f"load_policy: {path} must hold 'actor' (a state_dict) and 'config' with 'observation_dim', "
-            f"got keys {sorted(ckpt)}."
-        )
-    actor = make_actor(int(cfg["observation_dim"]), num_cells=tuple(cfg.get("num_cells", (256, 256))))
-    actor.load_state_dict(state)
+    state, spec = read_actor_file(path)
+    if name is None:
+        name = spec.name if spec.name != "policy" else path.stem
+    actor = spec.make_actor()
+    try:
+        actor.load_state_dict(state)
+    except RuntimeError as err:
+        raise ValueError(f"load_actor_checkpoint: {path}'s actor does not fit its config {spec.to_config()}: {err}") from err
     actor.eval()
-    mean_field, env_kwargs = cfg.get("mean_field", False), dict(cfg.get("env_kwargs", {}))
-    if isinstance(mean_field, dict):  # the training / deployment format: the transform's kwargs
-        env_kwargs.update({k: mean_field[k] for k in ("weighting", "radius") if k in mean_field})
-        # saved without it: the transform's default of the time, the count over n_uavs - 1
-        env_kwargs["mean_field_kwargs"] = {"normalize_count": mean_field.get("normalize_count", True)}
-    saved = {**dataclasses.asdict(ScenarioConfig()), **saved_scenario(cfg.get("scenario", {}))}
-    return PolicyMethod(
-        policy=actor,
-        name=name or cfg.get("name", path.stem),
-        mode=cfg.get("mode", "ctpde"),
-        mean_field=bool(mean_field),
-        env_kwargs=env_kwargs,
-        scenario={k: saved[k] for k in LEGACY_SCENARIO},
-    )
+    return PolicyMethod(policy=actor, name=name, mode=spec.mode, spec=spec)
 
 
 def _as_method(method):
@@ -224,7 +192,8 @@ def _method_name(method) -> str:
 
 
 def evaluate_instance(
-    method, spec: InstanceSpec, name: str | None = None, return_rollout: bool = False, planner_kwargs=None
+    method, spec: InstanceSpec, name: str | None = None, return_rollout: bool = False, planner_kwargs=None,
+    raise_errors: bool = False,
 ):
     """Flies one instance with one method and measures it.
 
@@ -235,10 +204,12 @@ def evaluate_instance(
         name: method name in the row (default the method's ``name``).
         return_rollout: also return the ``[1, T]`` rollout (for plots).
         planner_kwargs: extra :class:`~torchrl_ctfde.planners.PlannerController` arguments.
+        raise_errors: re-raise an exception of the method or env (tests, debugging) instead of
+            recording it in the row.
 
     Returns:
         a row (keys :data:`ROW_FIELDS`), and the rollout if asked. A method that raises gets a row
-        with ``error`` set and NaN metrics instead of stopping the caller.
+        with ``error`` set and NaN metrics instead of stopping the caller (unless ``raise_errors``).
 
     Examples:
         >>> from torchrl_ctfde.planners import FixedIFDSPolicy
@@ -291,6 +262,8 @@ def evaluate_instance(
                 kinds[s] = kinds.get(s, 0) + 1
             row["failure_kinds"] = ";".join(f"{k}:{v}" for k, v in sorted(kinds.items()))
     except Exception as err:  # one bad instance is a record, not the end of a table
+        if raise_errors:
+            raise
         row["error"] = f"{type(err).__name__}: {err}"
         if ctrl is not None:
             row["time"], row["n_plans"], row["failed_plans"] = ctrl.planning_time, ctrl.n_plans, len(ctrl.failures)

@@ -307,8 +307,9 @@ class PlannerController:
         >>> import torch
         >>> from torchrl_ctfde.planners import ACOPlanner, PlannerController, PositionCommandEnv
         >>> env = PositionCommandEnv(num_envs=1, n_uavs=2, n_targets=1, max_steps=30, seed=0)
-        >>> td = env.set_instance(start=torch.tensor([[-1.0, -1.0, 2.0], [-1.0, 1.0, 2.0]]),
-        ...                       goal=torch.tensor([[1.0, -1.0, 2.0], [1.0, 1.0, 2.0]]))
+        >>> from torchrl_ctfde.evaluation import reset_scene
+        >>> td = reset_scene(env, start=torch.tensor([[-1.0, -1.0, 2.0], [-1.0, 1.0, 2.0]]),
+        ...                  goal=torch.tensor([[1.0, -1.0, 2.0], [1.0, 1.0, 2.0]]))
         >>> ctrl = PlannerController(ACOPlanner(n_ants=8, n_iterations=3, seed=0), env.scenario)
         >>> cmd = ctrl(td)
         >>> cmd.shape, ctrl.n_plans

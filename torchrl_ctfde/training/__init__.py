@@ -5,6 +5,7 @@ from torchrl_ctfde.training.builders import (
     build_collector,
     build_components,
     build_env,
+    policy_spec,
     variant_defaults,
 )
 from torchrl_ctfde.training.trainer import ACTOR_FILE, CHECKPOINT, evaluate_policy, train, train_seeds
@@ -18,6 +19,7 @@ __all__ = [
     "build_components",
     "build_env",
     "evaluate_policy",
+    "policy_spec",
     "train",
     "train_seeds",
     "variant_defaults",

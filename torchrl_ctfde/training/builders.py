@@ -26,11 +26,11 @@ from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
-from torchrl.envs import RewardSum, TransformedEnv
+from torchrl.envs import RewardSum
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import DDPGLoss, SoftUpdate, TD3Loss, ValueEstimators
 
-from torchrl_ctfde.config import AlgoConfig, CollectorConfig, EnvConfig, TrainConfig, make_env
+from torchrl_ctfde.config import AlgoConfig, CollectorConfig, EnvConfig, TrainConfig, env_kwargs
 from torchrl_ctfde.envs.make import MEAN_FIELD_COUNT_SCALE
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 from torchrl_ctfde.modules import WorldModel, make_actor, make_critic
@@ -40,7 +40,7 @@ from torchrl_ctfde.objectives import (
     MultiStepModelValueEstimator,
     WorldModelLoss,
 )
-from torchrl_ctfde.transforms import MeanFieldTransform
+from torchrl_ctfde.policy_spec import MeanFieldSpec, PolicySpec, make_policy_env, observation_dim
 
 __all__ = [
     "VARIANTS",
@@ -50,6 +50,7 @@ __all__ = [
     "build_collector",
     "buffer_state_dict",
     "load_buffer_state_dict",
+    "policy_spec",
     "variant_defaults",
 ]
 
@@ -83,36 +84,45 @@ def variant_defaults(name: str) -> AlgoConfig:
     return AlgoConfig(name=name, **VARIANTS[name])
 
 
+def policy_spec(env_cfg: EnvConfig, algo: AlgoConfig) -> PolicySpec:
+    """The :class:`~torchrl_ctfde.policy_spec.PolicySpec` of the actor a variant trains (written into its files).
+
+    The observation has ``k_max`` hazard slots; with ``algo.mean_field`` it is the CTFDE extended
+    observation over the UAVs within ``algo.mean_field_radius`` (default the scenario's ``d_nei``).
+
+    Examples:
+        >>> from torchrl_ctfde.config import EnvConfig
+        >>> from torchrl_ctfde.training import policy_spec, variant_defaults
+        >>> spec = policy_spec(EnvConfig(), variant_defaults("ctfde_mpc"))
+        >>> spec.observation_dim, spec.mean_field.radius, spec.mode
+        (65, 2.0, 'ctfde')
+    """
+    k = int(max(env_cfg.n_hazards)) if not isinstance(env_cfg.n_hazards, int) else int(env_cfg.n_hazards)
+    mean_field = None
+    if algo.mean_field:
+        radius = algo.mean_field_radius if algo.mean_field_radius is not None else env_cfg.scenario.d_nei
+        mean_field = MeanFieldSpec(radius=float(radius), weighting=algo.weighting, normalize_count=MEAN_FIELD_COUNT_SCALE)
+    return PolicySpec(
+        observation_dim=observation_dim(k, mean_field), num_cells=tuple(algo.actor_cells), mode=algo.env_mode,
+        mean_field=mean_field, scenario=env_cfg.scenario, n_observed_hazards=k, name=algo.name,
+    )
+
+
 def build_env(env_cfg: EnvConfig, algo: AlgoConfig, *, num_envs: Optional[int] = None, seed: Optional[int] = None):
-    """The (transformed) training or evaluation env of a variant.
+    """The (transformed) training or evaluation env of a variant: :func:`make_policy_env` of its :func:`policy_spec`.
 
     ``algo.env_mode`` decides the planning mode; with ``algo.mean_field`` the observation is the
-    CTFDE extended observation ``z_ext = (z^i, z~^i)`` (:class:`MeanFieldTransform`, concatenated,
-    over the UAVs within ``algo.mean_field_radius``, default the env's ``d_nei``). A
-    :class:`~torchrl.envs.RewardSum` keeps each UAV's episode return.
+    CTFDE extended observation ``z_ext = (z^i, z~^i)``. A :class:`~torchrl.envs.RewardSum` keeps
+    each UAV's episode return.
     """
-    overrides = {"mode": algo.env_mode}
+    overrides = {}
     if num_envs is not None:
         overrides["num_envs"] = num_envs
     if seed is not None:
         overrides["seed"] = seed
-    base = make_env(env_cfg, **overrides)
-    if algo.mean_field:
-        radius = algo.mean_field_radius if algo.mean_field_radius is not None else base.scenario.d_nei
-        env = TransformedEnv(
-            base,
-            MeanFieldTransform(
-                in_keys=[("agents", "observation")],
-                out_keys=[("agents", "mean_field_observation")],
-                position_key=("agents", "position"),
-                weighting=algo.weighting,
-                radius=radius,
-                concat=True,
-                normalize_count=MEAN_FIELD_COUNT_SCALE,
-            ),
-        )
-    else:
-        env = TransformedEnv(base)
+    kwargs = env_kwargs(env_cfg, **overrides)
+    kwargs.pop("mode", None)  # the variant's (TrainConfig rejects a conflicting env.mode)
+    env = make_policy_env(policy_spec(env_cfg, algo), **kwargs)
     env.append_transform(RewardSum(in_keys=[("agents", "reward")], out_keys=[("agents", "episode_reward")]))
     return env
 

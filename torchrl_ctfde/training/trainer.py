@@ -31,11 +31,11 @@ from torchrl.record.loggers.csv import CSVLogger
 
 from torchrl_ctfde import stopping
 from torchrl_ctfde.config import TrainConfig
-from torchrl_ctfde.evaluation import episode_summary, load_policy, reset_instances
+from torchrl_ctfde.evaluation import episode_summary, load_actor_checkpoint, reset_instances
 from torchrl_ctfde.planners import FixedIFDSPolicy
 from torchrl_ctfde.planners.tuned_ifds import COLLISION_PENALTY
 from torchrl_ctfde.modules.actor_critic import start_actor_at
-from torchrl_ctfde.training.builders import build_collector, build_components, build_env
+from torchrl_ctfde.training.builders import build_collector, build_components, build_env, policy_spec
 from torchrl_ctfde.training.plots import plot_run, plot_seeds
 
 __all__ = ["train", "train_seeds", "evaluate_policy", "CHECKPOINT", "ACTOR_FILE"]
@@ -297,7 +297,7 @@ SELECTION_COLLISION_PENALTY = COLLISION_PENALTY
 
 def _evaluate_file(path: Path, eval_env, seed: int) -> Dict[str, float]:
     """Validation metrics of a saved actor file (rebuilt as the tables and benchmarks load it)."""
-    return evaluate_policy(eval_env, load_policy(path).policy, seed)
+    return evaluate_policy(eval_env, load_actor_checkpoint(path).policy, seed)
 
 
 def tune_start(cfg: TrainConfig, seed: int):
@@ -369,32 +369,17 @@ def _update(cfg: TrainConfig, parts, train_actor: bool = True, should_stop=None)
 
 
 def actor_config(cfg: TrainConfig, env) -> dict:
-    """What a runtime needs to rebuild the actor and its observation (saved next to the weights).
+    """The :class:`~torchrl_ctfde.policy_spec.PolicySpec` of the trained actor as its files hold it.
 
-    The format read by :func:`torchrl_ctfde.evaluation.load_policy` and
-    :func:`torchrl_ctfde.deploy.export_policy`: ``name``, ``observation_dim``, ``num_cells``,
-    ``mode``, ``n_observed_hazards``, ``mean_field`` (``MeanFieldTransform`` kwargs or ``None``) and
-    ``scenario``.
+    What :func:`torchrl_ctfde.evaluation.load_actor_checkpoint` and
+    :func:`torchrl_ctfde.deploy.export_policy` read (:meth:`PolicySpec.to_config`); ``env`` is
+    the training env, checked to read what the spec says.
     """
-    algo = cfg.algo
-    base = env.base_env
-    return {
-        "name": algo.name,
-        "observation_dim": int(env.observation_spec["agents", "observation"].shape[-1]),
-        "num_cells": list(algo.actor_cells),
-        "mode": algo.env_mode,
-        "n_observed_hazards": int(base.n_observed_hazards),
-        "mean_field": (
-            {
-                "weighting": algo.weighting,
-                "radius": float(algo.mean_field_radius if algo.mean_field_radius is not None else base.scenario.d_nei),
-                "normalize_count": float(env.transform[0].normalize_count),
-            }
-            if algo.mean_field
-            else None
-        ),
-        "scenario": OmegaConf.to_container(OmegaConf.structured(base.scenario)),
-    }
+    spec = policy_spec(cfg.env, cfg.algo)
+    width = int(env.observation_spec["agents", "observation"].shape[-1])
+    if width != spec.observation_dim:
+        raise RuntimeError(f"the training env's observation is {width} wide, its policy spec says {spec.observation_dim}.")
+    return spec.to_config()
 
 
 def train_seeds(cfg: TrainConfig, output_dir: str | Path) -> List[Dict[str, float]]:

@@ -1,0 +1,120 @@
+"""One policy description (PolicySpec) for every consumer, and the config's single source of truth."""
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from torchrl_ctfde.config import EnvConfig, TrainConfig, register_configs
+from torchrl_ctfde.evaluation import InstanceSpec, load_actor_checkpoint
+from torchrl_ctfde.policy_spec import (
+    LEGACY_SCENARIO,
+    MeanFieldSpec,
+    PolicySpec,
+    convert_actor_file,
+    make_policy_env,
+    observation_dim,
+)
+from torchrl_ctfde.training import build_env, policy_spec, variant_defaults
+from torchrl_ctfde.training.trainer import actor_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _compose(*overrides):
+    register_configs()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose("ctfde_mpc", overrides=list(overrides))
+
+
+def _transform_settings(env):
+    t = env.transform
+    t = t[0] if hasattr(t, "__getitem__") else t
+    return (t.radius, t.weighting, t.normalize_count, t.eps, t.count_feature, list(t.in_keys), list(t.out_keys))
+
+
+def test_every_consumer_builds_the_same_env_from_one_spec(tmp_path):
+    from torchrl_ctfde.deploy import SwarmRuntime
+
+    cfg = TrainConfig(env=EnvConfig(num_envs=2, max_steps=20), algo=variant_defaults("ctfde_mpc"))
+    cfg.algo.actor_cells = [16]
+    train_env = build_env(cfg.env, cfg.algo, seed=0)
+    spec = policy_spec(cfg.env, cfg.algo)
+    config = actor_config(cfg, train_env)
+    assert PolicySpec.from_config(config) == spec
+    actor = spec.make_actor()
+    torch.save({"actor": actor.state_dict(), "config": config}, tmp_path / "actor.pt")
+    method = load_actor_checkpoint(tmp_path / "actor.pt")
+    assert method.spec == spec and method.name == "ctfde_mpc"
+    eval_env = method.make_env(InstanceSpec(n_uavs=6, change_interval=15, seed=3, max_steps=20))
+    direct = make_policy_env(spec, num_envs=1, seed=3)
+    runtime = SwarmRuntime.from_checkpoint({"actor": actor.state_dict(), "config": config})
+    reference = _transform_settings(train_env)
+    assert reference[0] == cfg.env.scenario.d_nei == 2.0
+    for env in (eval_env, direct):
+        assert _transform_settings(env) == reference
+        assert env.observation_spec["agents", "observation"].shape[-1] == spec.observation_dim == 65
+        assert env.base_env.mode == "ctfde" and env.base_env.n_observed_hazards == spec.n_observed_hazards
+    mf = runtime.mean_field
+    assert (mf.radius, mf.weighting, mf.normalize_count, mf.eps, mf.count_feature) == reference[:5]
+    # the same observation from the same instance through the training env and the evaluation env
+    from torchrl_ctfde.evaluation import reset_instances
+
+    a = reset_instances(build_env(cfg.env, cfg.algo, num_envs=1, seed=0), [3])
+    b = reset_instances(eval_env, [3])
+    torch.testing.assert_close(a["agents", "observation"], b["agents", "observation"])
+
+
+def test_spec_round_trip_and_observation_width():
+    spec = PolicySpec(observation_dim=57, num_cells=(64,), mean_field=MeanFieldSpec(radius=1.5, weighting="uniform"))
+    assert spec.n_observed_hazards == 4 and observation_dim(4, spec.mean_field) == 57
+    assert PolicySpec.from_config(spec.to_config()) == spec
+    with pytest.raises(ValueError, match="observation_dim=58 does not match"):
+        PolicySpec(observation_dim=58, n_observed_hazards=4, mean_field=MeanFieldSpec())
+    with pytest.raises(ValueError, match="mode must be one of"):
+        PolicySpec(observation_dim=32, mode="central")
+    with pytest.raises(ValueError, match="mean_field.radius must be > 0"):
+        MeanFieldSpec(radius=-1.0)
+
+
+def test_older_actor_configs_convert_on_load(tmp_path):
+    from torchrl_ctfde.envs import ScenarioConfig
+    import dataclasses
+
+    old_scenario = {k: v for k, v in dataclasses.asdict(ScenarioConfig()).items() if k not in LEGACY_SCENARIO}
+    spec = PolicySpec.from_config({"observation_dim": 65, "num_cells": [8], "mean_field": True,
+                                   "env_kwargs": {"radius": "d_nei", "weighting": "uniform"}, "scenario": old_scenario})
+    assert spec.mean_field == MeanFieldSpec(radius=2.0, weighting="uniform", normalize_count=True)
+    assert spec.scenario.tangent_frame == "world" and spec.scenario.observation == "absolute"
+    assert PolicySpec.from_config({"observation_dim": 32, "num_cells": [8], "mean_field": False}).mean_field is None
+    torch.save({"actor": PolicySpec(observation_dim=65, num_cells=(8,), mean_field=MeanFieldSpec()).make_actor()
+                .state_dict(), "config": {"observation_dim": 65, "num_cells": [8], "mean_field": True}}, tmp_path / "a.pt")
+    out = convert_actor_file(tmp_path / "a.pt", tmp_path / "b.pt")
+    assert torch.load(out, weights_only=False)["config"] == PolicySpec.from_config(
+        {"observation_dim": 65, "num_cells": [8], "mean_field": True}).to_config()
+    torch.save({"actor": {}, "config": {"observation_dim": 65, "num_cells": [8], "mean_field": "yes"}}, tmp_path / "c.pt")
+    with pytest.raises(ValueError, match="convert_actor_file"):
+        load_actor_checkpoint(tmp_path / "c.pt")
+
+
+def test_make_policy_env_refuses_a_conflicting_mode():
+    spec = PolicySpec(observation_dim=32, mode="ctpde")
+    with pytest.raises(ValueError, match="mode='ctfde' disagrees with the policy's 'ctpde'"):
+        make_policy_env(spec, num_envs=1, mode="ctfde")
+
+
+def test_variant_files_set_their_own_name():
+    for variant in ("ctfde_uniform", "ctfde_mpc_fixed", "ctpde_interrupted"):
+        cfg = OmegaConf.to_object(_compose(f"algo={variant}"))
+        assert cfg.algo.name == variant
+        assert policy_spec(cfg.env, cfg.algo).name == variant
+    cfg = OmegaConf.to_object(_compose("algo=ctfde_uniform"))
+    assert cfg.algo.weighting == "uniform" and cfg.algo.mean_field
+
+
+def test_conflicting_env_mode_is_rejected_naming_both_keys():
+    with pytest.raises(Exception, match="env.mode='ctpde' conflicts with algo.env_mode='ctfde'"):
+        OmegaConf.to_object(_compose("env.mode=ctpde", "algo=ctfde"))
+    assert OmegaConf.to_object(_compose("env.mode=ctfde", "algo=ctfde")).algo.env_mode == "ctfde"
+    assert OmegaConf.to_object(_compose("algo=ctpde")).env.mode is None

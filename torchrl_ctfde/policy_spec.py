@@ -1,0 +1,369 @@
+"""One description of a policy from training to deployment: :class:`PolicySpec` and :func:`make_policy_env`.
+
+A trained actor is only usable with the observation it was trained on: the env's planning mode,
+the scenario (tangent frame and observation layout included), the hazard slots of the
+observation and, for CTFDE, the mean field's radius, weighting and count scale. The training
+loop writes a :class:`PolicySpec` into every actor file (``actor.pt``'s ``"config"``), the export
+writes the same into every ``.pt2``, and every consumer (training, evaluation, tables,
+deployment runtimes) builds its env or observation from it through :func:`make_policy_env` or
+:meth:`PolicySpec.mean_field_transform`, so they cannot disagree.
+
+The dict form (:meth:`PolicySpec.to_config`, JSON-safe) is what files hold. Older actor files
+convert on load (:meth:`PolicySpec.from_config`): ``mean_field: true/false`` with ``env_kwargs``
+(``{"weighting", "radius": "d_nei" | float}``) becomes the mean-field settings, a scenario saved
+before ``tangent_frame`` / ``observation`` existed gets the world frame and absolute layout it was
+trained with, and a missing ``n_observed_hazards`` is inferred from ``observation_dim``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Optional, Tuple
+
+__all__ = [
+    "LEGACY_SCENARIO",
+    "MeanFieldSpec",
+    "PolicySpec",
+    "convert_actor_file",
+    "make_policy_env",
+    "observation_dim",
+    "read_actor_file",
+    "saved_scenario",
+]
+
+_MODES = ("ctfde", "ctpde")
+_WEIGHTINGS = ("inverse_distance", "uniform")
+#: What a saved scenario without ``tangent_frame`` / ``observation`` (an actor saved before they
+#: existed) was trained with.
+LEGACY_SCENARIO = {"tangent_frame": "world", "observation": "absolute"}
+
+
+def saved_scenario(scenario: Mapping[str, Any]) -> dict:
+    """A scenario dict as a policy was trained with it.
+
+    A complete scenario saved before ``tangent_frame`` and ``observation`` existed (every other
+    :class:`~torchrl_ctfde.envs.ScenarioConfig` field present, those two absent) was trained with
+    :data:`LEGACY_SCENARIO`: it gets those values, not today's defaults. A partial dict (``{}``,
+    ``{"rho_o": 0.6}``) means today's defaults for what it leaves out.
+
+    Examples:
+        >>> import dataclasses
+        >>> from torchrl_ctfde.envs import ScenarioConfig
+        >>> old = {k: v for k, v in dataclasses.asdict(ScenarioConfig()).items() if k not in ("tangent_frame", "observation")}
+        >>> saved_scenario(old)["tangent_frame"], saved_scenario({}).get("tangent_frame", "default")
+        ('world', 'default')
+    """
+    from torchrl_ctfde.envs.scenario import ScenarioConfig
+
+    scenario = dict(scenario)
+    older = [f.name for f in dataclasses.fields(ScenarioConfig) if f.name not in LEGACY_SCENARIO]
+    if all(k in scenario for k in older) and not any(k in scenario for k in LEGACY_SCENARIO):
+        scenario.update(LEGACY_SCENARIO)
+    return scenario
+
+
+@dataclass(frozen=True)
+class MeanFieldSpec:
+    """The CTFDE mean field a policy reads (:class:`~torchrl_ctfde.transforms.MeanFieldTransform` settings).
+
+    Args:
+        radius: neighbourhood radius in metres; ``None`` averages over every other UAV.
+        weighting: ``"inverse_distance"`` (the paper) or ``"uniform"`` (the ablation).
+        normalize_count: the neighbour count feature is divided by this (``True``: by ``n - 1``).
+        eps: distance regulariser of the inverse-distance weights.
+        count_feature: append the neighbour count to the mean field.
+    """
+
+    radius: Optional[float] = None
+    weighting: str = "inverse_distance"
+    normalize_count: Any = 4.0
+    eps: float = 1e-3
+    count_feature: bool = True
+
+    def __post_init__(self):
+        if self.weighting not in _WEIGHTINGS:
+            raise ValueError(f"mean_field.weighting must be one of {_WEIGHTINGS}, got {self.weighting!r}.")
+        if self.radius is not None and not (isinstance(self.radius, (int, float)) and self.radius > 0):
+            raise ValueError(f"mean_field.radius must be > 0 or None (every other UAV), got {self.radius!r}.")
+
+
+def observation_dim(n_observed_hazards: int, mean_field: Optional[MeanFieldSpec]) -> int:
+    """Width of the actor's input: ``12 + 4 k`` per UAV, twice that plus the count with the mean field.
+
+    Examples:
+        >>> observation_dim(5, None), observation_dim(5, MeanFieldSpec(radius=2.0))
+        (32, 65)
+    """
+    base = 12 + 4 * int(n_observed_hazards)
+    if mean_field is None:
+        return base
+    return 2 * base + int(bool(mean_field.count_feature))
+
+
+@dataclass
+class PolicySpec:
+    """Everything needed to rebuild a trained actor and the observation it reads.
+
+    Args:
+        observation_dim: the actor's input width (checked against the other fields).
+        num_cells: the actor's hidden widths.
+        mode: env planning mode, ``"ctfde"`` or ``"ctpde"``.
+        mean_field: the mean-field settings, or ``None`` (CTPDE, Dec-DDPG: the plain observation).
+        scenario: the :class:`~torchrl_ctfde.envs.ScenarioConfig` the policy was trained in
+            (tangent frame and observation layout included).
+        n_observed_hazards: hazard slots of the per-UAV observation.
+        name: a label (the variant name in training files, the method name in tables).
+
+    Examples:
+        >>> from torchrl_ctfde.policy_spec import MeanFieldSpec, PolicySpec, make_policy_env
+        >>> spec = PolicySpec(observation_dim=65, num_cells=(256, 256), mean_field=MeanFieldSpec(radius=2.0))
+        >>> env = make_policy_env(spec, num_envs=2, n_uavs=6, seed=0)
+        >>> env.observation_spec["agents", "observation"].shape[-1], env.transform.radius
+        (65, 2.0)
+        >>> PolicySpec.from_config(spec.to_config()) == spec
+        True
+    """
+
+    observation_dim: int
+    num_cells: Tuple[int, ...] = (256, 256)
+    mode: str = "ctfde"
+    mean_field: Optional[MeanFieldSpec] = None
+    scenario: Any = None
+    n_observed_hazards: Optional[int] = None
+    name: str = "policy"
+
+    def __post_init__(self):
+        from torchrl_ctfde.envs.scenario import ScenarioConfig
+
+        if self.scenario is None:
+            self.scenario = ScenarioConfig()
+        elif isinstance(self.scenario, Mapping):
+            try:
+                self.scenario = ScenarioConfig(**saved_scenario(self.scenario))
+            except TypeError as err:
+                raise ValueError(f"policy scenario does not fit ScenarioConfig: {err}") from err
+        if isinstance(self.mean_field, Mapping):
+            self.mean_field = MeanFieldSpec(**self.mean_field)
+        obs = self.observation_dim
+        if isinstance(obs, bool) or not isinstance(obs, int) or obs < 12:
+            raise ValueError(f"observation_dim must be an int >= 12, got {obs!r}.")
+        cells = self.num_cells
+        if not isinstance(cells, (list, tuple)) or not all(isinstance(c, int) and c > 0 for c in cells):
+            raise ValueError(f"num_cells must be a list of positive ints, got {cells!r}.")
+        self.num_cells = tuple(cells)
+        if self.mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}, got {self.mode!r}.")
+        if self.n_observed_hazards is None:
+            factor = 2 if self.mean_field is not None else 1
+            extra = int(bool(self.mean_field.count_feature)) if self.mean_field is not None else 0
+            slots = ((obs - extra) / factor - 12) / 4
+            if not (slots >= 0 and float(slots).is_integer()):
+                raise ValueError(
+                    f"observation_dim={obs} is not 12 + 4 k"
+                    + (f" extended by the mean field (2 (12 + 4 k) + {extra})" if self.mean_field is not None else "")
+                    + "; give n_observed_hazards or fix the dimension."
+                )
+            self.n_observed_hazards = int(slots)
+        k = self.n_observed_hazards
+        if isinstance(k, bool) or not isinstance(k, int) or k < 0:
+            raise ValueError(f"n_observed_hazards must be an int >= 0, got {k!r}.")
+        expected = observation_dim(k, self.mean_field)
+        if expected != obs:
+            raise ValueError(
+                f"observation_dim={obs} does not match n_observed_hazards={k} and mean_field={self.mean_field!r} "
+                f"(expected {expected})."
+            )
+
+    # ------------------------------------------------------------------ file form
+    def to_config(self) -> dict:
+        """The JSON-safe dict written into actor files and exported policies."""
+        mf = dataclasses.asdict(self.mean_field) if self.mean_field is not None else None
+        out = {
+            "name": self.name,
+            "observation_dim": self.observation_dim,
+            "num_cells": list(self.num_cells),
+            "mode": self.mode,
+            "mean_field": mf,
+            "scenario": dataclasses.asdict(self.scenario),
+            "n_observed_hazards": self.n_observed_hazards,
+        }
+        return json.loads(json.dumps(out))
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any], *, name: Optional[str] = None) -> "PolicySpec":
+        """A spec from a file's ``"config"`` dict, today's form or an older one (module docstring).
+
+        Raises:
+            ValueError: a missing or inconsistent field, named in the message.
+        """
+        if not isinstance(config, Mapping):
+            raise ValueError(f"checkpoint['config'] must be a dict, got {type(config).__name__}.")
+        for key in ("observation_dim", "num_cells"):
+            if key not in config:
+                raise ValueError(f"checkpoint['config'] is missing {key!r} (has {sorted(config)}).")
+        known = {"name", "observation_dim", "num_cells", "mode", "mean_field", "scenario", "n_observed_hazards",
+                 "env_kwargs", "frames"}
+        unknown = sorted(set(config) - known)
+        if unknown:
+            raise ValueError(f"checkpoint['config'] has unknown keys {unknown} (allowed: {sorted(known)}).")
+        scenario = config.get("scenario", {})
+        if dataclasses.is_dataclass(scenario):
+            scenario = dataclasses.asdict(scenario)
+        if not isinstance(scenario, Mapping):
+            raise ValueError(f"checkpoint['config']['scenario'] must be a dict, got {type(scenario).__name__}.")
+        mean_field = config.get("mean_field")
+        env_kwargs = dict(config.get("env_kwargs") or {})
+        if isinstance(mean_field, bool):  # the oldest form: a flag, the settings in env_kwargs
+            if not mean_field:
+                mean_field = None
+            else:
+                radius = env_kwargs.pop("radius", None)
+                if radius == "d_nei":
+                    from torchrl_ctfde.envs.scenario import ScenarioConfig
+
+                    radius = float(ScenarioConfig(**saved_scenario(scenario)).d_nei)
+                kwargs = dict(env_kwargs.pop("mean_field_kwargs", {}) or {})
+                kwargs.setdefault("normalize_count", True)  # the transform's default of the time
+                mean_field = {"radius": radius, "weighting": env_kwargs.pop("weighting", "inverse_distance"), **kwargs}
+        elif isinstance(mean_field, Mapping):
+            mean_field = {"normalize_count": True, **mean_field}  # saved without it: the default of the time
+        elif mean_field is not None:
+            raise ValueError(
+                f"checkpoint['config']['mean_field'] must be None, a bool or a dict, got {type(mean_field).__name__}."
+            )
+        if isinstance(mean_field, Mapping):
+            allowed = {f.name for f in dataclasses.fields(MeanFieldSpec)}
+            extra = sorted(set(mean_field) - allowed)
+            if extra:
+                raise ValueError(f"checkpoint['config']['mean_field'] has unknown keys {extra} (allowed: {sorted(allowed)}).")
+        try:
+            return cls(
+                observation_dim=config["observation_dim"],
+                num_cells=config["num_cells"],
+                mode=config.get("mode", "ctfde"),
+                mean_field=mean_field,
+                scenario=scenario,
+                n_observed_hazards=config.get("n_observed_hazards"),
+                name=name or config.get("name", "policy"),
+            )
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"checkpoint['config']: {err}") from err
+
+    # ------------------------------------------------------------------ what consumers build
+    def mean_field_transform(self, **keys):
+        """The :class:`~torchrl_ctfde.transforms.MeanFieldTransform` of the extended observation, or ``None``.
+
+        It reads ``("agents", "observation")`` and ``("agents", "position")`` and replaces the
+        observation by ``(z^i, z~^i)`` (``keys`` overrides ``in_keys`` / ``out_keys`` /
+        ``position_key``).
+        """
+        if self.mean_field is None:
+            return None
+        from torchrl_ctfde.transforms import MeanFieldTransform
+
+        kwargs = dict(in_keys=[("agents", "observation")], out_keys=[("agents", "mean_field_observation")],
+                      position_key=("agents", "position"), concat=True, **keys)
+        return MeanFieldTransform(**kwargs, **dataclasses.asdict(self.mean_field))
+
+    def make_actor(self):
+        """An untrained actor of this shape (:func:`~torchrl_ctfde.modules.make_actor`)."""
+        from torchrl_ctfde.modules.actor_critic import make_actor
+
+        return make_actor(self.observation_dim, num_cells=self.num_cells)
+
+
+def make_policy_env(spec: PolicySpec, *, scenario_overrides: Optional[Mapping[str, Any]] = None, **env_kwargs):
+    """The env a policy of ``spec`` flies: its mode, scenario, hazard slots and mean field.
+
+    Args:
+        spec: the policy's :class:`PolicySpec`.
+        scenario_overrides: scenario fields that the instance sets on top of the policy's (e.g. a
+            table's hazard radius); the tangent frame and observation layout stay the policy's.
+        **env_kwargs: :class:`~torchrl_ctfde.envs.UAVPathfindingEnv` arguments (``num_envs``,
+            ``n_uavs``, ``seed``, ``change_interval``, ``max_steps``...). A ``scenario`` given here
+            is the instance's scene; the policy's ``tangent_frame`` and ``observation`` replace its own.
+
+    Returns:
+        a :class:`~torchrl.envs.TransformedEnv` (with the mean-field transform when the spec has one).
+
+    Raises:
+        ValueError: ``mode`` or ``n_observed_hazards`` given that disagree with the spec.
+    """
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_ctfde.envs import UAVPathfindingEnv
+
+    for key in ("mode", "n_observed_hazards"):
+        if key in env_kwargs and env_kwargs[key] != getattr(spec, key):
+            raise ValueError(f"make_policy_env: {key}={env_kwargs[key]!r} disagrees with the policy's {getattr(spec, key)!r}.")
+        env_kwargs.pop(key, None)
+    scenario = env_kwargs.pop("scenario", None)
+    if scenario is None:
+        scenario = spec.scenario
+    else:
+        scenario = dataclasses.replace(scenario, tangent_frame=spec.scenario.tangent_frame,
+                                       observation=spec.scenario.observation)
+    if scenario_overrides:
+        scenario = dataclasses.replace(scenario, **scenario_overrides)
+    base = UAVPathfindingEnv(mode=spec.mode, scenario=scenario, n_observed_hazards=spec.n_observed_hazards, **env_kwargs)
+    transform = spec.mean_field_transform()
+    env = TransformedEnv(base) if transform is None else TransformedEnv(base, transform)
+    width = env.observation_spec["agents", "observation"].shape[-1]
+    if width != spec.observation_dim:
+        raise ValueError(f"make_policy_env: the env's observation is {width} wide, the policy reads {spec.observation_dim}.")
+    return env
+
+
+_HOW_TO = (
+    "an actor file holds {'actor': state_dict, 'config': PolicySpec.to_config()} (what training writes); "
+    "torchrl_ctfde.policy_spec.convert_actor_file(path) rewrites an older one that PolicySpec.from_config can read"
+)
+
+
+def read_actor_file(path) -> tuple:
+    """The ``(state_dict, PolicySpec)`` of an actor file, today's form or an older one.
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: not an actor file, or an inconsistent config
+        (the field named, and what an actor file holds).
+    """
+    import os
+
+    import torch
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no actor file at {os.fspath(path)!r}.")
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(ckpt, Mapping):
+        raise ValueError(f"{os.fspath(path)} holds a {type(ckpt).__name__}: {_HOW_TO}.")
+    state = next((ckpt[k] for k in ("actor", "actor_state_dict", "state_dict") if k in ckpt), None)
+    config = ckpt.get("config")
+    if state is None or not isinstance(config, Mapping):
+        raise ValueError(f"{os.fspath(path)} has keys {sorted(ckpt)}: {_HOW_TO}.")
+    try:
+        spec = PolicySpec.from_config(config, name=config.get("name"))
+    except ValueError as err:
+        raise ValueError(f"{os.fspath(path)}: {err} ({_HOW_TO}).") from err
+    return state, spec
+
+
+def convert_actor_file(path, out=None):
+    """Rewrites an actor file in today's form (``config`` = :meth:`PolicySpec.to_config`); returns the path written.
+
+    Examples:
+        >>> import os, tempfile, torch
+        >>> from torchrl_ctfde.modules.actor_critic import make_actor
+        >>> old = os.path.join(tempfile.mkdtemp(), "old.pt")  # the oldest form: a flag and env_kwargs
+        >>> torch.save({"actor": make_actor(65, num_cells=[8]).state_dict(), "config": {"observation_dim": 65,
+        ...             "num_cells": [8], "mode": "ctfde", "mean_field": True, "env_kwargs": {"radius": "d_nei"}}}, old)
+        >>> new = convert_actor_file(old, old.replace("old", "new"))
+        >>> torch.load(new, weights_only=False)["config"]["mean_field"]["radius"]
+        2.0
+    """
+    import torch
+
+    state, spec = read_actor_file(path)
+    out = path if out is None else out
+    torch.save({"actor": state, "config": spec.to_config()}, out)
+    return out
