@@ -6,13 +6,13 @@ multi-agent ``DDPGLoss`` with
 * ``td0``: the stock TD(0) estimator (the baseline, measured in the same run),
 * ``N=5`` / ``adaptive``: :class:`~torchrl_ctfde.objectives.MultiStepModelValueEstimator` with a
   fixed horizon 5 or ``AdaptiveHorizon(n_base=6, n_max=5, eps1=0.25, eps2=0.66)``, plugged into
-  the stock loss (target of eq. ``equ20`` on the real transition only, ``loss=stock``) or into
-  :class:`~torchrl_ctfde.objectives.MultiStepDDPGLoss` (sum of eq. ``equ19`` over the imagined
+  the stock loss (target of eq. (20) on the real transition only, ``loss=stock``) or into
+  :class:`~torchrl_ctfde.objectives.MultiStepDDPGLoss` (sum of eq. (19) over the imagined
   steps, ``loss=equ19``),
 
 on a 6-agent problem with the UAV environment's observation and action sizes: shared actor
 256-256, centralised critic 512-512 (one per agent, as MADDPG and the authors, or one shared),
-world model 512-512. The world-model update itself (``WorldModelLoss`` forward + backward + Adam step) is timed on its
+world model 512-512. The world-model update itself (``ObservationRewardModelLoss`` forward + backward + Adam step) is timed on its
 own row. Each figure is the median of ``--repeats`` timed updates after ``--warmup`` untimed ones;
 the variants are timed round-robin, so that a change in machine load affects all of them alike.
 
@@ -37,12 +37,12 @@ from torch import nn
 from torchrl.modules import MultiAgentMLP
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
-from torchrl_ctfde.modules import WorldModel
+from torchrl_ctfde.modules import ObservationRewardModel
 from torchrl_ctfde.objectives import (
     AdaptiveHorizon,
     MultiStepDDPGLoss,
     MultiStepModelValueEstimator,
-    WorldModelLoss,
+    ObservationRewardModelLoss,
 )
 
 N_AGENTS = 6
@@ -141,7 +141,7 @@ def make_update(variant, batch, obs_dim, act_dim, shared_critic):
     if horizon is None:
         loss.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
     else:
-        world_model = WorldModel(N_AGENTS, obs_dim, act_dim, num_cells=(512, 512))
+        world_model = ObservationRewardModel(N_AGENTS, obs_dim, act_dim, num_cells=(512, 512))
         loss.make_value_estimator(
             MultiStepModelValueEstimator(
                 gamma=GAMMA, value_network=loss.actor_critic, world_model=world_model,
@@ -166,7 +166,7 @@ def make_update(variant, batch, obs_dim, act_dim, shared_critic):
 
 def make_world_model_update(batch, obs_dim, act_dim):
     torch.manual_seed(0)
-    wm_loss = WorldModelLoss(WorldModel(N_AGENTS, obs_dim, act_dim, num_cells=(512, 512)))
+    wm_loss = ObservationRewardModelLoss(ObservationRewardModel(N_AGENTS, obs_dim, act_dim, num_cells=(512, 512)))
     optim = torch.optim.Adam(wm_loss.parameters(), lr=1e-3)
 
     def update():

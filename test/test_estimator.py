@@ -11,7 +11,7 @@ from torch import nn
 from torchrl.modules import ActorCriticWrapper, MultiAgentMLP
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
-from torchrl_ctfde.modules import WorldModel
+from torchrl_ctfde.modules import ObservationRewardModel
 from torchrl_ctfde.objectives import (
     AdaptiveHorizon,
     MultiStepDDPGLoss,
@@ -160,7 +160,7 @@ def make_estimator(loss, world_model, horizon, gamma=GAMMA):
 
 
 def brute_force(loss, model, td, horizons, gamma=GAMMA, group=GROUP):
-    """Per-sample Python loops over eq. ``equ20``: returns ``[(states, actions, targets)]``."""
+    """Per-sample Python loops over eq. (20): returns ``[(states, actions, targets)]``."""
     obs_key, act_key, val_key = (group, "observation"), (group, "action"), (group, "state_action_value")
 
     def actor(z):
@@ -372,9 +372,9 @@ class TestTargets:
 # --------------------------------------------------------------------------- loss contract
 
 
-def learned_world_model(group: str = GROUP) -> WorldModel:
+def learned_world_model(group: str = GROUP) -> ObservationRewardModel:
     torch.manual_seed(3)
-    return WorldModel(
+    return ObservationRewardModel(
         N_AGENTS, OBS_DIM, ACT_DIM, num_cells=(16, 16),
         observation_key=(group, "observation"), action_key=(group, "action"),
         next_observation_key=("next", group, "observation"), reward_key=("next", group, "reward"),
@@ -614,7 +614,7 @@ class TestBadInput:
         )
         with pytest.raises(ValueError, match="world_model"):
             make_estimator(loss, not_a_model, 2)
-        wrong_obs = WorldModel(N_AGENTS, OBS_DIM + 1, ACT_DIM, num_cells=(8,))
+        wrong_obs = ObservationRewardModel(N_AGENTS, OBS_DIM + 1, ACT_DIM, num_cells=(8,))
         estimator = make_estimator(loss, wrong_obs, 2)
         with pytest.raises(ValueError, match="world_model expects observations"):
             estimator.value_estimate(make_batch(4), loss._cached_target_params)

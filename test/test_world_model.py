@@ -1,4 +1,4 @@
-"""Tests of the joint WorldModel and WorldModelLoss (eqs. equ21, equ22), with training smokes."""
+"""Tests of the joint ObservationRewardModel and ObservationRewardModelLoss (eqs. equ21, equ22), with training smokes."""
 from __future__ import annotations
 
 import pytest
@@ -9,12 +9,12 @@ from torch import nn
 from torchrl.modules import MultiAgentMLP
 from torchrl.objectives import SoftUpdate
 
-from torchrl_ctfde.modules import JointMLP, WorldModel, world_model_keys
+from torchrl_ctfde.modules import JointMLP, ObservationRewardModel, world_model_keys
 from torchrl_ctfde.objectives import (
     AdaptiveHorizon,
     MultiStepDDPGLoss,
     MultiStepModelValueEstimator,
-    WorldModelLoss,
+    ObservationRewardModelLoss,
 )
 
 N_AGENTS, OBS_DIM, ACT_DIM = 3, 4, 2
@@ -48,9 +48,9 @@ def make_batch(batch: int = 32, seed: int = 1, group: str = "agents"):
     )
 
 
-def small_model(**kwargs) -> WorldModel:
+def small_model(**kwargs) -> ObservationRewardModel:
     torch.manual_seed(0)
-    return WorldModel(N_AGENTS, OBS_DIM, ACT_DIM, num_cells=(32, 32), **kwargs)
+    return ObservationRewardModel(N_AGENTS, OBS_DIM, ACT_DIM, num_cells=(32, 32), **kwargs)
 
 
 class TestWorldModel:
@@ -87,7 +87,7 @@ class TestWorldModel:
         assert (td["next", "agents", "observation"] == 0).all()
 
     def test_configurable_keys_and_widths(self):
-        wm = WorldModel(
+        wm = ObservationRewardModel(
             N_AGENTS, OBS_DIM, ACT_DIM, num_cells=(8,), reward_num_cells=(4, 4),
             observation_key=("uavs", "obs"), action_key=("uavs", "act"),
             next_observation_key=("uavs", "pred_obs"), reward_key=("uavs", "pred_reward"),
@@ -102,13 +102,13 @@ class TestWorldModel:
 
     def test_bad_input(self):
         with pytest.raises(ValueError, match="n_agents"):
-            WorldModel(0, OBS_DIM, ACT_DIM)
+            ObservationRewardModel(0, OBS_DIM, ACT_DIM)
         with pytest.raises(TypeError, match="observation_dim"):
-            WorldModel(N_AGENTS, 2.5, ACT_DIM)
+            ObservationRewardModel(N_AGENTS, 2.5, ACT_DIM)
         with pytest.raises(ValueError, match="next_observation_key"):
-            WorldModel(N_AGENTS, OBS_DIM, ACT_DIM, next_observation_key=("agents", "observation"))
+            ObservationRewardModel(N_AGENTS, OBS_DIM, ACT_DIM, next_observation_key=("agents", "observation"))
         with pytest.raises(ValueError, match="reward_key"):
-            WorldModel(N_AGENTS, OBS_DIM, ACT_DIM, reward_key=("next", "agents", "observation"))
+            ObservationRewardModel(N_AGENTS, OBS_DIM, ACT_DIM, reward_key=("next", "agents", "observation"))
         wm = small_model()
         td = TensorDict(
             {"agents": {"observation": torch.randn(2, N_AGENTS, OBS_DIM + 1), "action": torch.randn(2, N_AGENTS, ACT_DIM)}},
@@ -127,7 +127,7 @@ class TestWorldModel:
 class TestWorldModelLoss:
     def test_values_equ21_equ22(self):
         wm = small_model()
-        loss = WorldModelLoss(wm, eps1=0.3)
+        loss = ObservationRewardModelLoss(wm, eps1=0.3)
         td = make_batch(16)
         out = loss(td)
         with torch.no_grad():
@@ -144,7 +144,7 @@ class TestWorldModelLoss:
 
     def test_gradients_reach_the_right_net(self):
         wm = small_model()
-        loss = WorldModelLoss(wm)
+        loss = ObservationRewardModelLoss(wm)
         out = loss(make_batch(8))
         out["loss_observation"].backward(retain_graph=True)
         assert all(p.grad is not None for p in wm.transition_network.parameters())
@@ -153,7 +153,7 @@ class TestWorldModelLoss:
         assert all(p.grad is not None for p in wm.reward_network.parameters())
 
     def test_inputs_unchanged(self):
-        loss = WorldModelLoss(small_model())
+        loss = ObservationRewardModelLoss(small_model())
         td = make_batch(8)
         before = td.clone()
         loss(td)
@@ -163,8 +163,8 @@ class TestWorldModelLoss:
     @pytest.mark.parametrize("reduction", ["none", "mean", "sum"])
     def test_reduction(self, reduction):
         td = make_batch(8)
-        none = WorldModelLoss(small_model(), reduction="none")(td)
-        out = WorldModelLoss(small_model(), reduction=reduction)(td)
+        none = ObservationRewardModelLoss(small_model(), reduction="none")(td)
+        out = ObservationRewardModelLoss(small_model(), reduction=reduction)(td)
         for key in ("loss_observation", "loss_reward", "model_error"):
             assert none[key].shape == (8,)
             expected = {"none": none[key], "mean": none[key].mean(), "sum": none[key].sum()}[reduction]
@@ -172,12 +172,12 @@ class TestWorldModelLoss:
 
     def test_set_keys_nested(self):
         group = "uavs"
-        wm = WorldModel(
+        wm = ObservationRewardModel(
             N_AGENTS, OBS_DIM, ACT_DIM, num_cells=(8,),
             observation_key=(group, "observation"), action_key=(group, "action"),
             next_observation_key=("next", group, "observation"), reward_key=("next", group, "reward"),
         )
-        loss = WorldModelLoss(wm)
+        loss = ObservationRewardModelLoss(wm)
         with pytest.raises(ValueError, match="not_a_key"):
             loss.set_keys(not_a_key="x")
         td = make_batch(4, group=group)
@@ -191,10 +191,10 @@ class TestWorldModelLoss:
 
     def test_state_dict_round_trip(self):
         td = make_batch(8)
-        loss = WorldModelLoss(small_model())
+        loss = ObservationRewardModelLoss(small_model())
         expected = loss(td)
         torch.manual_seed(42)
-        other = WorldModelLoss(WorldModel(N_AGENTS, OBS_DIM, ACT_DIM, num_cells=(32, 32)))
+        other = ObservationRewardModelLoss(ObservationRewardModel(N_AGENTS, OBS_DIM, ACT_DIM, num_cells=(32, 32)))
         assert not torch.allclose(other(td)["loss_observation"], expected["loss_observation"])
         other.load_state_dict(loss.state_dict())
         got = other(td)
@@ -203,18 +203,18 @@ class TestWorldModelLoss:
 
     def test_bad_input(self):
         with pytest.raises(ValueError, match="eps1"):
-            WorldModelLoss(small_model(), eps1=1.2)
+            ObservationRewardModelLoss(small_model(), eps1=1.2)
         with pytest.raises(ValueError, match="reduction"):
-            WorldModelLoss(small_model(), reduction="avg")
+            ObservationRewardModelLoss(small_model(), reduction="avg")
         with pytest.raises(ValueError, match="loss_function"):
-            WorldModelLoss(small_model(), loss_function="huber")
-        wrong = WorldModel(N_AGENTS, OBS_DIM, ACT_DIM, reward_dim=2, num_cells=(8,))
+            ObservationRewardModelLoss(small_model(), loss_function="huber")
+        wrong = ObservationRewardModel(N_AGENTS, OBS_DIM, ACT_DIM, reward_dim=2, num_cells=(8,))
         with pytest.raises(ValueError, match="world_model"):
-            WorldModelLoss(wrong)(make_batch(4))
+            ObservationRewardModelLoss(wrong)(make_batch(4))
 
 
 def _fit(world_model, data, steps: int, batch: int = 64, lr: float = 3e-3):
-    loss = WorldModelLoss(world_model)
+    loss = ObservationRewardModelLoss(world_model)
     optim = torch.optim.Adam(loss.parameters(), lr=lr)
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
@@ -246,7 +246,7 @@ def test_training_smoke_uav_env():
     data = env.rollout(32, break_when_any_done=False).reshape(-1)  # random actions
     n_agents, obs_dim = data["agents", "observation"].shape[-2:]
     act_dim = data["agents", "action"].shape[-1]
-    world_model = WorldModel(n_agents, obs_dim, act_dim, num_cells=(64, 64))
+    world_model = ObservationRewardModel(n_agents, obs_dim, act_dim, num_cells=(64, 64))
     start, end = _fit(world_model, data, steps=100, batch=128, lr=2e-3)
     assert end["loss_observation"] < 0.5 * start["loss_observation"]
     assert end["loss_reward"] < 0.5 * start["loss_reward"]
@@ -275,14 +275,14 @@ def test_ddpg_smoke_uav_env():
         done=("agents", "done"), terminated=("agents", "terminated"),
     )
     updater = SoftUpdate(loss, tau=0.01)
-    world_model = WorldModel(n_agents, obs_dim, act_dim, num_cells=(64, 64))
+    world_model = ObservationRewardModel(n_agents, obs_dim, act_dim, num_cells=(64, 64))
     loss.make_value_estimator(
         MultiStepModelValueEstimator(
             gamma=0.99, value_network=loss.actor_critic, world_model=world_model,
             horizon=AdaptiveHorizon(n_base=6, n_max=5, eps1=0.25, eps2=0.66),
         )
     )
-    wm_loss = WorldModelLoss(world_model)
+    wm_loss = ObservationRewardModelLoss(world_model)
     optim = torch.optim.Adam(loss.parameters(), lr=1e-3)
     wm_optim = torch.optim.Adam(wm_loss.parameters(), lr=1e-3)
     horizons = []

@@ -195,7 +195,6 @@ class CollectorConfig:
 class LoggerConfig:
     """CSV logging, evaluation on fixed held-out instances, checkpoints and plots."""
 
-    exp_name: str = "train"
     eval_every: int = 5
     eval_instances: int = 32
     # validation instances eval_seed, eval_seed + 1, ...: the learning curves, and the selection of

@@ -1,6 +1,5 @@
 # TorchRL CSVLogger in the run directory; evaluation on eval_instances fixed validation instances
 # (seeds eval_seed...), which also select the actor saved as actor.pt (select_best)
-exp_name: train
 eval_every: 5
 eval_instances: 32
 eval_seed: 40000

@@ -1,6 +1,6 @@
 """Batched interfered fluid dynamical system (IFDS), eq. (9)-(9.2) of the paper.
 
-Notation follows ``DESIGN.md`` section 2. For a UAV at ``p`` with goal ``p_e`` and obstacles
+Notation follows the paper's section III-C. For a UAV at ``p`` with goal ``p_e`` and obstacles
 ``c`` (neighbour UAVs with ``rho_ic = 2 rho_u``, hazards with ``rho_ic = rho_u + rho_o``):
 
 * initial flow ``u = -V0 (p - p_e) / max(||p - p_e||, r_arr)``. ``r_arr = V0 dt`` by default, so

@@ -1,7 +1,7 @@
 """Scenario parameters and seeded, batched scenario sampling for :class:`UAVPathfindingEnv`.
 
 The defaults follow the paper (section III-C, V-A) and, where the paper gives no number, the
-figures of the authors' code listed in ``DESIGN.md`` section 2 (``V0 = 1``, step ``0.1``, goal
+figures of the authors' code (the project's design notes; ``V0 = 1``, step ``0.1``, goal
 threshold ``0.5``, UAV radius ``0.2``, hazard radius ``0.5``, threat margin ``0.4``, completion
 bonus ``3``, threat constant ``0.3``, ``||ubar|| <= 5``). Values neither source gives (world box,
 neighbourhood radius, altitude band, path-length budget, constraint penalty) are ours and are

@@ -128,7 +128,7 @@ class UAVPathfindingEnv(EnvBase):
     (``dynamics="point_mass"``). The reward is the paper's ``r_path = r_int + r_avo + r_con``
     (eq. 13), per agent. Everything is batched over ``num_envs`` and vectorised in torch.
 
-    Modes (``DESIGN.md`` section 2):
+    Modes (the paper's section III):
 
     * ``"ctpde"``: the centralised planner computes the next positions from every UAV's position
       (all other UAVs are IFDS obstacles). With ``planner_dropout > 0`` a UAV loses its link to
@@ -561,7 +561,8 @@ class UAVPathfindingEnv(EnvBase):
                 return None
             x = torch.as_tensor(x, dtype=torch.float32, device=dev).clone()  # the env's own copy
             if tuple(x.shape) != (B, *tail):
-                raise ValueError(f"reset: scene {name!r} must have shape ({B}, {', '.join(map(str, tail))}), got {tuple(x.shape)}.")
+                shape = ", ".join(map(str, tail))
+                raise ValueError(f"reset: scene {name!r} must have shape ({B}, {shape}), got {tuple(x.shape)}.")
             if not bool(torch.isfinite(x).all()):
                 raise ValueError(f"reset: scene {name!r} must be finite.")
             return x

@@ -123,7 +123,8 @@ def reset_scene(env: EnvBase, start, goal, hazard_position=None, hazard_mask=Non
         >>> td = reset_scene(env, start=torch.tensor([[-4.0, 0.0, 2.0], [-4.0, 1.0, 2.0]]),
         ...                  goal=torch.tensor([[4.0, 0.0, 2.0], [4.0, 1.0, 2.0]]),
         ...                  hazard_position=torch.tensor([[0.0, 0.0, 2.0]]))
-        >>> td["agents", "position"][1, 1].tolist(), td["agents", "observation"].shape[-1] == env.observation_spec["agents", "observation"].shape[-1]
+        >>> width = env.observation_spec["agents", "observation"].shape[-1]
+        >>> td["agents", "position"][1, 1].tolist(), td["agents", "observation"].shape[-1] == width
         ([-4.0, 1.0, 2.0], True)
     """
     from tensordict import TensorDict

@@ -16,7 +16,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 from torchrl.modules import MLP, WorldModelWrapper
 
-__all__ = ["JointMLP", "WorldModel", "world_model_keys"]
+__all__ = ["JointMLP", "ObservationRewardModel", "world_model_keys"]
 
 
 def _check_positive_int(value, name: str) -> int:
@@ -113,18 +113,18 @@ class JointMLP(nn.Module):
         return out
 
 
-class WorldModel(WorldModelWrapper):
+class ObservationRewardModel(WorldModelWrapper):
     """Joint world model ``(O_lambda, R_mu)`` as a TorchRL :class:`~torchrl.modules.WorldModelWrapper`.
 
     The first sub-module is the observation-transition net ``O_lambda(z, a) -> z_hat'``, the second
-    the reward net ``R_mu(z, a) -> r_hat`` (paper eq. ``equ21``). Both read the *current* joint
+    the reward net ``R_mu(z, a) -> r_hat`` (paper eq. (21)). Both read the *current* joint
     observation and action; the reward net does not read the predicted next observation.
 
     ``O_lambda`` is residual by default: its MLP predicts the observation change and the module
     outputs ``z + delta``. This makes the identity transition the zero-initialised solution and
     keeps the regression target small; pass ``residual=False`` for a direct prediction.
 
-    Contract used by :class:`~torchrl_ctfde.objectives.WorldModelLoss` and
+    Contract used by :class:`~torchrl_ctfde.objectives.ObservationRewardModelLoss` and
     :class:`~torchrl_ctfde.objectives.MultiStepModelValueEstimator` (any TensorDict module with it
     can stand in for this class, e.g. known dynamics in tests): ``in_keys`` are
     ``[observation_key, action_key]`` and ``out_keys`` are ``[next_observation_key, reward_key]``,
@@ -151,7 +151,7 @@ class WorldModel(WorldModelWrapper):
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> wm = WorldModel(n_agents=3, observation_dim=4, action_dim=2, num_cells=(16, 16))
+        >>> wm = ObservationRewardModel(n_agents=3, observation_dim=4, action_dim=2, num_cells=(16, 16))
         >>> td = TensorDict(
         ...     {"agents": {"observation": torch.randn(5, 3, 4), "action": torch.randn(5, 3, 2)}},
         ...     batch_size=[5],
@@ -247,15 +247,15 @@ def world_model_keys(
 ) -> tuple[NestedKey, NestedKey, NestedKey, NestedKey]:
     """Returns ``(observation, action, next_observation, reward)`` keys of a world model.
 
-    A :class:`WorldModel` reports its own keys; any other TensorDict module must have
+    A :class:`ObservationRewardModel` reports its own keys; any other TensorDict module must have
     ``in_keys == [observation, action]`` and ``out_keys == [next_observation, reward]``.
 
     Examples:
-        >>> wm = WorldModel(2, 3, 1, num_cells=(4,))
+        >>> wm = ObservationRewardModel(2, 3, 1, num_cells=(4,))
         >>> world_model_keys(wm)[2]
         ('next', 'agents', 'observation')
     """
-    if isinstance(world_model, WorldModel):
+    if isinstance(world_model, ObservationRewardModel):
         return (
             world_model.observation_key,
             world_model.action_key,
@@ -267,7 +267,7 @@ def world_model_keys(
     if in_keys is None or out_keys is None or len(in_keys) != 2 or len(out_keys) != 2:
         raise ValueError(
             "world_model must be a TensorDict module with in_keys [observation, action] and "
-            "out_keys [next_observation, reward] (e.g. torchrl_ctfde.modules.WorldModel), got "
+            "out_keys [next_observation, reward] (e.g. torchrl_ctfde.modules.ObservationRewardModel), got "
             f"in_keys={in_keys} and out_keys={out_keys}."
         )
     return (

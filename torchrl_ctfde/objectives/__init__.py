@@ -4,12 +4,12 @@ from torchrl_ctfde.objectives.multistep import (
     MultiStepDDPGLoss,
     MultiStepModelValueEstimator,
 )
-from torchrl_ctfde.objectives.world_model_loss import WorldModelLoss, per_sample_model_error
+from torchrl_ctfde.objectives.world_model_loss import ObservationRewardModelLoss, per_sample_model_error
 
 __all__ = [
     "AdaptiveHorizon",
     "MultiStepDDPGLoss",
     "MultiStepModelValueEstimator",
-    "WorldModelLoss",
+    "ObservationRewardModelLoss",
     "per_sample_model_error",
 ]

@@ -1,11 +1,11 @@
 """Model-based multi-step value targets of the MPC-based MARL method (paper section IV-C).
 
-* :class:`AdaptiveHorizon`: the per-sample prediction step ``N`` of eq. ``equ23``.
+* :class:`AdaptiveHorizon`: the per-sample prediction step ``N`` of eq. (23).
 * :class:`MultiStepModelValueEstimator`: a TorchRL value estimator building the targets of
-  eq. ``equ20`` from imagined rollouts of a world model; plugs into a stock
-  :class:`~torchrl.objectives.DDPGLoss` (first term of eq. ``equ19``).
+  eq. (20) from imagined rollouts of a world model; plugs into a stock
+  :class:`~torchrl.objectives.DDPGLoss` (first term of eq. (19)).
 * :class:`MultiStepDDPGLoss`: the smallest :class:`~torchrl.objectives.DDPGLoss` subclass whose
-  critic loss is the full sum of eq. ``equ19`` over the imagined steps.
+  critic loss is the full sum of eq. (19) over the imagined steps.
 """
 from __future__ import annotations
 
@@ -34,10 +34,10 @@ __all__ = ["AdaptiveHorizon", "MultiStepDDPGLoss", "MultiStepModelValueEstimator
 
 
 class AdaptiveHorizon:
-    """Adaptive prediction step ``N`` of eq. ``equ23``.
+    """Adaptive prediction step ``N`` of eq. (23).
 
     ``N(z_c, a_c) = clamp(floor(n_base - eps2 * F(z_c, a_c)), 1, n_max)`` where
-    ``F = eps1 L_lambda + (1 - eps1) L_mu`` is the per-sample model error of eq. ``equ22``.
+    ``F = eps1 L_lambda + (1 - eps1) L_mu`` is the per-sample model error of eq. (22).
     A non-finite error (a diverged model) gives ``N = 1``.
 
     Keyword Args:
@@ -79,7 +79,7 @@ class AdaptiveHorizon:
         return min(self.n_max, int(math.floor(self.n_base)))
 
     def model_error(self, observation_error: torch.Tensor, reward_error: torch.Tensor) -> torch.Tensor:
-        """``F = eps1 * L_lambda + (1 - eps1) * L_mu`` (eq. ``equ22``)."""
+        """``F = eps1 * L_lambda + (1 - eps1) * L_mu`` (eq. (22))."""
         return self.eps1 * observation_error + (1.0 - self.eps1) * reward_error
 
     def __call__(self, model_error: torch.Tensor) -> torch.Tensor:
@@ -120,7 +120,7 @@ def _take_step(x: torch.Tensor, index: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 class MultiStepModelValueEstimator(ValueEstimatorBase):
-    r"""Model-based ``N``-step value target (eqs. ``equ20``, ``equ22``, ``equ23``).
+    r"""Model-based ``N``-step value target (eqs. (20), (22), (23)).
 
     From replay samples ``(z_c, a_c, r_c, z_{c+1})`` the estimator rolls the world model forward
     with the (target) policy, under :func:`torch.no_grad`, and returns for every sample
@@ -149,8 +149,8 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
       ``value_network`` with the parameters the loss passes (``target_params``: DDPG's target
       actor, which is the detached current actor when ``delay_actor=False``, and target critic).
     * **Model error.** For an adaptive horizon, ``F`` is computed per sample from the world
-      model's prediction of the real step ``(z_c, a_c) -> (z_{c+1}, r_c)`` (eq. ``equ22``: the
-      squared norms of the joint observation and reward errors of eq. ``equ21``, see
+      model's prediction of the real step ``(z_c, a_c) -> (z_{c+1}, r_c)`` (eq. (22): the
+      squared norms of the joint observation and reward errors of eq. (21), see
       :func:`~torchrl_ctfde.objectives.per_sample_model_error`).
     * **A diverging model.** An imagined step whose state, action or reward is not finite ends
       that sample's rollout: its horizon is cut to the last finite step (never below 1, the real
@@ -167,7 +167,7 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
     :class:`~torchrl.objectives.DDPGLoss` writes ``td_error``; no other entry is modified.
 
     The world model is held by reference, not registered as a sub-module: it is trained by
-    :class:`~torchrl_ctfde.objectives.WorldModelLoss` and does not appear in the parameters or the
+    :class:`~torchrl_ctfde.objectives.ObservationRewardModelLoss` and does not appear in the parameters or the
     ``state_dict`` of a loss that owns this estimator.
 
     Keyword Args:
@@ -176,11 +176,11 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
             sequence ``(actor, critic)`` such as :attr:`DDPGLoss.actor_critic
             <torchrl.objectives.DDPGLoss>`: the actor reads the observation and writes the action,
             the critic reads both and writes the value key.
-        world_model (TensorDictModuleBase): a :class:`~torchrl_ctfde.modules.WorldModel` or any
+        world_model (TensorDictModuleBase): a :class:`~torchrl_ctfde.modules.ObservationRewardModel` or any
             module with ``in_keys == [observation, action]`` and
             ``out_keys == [next_observation, reward]``.
         horizon (int or AdaptiveHorizon): a fixed ``N >= 1``, or the adaptive rule of
-            eq. ``equ23``. Defaults to ``AdaptiveHorizon()`` (the paper's constants).
+            eq. (23). Defaults to ``AdaptiveHorizon()`` (the paper's constants).
         device (torch.device, optional): device of the ``gamma`` buffer.
 
     The default keys are the TorchRL multi-agent ones of the group ``"agents"`` (those TorchRL's
@@ -195,7 +195,7 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
         >>> from tensordict.nn import TensorDictModule
         >>> from torchrl.modules import MultiAgentMLP
         >>> from torchrl.objectives import DDPGLoss
-        >>> from torchrl_ctfde.modules import WorldModel
+        >>> from torchrl_ctfde.modules import ObservationRewardModel
         >>> n, d, k = 3, 4, 2
         >>> actor = TensorDictModule(
         ...     MultiAgentMLP(d, k, n, centralized=False, share_params=True, depth=1, num_cells=8),
@@ -208,7 +208,7 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
         >>> loss.set_keys(state_action_value=("agents", "state_action_value"),
         ...     reward=("agents", "reward"), done=("agents", "done"),
         ...     terminated=("agents", "terminated"))
-        >>> world_model = WorldModel(n, d, k, num_cells=(16,))
+        >>> world_model = ObservationRewardModel(n, d, k, num_cells=(16,))
         >>> estimator = MultiStepModelValueEstimator(
         ...     gamma=0.99, value_network=loss.actor_critic, world_model=world_model,
         ...     horizon=AdaptiveHorizon(n_base=6, n_max=5, eps1=0.25, eps2=0.66))
@@ -612,7 +612,7 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
 
 
 class MultiStepDDPGLoss(DDPGLoss):
-    """A :class:`~torchrl.objectives.DDPGLoss` whose critic loss sums eq. ``equ19`` over the imagined steps.
+    """A :class:`~torchrl.objectives.DDPGLoss` whose critic loss sums eq. (19) over the imagined steps.
 
     With a :class:`MultiStepModelValueEstimator` as value estimator, ``loss_value`` is
 
@@ -637,7 +637,7 @@ class MultiStepDDPGLoss(DDPGLoss):
         >>> from tensordict import TensorDict
         >>> from tensordict.nn import TensorDictModule
         >>> from torchrl.modules import MultiAgentMLP
-        >>> from torchrl_ctfde.modules import WorldModel
+        >>> from torchrl_ctfde.modules import ObservationRewardModel
         >>> n, d, k, B = 3, 4, 2, 8
         >>> actor = TensorDictModule(
         ...     MultiAgentMLP(d, k, n, centralized=False, share_params=True, depth=1, num_cells=8),
@@ -649,7 +649,7 @@ class MultiStepDDPGLoss(DDPGLoss):
         >>> loss = MultiStepDDPGLoss(actor, critic, delay_value=True)
         >>> _ = loss.make_value_estimator(MultiStepModelValueEstimator(
         ...     gamma=0.99, value_network=loss.actor_critic,
-        ...     world_model=WorldModel(n, d, k, num_cells=(16,)), horizon=3))
+        ...     world_model=ObservationRewardModel(n, d, k, num_cells=(16,)), horizon=3))
         >>> loss.set_keys(state_action_value=("agents", "state_action_value"),
         ...     reward=("agents", "reward"), done=("agents", "done"),
         ...     terminated=("agents", "terminated"))

@@ -1,4 +1,4 @@
-"""World-model loss of the MPC-based MARL method: ``L_lambda``, ``L_mu`` (eq. ``equ21``) and ``F`` (``equ22``)."""
+"""World-model loss of the MPC-based MARL method: ``L_lambda``, ``L_mu`` (eq. (21)) and ``F`` (22)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -10,9 +10,9 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import distance_loss
 
-from torchrl_ctfde.modules.world_model import WorldModel, world_model_keys
+from torchrl_ctfde.modules.world_model import ObservationRewardModel, world_model_keys
 
-__all__ = ["WorldModelLoss", "check_eps1", "get_entry", "model_prediction", "per_sample_model_error"]
+__all__ = ["ObservationRewardModelLoss", "check_eps1", "get_entry", "model_prediction", "per_sample_model_error"]
 
 
 def get_entry(tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
@@ -28,7 +28,7 @@ _LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
 
 
 def check_eps1(eps1) -> float:
-    """Validates the weighting factor ``eps1`` of eq. ``equ22`` (a number in ``[0, 1]``)."""
+    """Validates the weighting factor ``eps1`` of eq. (22) (a number in ``[0, 1]``)."""
     if isinstance(eps1, bool) or not isinstance(eps1, (int, float)):
         raise TypeError(f"eps1 must be a float in [0, 1], got {eps1!r}.")
     eps1 = float(eps1)
@@ -54,14 +54,14 @@ def model_prediction(
 
     Examples:
         >>> import torch
-        >>> from torchrl_ctfde.modules import WorldModel
-        >>> wm = WorldModel(2, 3, 1, num_cells=(4,))
+        >>> from torchrl_ctfde.modules import ObservationRewardModel
+        >>> wm = ObservationRewardModel(2, 3, 1, num_cells=(4,))
         >>> z, r = model_prediction(wm, torch.zeros(5, 2, 3), torch.zeros(5, 2, 1), torch.Size([5]))
         >>> z.shape, r.shape
         (torch.Size([5, 2, 3]), torch.Size([5, 2, 1]))
     """
     obs_key, action_key, next_obs_key, reward_key = world_model_keys(world_model)
-    if isinstance(world_model, WorldModel):
+    if isinstance(world_model, ObservationRewardModel):
         for name, tensor, dim in (
             ("observation", observation, world_model.observation_dim),
             ("action", action, world_model.action_dim),
@@ -111,16 +111,16 @@ def per_sample_model_error(
     eps1: float = 0.25,
     loss_function: str = "l2",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per-sample ``(F, L_lambda, L_mu)`` of eqs. ``equ21`` and ``equ22``, each of shape ``batch_size``.
+    """Per-sample ``(F, L_lambda, L_mu)`` of eqs. (21) and (22), each of shape ``batch_size``.
 
     ``L_lambda`` and ``L_mu`` are the distances between prediction and target summed over the
     agents and features of one sample (with ``"l2"``, the squared Euclidean norm of the joint
-    observation and reward errors, eq. ``equ21``); ``F = eps1 * L_lambda + (1 - eps1) * L_mu``.
+    observation and reward errors, eq. (21)); ``F = eps1 * L_lambda + (1 - eps1) * L_mu``.
 
     Examples:
         >>> import torch
-        >>> from torchrl_ctfde.modules import WorldModel
-        >>> wm = WorldModel(2, 3, 1, num_cells=(4,))
+        >>> from torchrl_ctfde.modules import ObservationRewardModel
+        >>> wm = ObservationRewardModel(2, 3, 1, num_cells=(4,))
         >>> f, l_obs, l_rew = per_sample_model_error(
         ...     wm, torch.zeros(5, 2, 3), torch.zeros(5, 2, 1), torch.zeros(5, 2, 3),
         ...     torch.zeros(5, 2, 1), torch.Size([5]))
@@ -146,14 +146,14 @@ def per_sample_model_error(
     return eps1 * l_obs + (1.0 - eps1) * l_rew, l_obs, l_rew
 
 
-class WorldModelLoss(LossModule):
-    """Loss of the joint world model: ``L_lambda``, ``L_mu`` (eq. ``equ21``) and the model error ``F`` (``equ22``).
+class ObservationRewardModelLoss(LossModule):
+    """Loss of the joint world model: ``L_lambda``, ``L_mu`` (eq. (21)) and the model error ``F`` (22).
 
     On a batch of real transitions ``(z_c, a_c, r_c, z_{c+1})`` the world model predicts
     ``z_hat_{c+1}, r_hat_c``; ``loss_observation`` is the distance between ``z_hat_{c+1}`` and
     ``z_{c+1}``, ``loss_reward`` between ``r_hat_c`` and ``r_c``. Each is first summed over the
     agents and features of a sample (the per-sample errors: with ``"l2"`` the squared Euclidean
-    norms of the joint errors, eq. ``equ21``), then reduced over the batch with ``reduction``
+    norms of the joint errors, eq. (21)), then reduced over the batch with ``reduction``
     (``"mean"``: the paper's expectation over the batch). The output
     also holds ``model_error``, the batch reduction of the per-sample
     ``F = eps1 L_lambda + (1 - eps1) L_mu`` (detached, for logging); :meth:`model_error` returns
@@ -165,21 +165,21 @@ class WorldModelLoss(LossModule):
     overwritten and the input tensordict is left unchanged.
 
     Args:
-        world_model (TensorDictModuleBase): a :class:`~torchrl_ctfde.modules.WorldModel` or any
+        world_model (TensorDictModuleBase): a :class:`~torchrl_ctfde.modules.ObservationRewardModel` or any
             module with ``in_keys == [observation, action]`` and
             ``out_keys == [next_observation, reward]``.
 
     Keyword Args:
-        eps1 (float): weighting factor of eq. ``equ22``, in ``[0, 1]``. Defaults to ``0.25``.
+        eps1 (float): weighting factor of eq. (22), in ``[0, 1]``. Defaults to ``0.25``.
         loss_function (str): ``"l2"`` (the paper), ``"l1"`` or ``"smooth_l1"``. Defaults to ``"l2"``.
         reduction (str): ``"none"`` | ``"mean"`` | ``"sum"`` over the batch. Defaults to ``"mean"``.
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from torchrl_ctfde.modules import WorldModel
-        >>> wm = WorldModel(n_agents=3, observation_dim=4, action_dim=2, num_cells=(16,))
-        >>> loss = WorldModelLoss(wm)
+        >>> from torchrl_ctfde.modules import ObservationRewardModel
+        >>> wm = ObservationRewardModel(n_agents=3, observation_dim=4, action_dim=2, num_cells=(16,))
+        >>> loss = ObservationRewardModelLoss(wm)
         >>> td = TensorDict({
         ...     "agents": {"observation": torch.randn(8, 3, 4), "action": torch.randn(8, 3, 2)},
         ...     "next": {"agents": {"observation": torch.randn(8, 3, 4), "reward": torch.randn(8, 3, 1)}},
@@ -257,7 +257,7 @@ class WorldModelLoss(LossModule):
         )
 
     def model_error(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """Per-sample model error ``F`` of eq. ``equ22``, of shape ``tensordict.batch_size``.
+        """Per-sample model error ``F`` of eq. (22), of shape ``tensordict.batch_size``.
 
         Differentiable with respect to the world-model parameters unless called under
         :func:`torch.no_grad`.

@@ -3,7 +3,7 @@
 A :class:`Planner` looks at one instance (:class:`InstanceState`: where the UAVs are, where they
 go, where the hazards are now) and returns a :class:`PlanResult`: one waypoint path per UAV, or a
 failure status saying why there is none. :class:`PlannerController` runs a planner in closed loop
-on :class:`~torchrl_ctfde.planners.follower.PositionCommandEnv`: it plans at the start, RE-PLANS
+on :class:`~torchrl_ctfde.envs.position_command.PositionCommandEnv`: it plans at the start, RE-PLANS
 EVERY TIME THE HAZARDS CHANGE (so planning time grows as the change interval ``V`` shrinks),
 retries UAVs whose plan failed, and turns the paths into per-step position commands (at most
 ``V0 dt`` along the path per step). It keeps the planning time (the tables' "Ti.") and a record of

@@ -24,7 +24,7 @@ from typing import Optional
 import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.envs import RewardSum
 from torchrl.modules import AdditiveGaussianModule
@@ -33,12 +33,12 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, TD3Loss, ValueEstimators
 from torchrl_ctfde.config import AlgoConfig, CollectorConfig, EnvConfig, TrainConfig, env_kwargs
 from torchrl_ctfde.envs.make import MEAN_FIELD_COUNT_SCALE
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
-from torchrl_ctfde.modules import WorldModel, make_actor, make_critic
+from torchrl_ctfde.modules import ObservationRewardModel, make_actor, make_critic
 from torchrl_ctfde.objectives import (
     AdaptiveHorizon,
     MultiStepDDPGLoss,
     MultiStepModelValueEstimator,
-    WorldModelLoss,
+    ObservationRewardModelLoss,
 )
 from torchrl_ctfde.policy_spec import MeanFieldSpec, PolicySpec, make_policy_env, observation_dim
 
@@ -184,8 +184,8 @@ class Components:
     actor_optim: torch.optim.Optimizer
     critic_optim: torch.optim.Optimizer
     buffer: TensorDictReplayBuffer
-    world_model: Optional[WorldModel] = None
-    world_model_loss: Optional[WorldModelLoss] = None
+    world_model: Optional[ObservationRewardModel] = None
+    world_model_loss: Optional[ObservationRewardModelLoss] = None
     world_model_optim: Optional[torch.optim.Optimizer] = None
     model_estimator: Optional[MultiStepModelValueEstimator] = None  # plugged in after the warm-up
 
@@ -238,10 +238,9 @@ def build_components(cfg: TrainConfig, env) -> Components:
     n_agents = env.base_env.n_uavs
     action_spec = env.full_action_spec["agents", "action"]
     actor = make_actor(obs_dim, num_cells=algo.actor_cells)
-    # the per-agent box, so the same exploring policy serves envs of any batch size (workers)
-    box = Bounded(action_spec.space.low.flatten(0, -2)[0], action_spec.space.high.flatten(0, -2)[0], shape=action_spec.shape[-1:])
+    # the unbatched spec, so the same exploring policy serves envs of any batch size (workers)
     exploration = AdditiveGaussianModule(
-        spec=box,
+        spec=env.full_action_spec_unbatched["agents", "action"],
         sigma_init=float(algo.noise_sigma_init),
         sigma_end=float(algo.noise_sigma_end),
         annealing_num_steps=int(algo.noise_anneal_frames),
@@ -254,8 +253,8 @@ def build_components(cfg: TrainConfig, env) -> Components:
     )
     world_model = world_model_loss = world_model_optim = model_estimator = None
     if algo.model_based:
-        world_model = WorldModel(n_agents, obs_dim, action_spec.shape[-1], num_cells=tuple(algo.world_model_cells))
-        world_model_loss = WorldModelLoss(world_model, eps1=algo.eps1)
+        world_model = ObservationRewardModel(n_agents, obs_dim, action_spec.shape[-1], num_cells=tuple(algo.world_model_cells))
+        world_model_loss = ObservationRewardModelLoss(world_model, eps1=algo.eps1)
         world_model_optim = torch.optim.Adam(world_model.parameters(), lr=algo.world_model_lr)
         loss = MultiStepDDPGLoss(actor_network=actor, value_network=critic, delay_value=True, delay_actor=False)
         loss.set_keys(**_AGENT_KEYS)

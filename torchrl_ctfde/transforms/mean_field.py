@@ -1,4 +1,4 @@
-"""Distance-weighted mean-field observation (CTFDE extended observation, eq. ``equ71``)."""
+"""Distance-weighted mean-field observation (CTFDE extended observation, eq. (7.1))."""
 
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ def _as_key_list(keys, name: str) -> list[NestedKey]:
 class MeanFieldTransform(Transform):
     r"""Writes the distance-weighted mean field of the other agents' observations.
 
-    For every agent :math:`i` this is eq. (``equ71``) of the CTFDE paper:
+    For every agent :math:`i` this is eq. (7.1) of the CTFDE paper:
 
     .. math::
 
@@ -57,7 +57,7 @@ class MeanFieldTransform(Transform):
     it lies in ``[0, 1]``). An agent without neighbours gets
     :math:`\tilde z^i = 0` and a count of 0, so a policy can tell "nobody
     around" from "neighbours whose mean observation is zero". The count is not
-    part of eq. ``equ71``: ``count_feature=False`` drops it and gives the
+    part of eq. (7.1): ``count_feature=False`` drops it and gives the
     paper's :math:`z^i_{ext} = (z^i, \tilde z^i)` exactly. The count divided by
     ``n_agents - 1`` is the fraction of teammates in the neighbourhood, which
     means something else in a team of 12 than in a team of 6; a policy that
