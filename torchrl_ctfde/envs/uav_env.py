@@ -1,7 +1,7 @@
 """The batched stochastic multi-UAV pathfinding environment of the paper (section III-C, IV-A, V-A)."""
 from __future__ import annotations
 
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -21,7 +21,7 @@ from torchrl_ctfde.envs.scenario import (
     sample_starts,
 )
 
-__all__ = ["UAVPathfindingEnv", "ACTION_LOW", "ACTION_HIGH", "transition"]
+__all__ = ["UAVPathfindingEnv", "ACTION_LOW", "ACTION_HIGH", "Transition", "transition"]
 
 #: Action box of the authors' code for ``(psi, theta, phi)``.
 ACTION_LOW, ACTION_HIGH = 0.1, 3.0
@@ -45,6 +45,22 @@ def _positive_int(name: str, value, minimum: int = 1) -> int:
 def _upper(n: int, device) -> torch.Tensor:
     """``[n, n]`` bool, ``j > i``: each unordered UAV pair once."""
     return torch.ones(n, n, dtype=torch.bool, device=device).triu(1)
+
+
+class Transition(NamedTuple):
+    """What :func:`transition` returns: the state after a step and the step's outputs."""
+
+    position: torch.Tensor
+    velocity: torch.Tensor
+    path_length: torch.Tensor
+    arrived: torch.Tensor
+    contact_hazard: torch.Tensor
+    contact_uav: torch.Tensor
+    collisions: torch.Tensor
+    reward: torch.Tensor
+    events: torch.Tensor
+    violation: torch.Tensor
+    observation: torch.Tensor
 
 
 def transition(
@@ -74,8 +90,9 @@ def transition(
     by "fly toward the command, at most ``max_speed * dt`` per step"; ``action`` is then unused.
 
     Returns:
-        ``(pos, vel, path_len, arrived, contact_h, contact_u, collisions, reward, events,
-        violation, observation)`` after the step.
+        a :class:`Transition`: the state after the step (position, velocity, path length,
+        arrivals, contacts, running collision count) and the step's reward, contact onsets
+        (``events``), constraint violations and observation.
     """
     n = pos.shape[-2]
     if position_command is None:
@@ -109,7 +126,7 @@ def transition(
     # sum over the UAVs counts each pair contact once (the tables' Co.)
     counted = hz_onsets + (uav_onsets & _upper(n, pos.device)).sum(-1)
     obs = scenario_observation(cfg, new_pos, start, goal, new_vel, hz_pos, hz_mask, n_slots, hazard_distance=hz_dist)
-    return (
+    return Transition(
         new_pos, new_vel, path_len, reached, new_contact_h, new_contact_u, collisions + counted,
         reward, events, violation, obs,
     )
@@ -633,8 +650,6 @@ class UAVPathfindingEnv(EnvBase):
             self._check_action(action)
         return action, {}
 
-    _TRANSITION_STATE = ("_pos", "_vel", "_path_len", "_arrived", "_contact_h", "_contact_u", "_collisions")
-
     def _advance(self, action: torch.Tensor | None, extra: dict) -> tuple:
         """:func:`transition` from the current state; returns its outputs and commits nothing."""
         if self.mode == "ctfde":
@@ -652,16 +667,20 @@ class UAVPathfindingEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         out = self._advance(*self._step_inputs(tensordict))
-        reward, events, violation, obs = out[7:]
+        obs = out.observation
         # plain tensors, not buffers: writing the instance dict skips nn.Module.__setattr__'s checks
-        self.__dict__.update(zip(self._TRANSITION_STATE, out[:7]), _steps=self._steps + 1)
+        self.__dict__.update(
+            _pos=out.position, _vel=out.velocity, _path_len=out.path_length, _arrived=out.arrived,
+            _contact_h=out.contact_hazard, _contact_u=out.contact_uav, _collisions=out.collisions,
+            _steps=self._steps + 1,
+        )
         redraw = (self._steps % self.change_interval) == 0
         if bool(redraw.any()):
             self._redraw_hazards(redraw)
             obs = self._observe(self._hazard_distance(self._pos))
         terminated = self._arrived.all(-1, keepdim=True)
         truncated = (self._steps >= self.max_steps).unsqueeze(-1)
-        return self._output(obs, self._arrived, events, violation, reward, terminated, truncated)
+        return self._output(obs, self._arrived, out.events, out.violation, out.reward, terminated, truncated)
 
     def _redraw_hazards(self, redraw: torch.Tensor) -> None:
         replay = self._instance_seed >= 0
