@@ -87,6 +87,20 @@ class MeanFieldSpec:
         if self.radius is not None and not (isinstance(self.radius, (int, float)) and self.radius > 0):
             raise ValueError(f"mean_field.radius must be > 0 or None (every other UAV), got {self.radius!r}.")
 
+    def transform(self, **overrides):
+        """The :class:`~torchrl_ctfde.transforms.MeanFieldTransform` of these settings.
+
+        By default it reads ``("agents", "observation")`` and ``("agents", "position")`` and
+        replaces the observation by the extended one ``(z^i, z~^i)``; ``overrides`` changes any
+        transform argument (``concat``, ``in_keys``, ``out_keys``, ``position_key``...).
+        """
+        from torchrl_ctfde.transforms import MeanFieldTransform
+
+        kwargs = dict(in_keys=[("agents", "observation")], out_keys=[("agents", "mean_field_observation")],
+                      position_key=("agents", "position"), concat=True, **dataclasses.asdict(self))
+        kwargs.update(overrides)
+        return MeanFieldTransform(**kwargs)
+
 
 def observation_dim(n_observed_hazards: int, mean_field: Optional[MeanFieldSpec]) -> int:
     """Width of the actor's input: ``12 + 4 k`` per UAV, twice that plus the count with the mean field.
@@ -251,20 +265,9 @@ class PolicySpec:
             raise ValueError(f"checkpoint['config']: {err}") from err
 
     # ------------------------------------------------------------------ what consumers build
-    def mean_field_transform(self, **keys):
-        """The :class:`~torchrl_ctfde.transforms.MeanFieldTransform` of the extended observation, or ``None``.
-
-        It reads ``("agents", "observation")`` and ``("agents", "position")`` and replaces the
-        observation by ``(z^i, z~^i)`` (``keys`` overrides ``in_keys`` / ``out_keys`` /
-        ``position_key``).
-        """
-        if self.mean_field is None:
-            return None
-        from torchrl_ctfde.transforms import MeanFieldTransform
-
-        kwargs = dict(in_keys=[("agents", "observation")], out_keys=[("agents", "mean_field_observation")],
-                      position_key=("agents", "position"), concat=True, **keys)
-        return MeanFieldTransform(**kwargs, **dataclasses.asdict(self.mean_field))
+    def mean_field_transform(self, **overrides):
+        """The mean-field transform of the extended observation (:meth:`MeanFieldSpec.transform`), or ``None``."""
+        return None if self.mean_field is None else self.mean_field.transform(**overrides)
 
     def make_actor(self):
         """An untrained actor of this shape (:func:`~torchrl_ctfde.modules.make_actor`)."""

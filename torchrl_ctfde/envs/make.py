@@ -75,7 +75,7 @@ def make_uav_env(
     """
     # imported here: torchrl_ctfde.envs re-exports this module
     from torchrl_ctfde.envs import UAVPathfindingEnv
-    from torchrl_ctfde.transforms import MeanFieldTransform
+    from torchrl_ctfde.policy_spec import MeanFieldSpec
 
     if isinstance(radius, str) and radius != "d_nei":
         raise ValueError(
@@ -88,14 +88,7 @@ def make_uav_env(
         return TransformedEnv(base)
     if radius == "d_nei":
         radius = float(base.scenario.d_nei)
-    kwargs = dict(
-        in_keys=[("agents", "observation")],
-        out_keys=[("agents", "mean_field_observation")],
-        position_key=("agents", "position"),
-        weighting=weighting,
-        radius=radius,
-        concat=concat,
-        normalize_count=MEAN_FIELD_COUNT_SCALE,
-    )
-    kwargs.update(mean_field_kwargs or {})
-    return TransformedEnv(base, MeanFieldTransform(**kwargs))
+    extra = dict(mean_field_kwargs or {})
+    settings = {k: extra.pop(k) for k in MeanFieldSpec.__dataclass_fields__ if k in extra}
+    spec = MeanFieldSpec(**{"radius": radius, "weighting": weighting, "normalize_count": MEAN_FIELD_COUNT_SCALE, **settings})
+    return TransformedEnv(base, spec.transform(concat=concat, **extra))
