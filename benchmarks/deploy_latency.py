@@ -6,6 +6,16 @@ mean field, 5 hazard slots) among 5 hazards:
 * ``decision``: :meth:`SwarmRuntime.act` on tensors (observation, mean field, actor, IFDS step);
 * ``frame``: :meth:`GroundStation.handle_line`, one JSON motion-capture frame in, the JSON reply
   out (what ``python -m torchrl_ctfde.deploy.serve`` spends per frame);
+* ``split``: where a frame's time goes, medians of each phase over the same repeats: ``json_in``
+  (``json.loads`` with the duplicate-detecting hook), ``validation`` (checking every value in and
+  every command out, and the station's bookkeeping: the frame's time less the other phases),
+  ``tensors`` (building the decision's input tensors), ``decision`` (:meth:`SwarmRuntime.act` as
+  the station calls it), ``guard`` (the commands rounded to 1e-6 and listed) and ``json_out``
+  (the reply written with ``allow_nan=False``);
+* ``baseline``: the frame of the station at ``--baseline-rev`` (by default the commit before the
+  float32 / duplicate / arena validation of issue 14), loaded from git and timed on the same line
+  in the same run, its calls alternating with those of ``frame`` so that both see the same load;
+  ``ratio`` = frame / baseline (medians);
 * ``per_uav``: :meth:`UAVRuntime.act` for one UAV from its neighbours' messages (on-board cost).
 
 Each for three runtimes: ``eager`` (the default), ``compiled`` (``SwarmRuntime(...,
@@ -18,19 +28,23 @@ Reference: the authors' trained CTFDE policy executes a 500-step 8-UAV instance 
 this machine (``DESIGN.md`` section 7), about 4 ms per 8-UAV step, quoted, not re-run. Measured
 beside it in the same run: one step of ``UAVPathfindingEnv`` (8 UAVs, 1 env, kinematic) with the
 same actor. Target: ``frame`` at most 1 ms for 12 UAVs. Timings are medians (and 90th
-percentiles) over repeats after a warm-up.
+percentiles) over repeats after a warm-up. On a shared, loaded machine absolute times drift
+between runs; compare the ratios measured within one run.
 
 Usage::
 
-    python benchmarks/deploy_latency.py [--repeats 500] [--no-compile] [--out benchmarks/results/deploy_latency.json]
+    python benchmarks/deploy_latency.py [--repeats 500] [--no-compile] [--baseline-rev REV | --no-baseline]
+                                        [--out benchmarks/results/deploy_latency.json]
 """
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -45,6 +59,7 @@ from torchrl_ctfde.deploy import (
     compile_decision,
     export_policy,
     make_checkpoint,
+    serve,
 )
 from torchrl_ctfde.deploy.serve import GroundStation
 from torchrl_ctfde.envs.uav_env import UAVPathfindingEnv
@@ -55,6 +70,9 @@ REFERENCE_MS = 2.0 / 500 * 1e3  # authors' CTFDE policy: ~2.0 s per 500-step 8-U
 TARGET_MS = 1.0
 N_SLOTS, N_HAZARDS = 5, 5
 MEAN_FIELD = {"radius": 2.0}
+REPO = Path(__file__).resolve().parent.parent
+BASELINE_REV = "778efef262dde5e375f867c2827030f1b89243a3"  # the station before issue 14's validation
+PHASES = ("json_in", "validation", "tensors", "decision", "guard", "json_out")
 
 
 def timed(fn, repeats: int, warmup: int) -> dict:
@@ -69,6 +87,24 @@ def timed(fn, repeats: int, warmup: int) -> dict:
     return {"median_ms": statistics.median(times) * 1e3, "p90_ms": times[int(0.9 * (len(times) - 1))] * 1e3}
 
 
+def timed_pair(fn, other, repeats: int, warmup: int) -> tuple[dict, dict]:
+    """:func:`timed` of ``fn`` and ``other`` called alternately, so that both see the same load."""
+    for _ in range(warmup):
+        fn()
+        other()
+    times: tuple[list, list] = ([], [])
+    for _ in range(repeats):
+        for f, t in ((fn, times[0]), (other, times[1])):
+            t0 = time.perf_counter()
+            f()
+            t.append(time.perf_counter() - t0)
+    out = []
+    for t in times:
+        t.sort()
+        out.append({"median_ms": statistics.median(t) * 1e3, "p90_ms": t[int(0.9 * (len(t) - 1))] * 1e3})
+    return out[0], out[1]
+
+
 def swarm_state(n: int, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     # a dense swarm, so that neighbourhoods and the mean field are not empty
@@ -77,8 +113,63 @@ def swarm_state(n: int, seed: int = 0):
     pos = lo + torch.rand(n, 3, generator=g) * torch.tensor([2 * side, 2 * side, 2.0])
     vel = torch.randn(n, 3, generator=g) * 0.3
     goal = pos + torch.tensor([3.0, 0.0, 0.0])
+    goal[:, 0] = goal[:, 0].clamp(max=4.5)  # inside the arena: the station refuses targets outside it
     hz = lo + torch.rand(N_HAZARDS, 3, generator=g) * torch.tensor([2 * side, 2 * side, 2.0])
     return pos, vel, pos - 1.0, goal, hz
+
+
+def load_baseline(rev: str):
+    """The ``serve`` module at git revision ``rev`` of this repository (``None`` when unavailable)."""
+    try:
+        source = subprocess.run(["git", "show", f"{rev}:torchrl_ctfde/deploy/serve.py"], cwd=REPO, check=True,
+                                capture_output=True, text=True).stdout
+    except (OSError, subprocess.CalledProcessError) as err:
+        print(f"no baseline: cannot read serve.py at {rev}: {err}", file=sys.stderr)
+        return None
+    spec = importlib.util.spec_from_loader(f"serve_at_{rev[:7]}", loader=None)
+    module = importlib.util.module_from_spec(spec)
+    exec(compile(source, f"{rev[:7]}:torchrl_ctfde/deploy/serve.py", "exec"), module.__dict__)  # noqa: S102
+    return module
+
+
+def frame_split(station: GroundStation, line: str, repeats: int, warmup: int) -> dict:
+    """Median milliseconds of each phase of ``station`` answering ``line`` (see the module docstring)."""
+    spent: dict[str, float] = {}
+
+    def timing(name, fn):
+        def timed_fn(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[name] = spent.get(name, 0.0) + time.perf_counter() - t0
+        return timed_fn
+
+    runtime, decode = station.runtime, serve._decode
+    serve._decode = timing("json_in", decode)
+    station._decide = timing("decide", station._decide)
+    station._guard = timing("guard", station._guard)
+    runtime.act = timing("decision", runtime.act)
+    samples = {name: [] for name in PHASES}
+    try:
+        for k in range(warmup + repeats):
+            spent.clear()
+            t0 = time.perf_counter()
+            reply = station.handle_line(line)
+            t1 = time.perf_counter()
+            serve._dumps(reply)
+            t2 = time.perf_counter()
+            if k < warmup:
+                continue
+            got = {"json_in": spent["json_in"], "tensors": spent["decide"] - spent["decision"],
+                   "decision": spent["decision"], "guard": spent["guard"], "json_out": t2 - t1}
+            got["validation"] = (t1 - t0) - spent["json_in"] - spent["decide"] - spent["guard"]
+            for name in PHASES:
+                samples[name].append(got[name])
+    finally:
+        serve._decode = decode
+        del station._decide, station._guard, runtime.act
+    return {name: statistics.median(v) * 1e3 for name, v in samples.items()}
 
 
 def main(argv=None) -> int:
@@ -87,7 +178,11 @@ def main(argv=None) -> int:
     parser.add_argument("--warmup", type=int, default=50)
     parser.add_argument("--out", default="benchmarks/results/deploy_latency.json")
     parser.add_argument("--no-compile", action="store_true", help="skip the compiled runtimes")
+    parser.add_argument("--baseline-rev", default=BASELINE_REV,
+                        help="git revision whose ground station is timed beside this one (default: before issue 14)")
+    parser.add_argument("--no-baseline", action="store_true", help="skip the baseline station")
     args = parser.parse_args(argv)
+    baseline = None if args.no_baseline else load_baseline(args.baseline_rev)
     torch.set_num_threads(1)
     torch.manual_seed(0)
     dim = 2 * (12 + 4 * N_SLOTS) + 1
@@ -115,21 +210,33 @@ def main(argv=None) -> int:
                 torch.testing.assert_close(runtime.act(pos, vel, start, goal, hz).command, ref, rtol=0, atol=1e-5)
             decision = timed(lambda: runtime.act(pos, vel, start, goal, hz), args.repeats, args.warmup)
 
-            station = GroundStation(runtime)
             ids = [f"cf{i}" for i in range(n)]
             hazards = [{"position": h, "radius": 0.5} for h in hz.tolist()]
-            station.handle_frame({"uavs": dict(zip(ids, start.tolist())), "hazards": hazards,
-                                  "targets": dict(zip(ids, goal.tolist()))})
+            first = {"uavs": dict(zip(ids, start.tolist())), "hazards": hazards, "targets": dict(zip(ids, goal.tolist()))}
             line = json.dumps({"frame": 1, "t": 0.2, "uavs": dict(zip(ids, pos.tolist())), "hazards": hazards})
-            frame = timed(lambda: json.dumps(station.handle_line(line)), args.repeats, args.warmup)
-            assert station.handle_line(line)["ok"]
+            station = GroundStation(runtime)
+            station.handle_frame(first)
+            assert station.handle_line(line)["ok"], station.handle_line(line)["errors"]
+            row = {"runtime": variant, "n_uavs": n, "decision": decision}
+            if baseline is None:
+                row["frame"] = timed(lambda: serve._dumps(station.handle_line(line)), args.repeats, args.warmup)
+            else:  # the station before issue 14, same runtime, same line, timed alternately with this one
+                old = baseline.GroundStation(runtime)
+                old.handle_frame(first)
+                assert old.handle_line(line)["ok"]
+                row["frame"], row["baseline_frame"] = timed_pair(
+                    lambda: serve._dumps(station.handle_line(line)), lambda: json.dumps(old.handle_line(line)),
+                    args.repeats, args.warmup)
+                row["ratio"] = row["frame"]["median_ms"] / row["baseline_frame"]["median_ms"]
+            row["split_ms"] = frame_split(station, line, args.repeats, args.warmup)
 
             msgs = torch.stack([uav.observe(pos[j], start[j], goal[j], vel[j], hz) for j in range(n)])
             per_uav = timed(
                 lambda: uav.act(pos[0], vel[0], start[0], goal[0], pos[1:], vel[1:], msgs[1:], hz, swarm_size=n),
                 args.repeats, args.warmup,
             )
-            rows.append({"runtime": variant, "n_uavs": n, "decision": decision, "frame": frame, "per_uav": per_uav})
+            row["per_uav"] = per_uav
+            rows.append(row)
 
     # local baseline, same run: one env step, 8 UAVs, with a 256-256 actor on the env's z^i
     env = UAVPathfindingEnv(num_envs=1, n_uavs=8, n_targets=4, mode="ctfde", n_observed_hazards=N_SLOTS, seed=0)
@@ -153,13 +260,20 @@ def main(argv=None) -> int:
     print(f"reference: authors' CTFDE policy ~{REFERENCE_MS:.1f} ms per 8-UAV step (quoted); "
           f"UAVPathfindingEnv step, 8 UAVs, same run: {env_ms['median_ms']:.3f} ms")
     header = (f"{'runtime':>8} | {'UAVs':>4} | {'decision ms':>19} | {'frame (JSON) ms':>19} | "
-              f"{'per-UAV ms':>19} | {'ref/frame':>9}")
+              f"{'baseline frame ms':>19} | {'ratio':>5} | {'per-UAV ms':>19} | {'ref/frame':>9}")
     print(header)
     print("-" * len(header))
     for r in rows:
-        cells = [f"{r[k]['median_ms']:6.3f} (p90 {r[k]['p90_ms']:6.3f})" for k in ("decision", "frame", "per_uav")]
-        print(f"{r['runtime']:>8} | {r['n_uavs']:>4} | " + " | ".join(f"{c:>19}" for c in cells)
-              + f" | {REFERENCE_MS / r['frame']['median_ms']:8.1f}x")
+        cells = [f"{r[k]['median_ms']:6.3f} (p90 {r[k]['p90_ms']:6.3f})" if k in r else "-"
+                 for k in ("decision", "frame", "baseline_frame", "per_uav")]
+        ratio = f"{r['ratio']:5.2f}" if "ratio" in r else "    -"
+        print(f"{r['runtime']:>8} | {r['n_uavs']:>4} | " + " | ".join(f"{c:>19}" for c in cells[:3])
+              + f" | {ratio} | {cells[3]:>19} | {REFERENCE_MS / r['frame']['median_ms']:8.1f}x")
+    print("split of the frame, median ms per phase (" + ", ".join(PHASES) + "):")
+    for r in rows:
+        s = r["split_ms"]
+        print(f"{r['runtime']:>8} | {r['n_uavs']:>4} | " + " | ".join(f"{name} {s[name]:.3f}" for name in PHASES)
+              + f" | sum {sum(s.values()):.3f}")
     print(f"target: frame <= {TARGET_MS} ms for 12 UAVs: {'met' if meets else 'NOT met'} "
           f"({best['runtime']}: {best['frame']['median_ms']:.3f} ms)")
 
@@ -173,6 +287,8 @@ def main(argv=None) -> int:
         "load_average": list(os.getloadavg()),
         "repeats": args.repeats,
         "warmup": args.warmup,
+        "baseline_rev": None if baseline is None else args.baseline_rev,
+        "phases": list(PHASES),
         "policy": {"num_cells": [256, 256], "observation_dim": dim, "mean_field": MEAN_FIELD, "hazards": N_HAZARDS,
                    "format": "torch.export"},
         "reference": {"what": "authors' CTFDE policy, 8 UAVs, 2.0 s per 500 steps (DESIGN.md section 7), quoted",

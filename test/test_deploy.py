@@ -99,11 +99,11 @@ def test_exported_file_loads_with_torch_alone(policy_file):
         f"m = torch.export.load({str(path)!r}, extra_files=extra).module()\n"
         "cfg = json.loads(extra['ctfde_policy.json'])\n"
         "a = m(torch.zeros(4, cfg['observation_dim']))\n"
-        "print(tuple(a.shape), cfg['mean_field'])\n"
+        "print(tuple(a.shape), cfg['mean_field']['radius'])\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "(4, 3) {'radius': 2.5}"
+    assert out.stdout.strip() == "(4, 3) 2.5"
 
 
 @pytest.mark.parametrize(
@@ -305,8 +305,9 @@ def test_per_hazard_radii_plan_each_hazard_at_its_own_size(policy_file):
         rt.act(p, torch.zeros_like(p), p, goal, hz, hazard_radius=torch.tensor([0.3, -1.0]))
     with pytest.raises(ValueError, match="does not fit the trained scenario"):
         rt.act(p, torch.zeros_like(p), p, goal, hz, hazard_radius=torch.tensor([0.3, 5.0]))
-    # the ground station passes each hazard's radius through
-    station = GroundStation(rt)
+    # the ground station passes each hazard's radius through (cf2's goal, x = 6, is 1 m outside the
+    # world box: a 1 m margin admits it)
+    station = GroundStation(rt, margin=1.0)
     uavs = {"cf1": p[0].tolist(), "cf2": p[1].tolist()}
     hazards = [{"position": hz[0].tolist(), "radius": 0.3}, {"position": hz[1].tolist(), "radius": 0.8}]
     reply = station.handle_line(_frame(0, uavs, hazards, {"cf1": goal[0].tolist(), "cf2": goal[1].tolist()}))
