@@ -14,7 +14,7 @@ from torchrl_ctfde.deploy import (
     build_actor,
     compile_decision,
     export_policy,
-    load_policy,
+    load_exported_policy,
     make_checkpoint,
     policy_config,
 )
@@ -69,7 +69,7 @@ def policy_file(tmp_path_factory):
 def test_exported_actions_equal_checkpoint(policy_file, tmp_path):
     ckpt, path = policy_file
     actor, _ = build_actor(ckpt)
-    policy = load_policy(path)
+    policy = load_exported_policy(path)
     assert policy.config == policy_config(ckpt["config"])
     g = torch.Generator().manual_seed(1)
     for n in (1, 3, 12, 48):
@@ -83,7 +83,7 @@ def test_exported_actions_equal_checkpoint(policy_file, tmp_path):
     # a checkpoint file, as training writes it, exports the same program
     ckpt_path = tmp_path / "ckpt.pt"
     torch.save(ckpt, ckpt_path)
-    again = load_policy(export_policy(ckpt_path, tmp_path / "again.pt2"))
+    again = load_exported_policy(export_policy(ckpt_path, tmp_path / "again.pt2"))
     obs = torch.randn(5, OBS_MF, generator=g)
     assert torch.equal(again.actor(obs), policy.actor(obs))
 

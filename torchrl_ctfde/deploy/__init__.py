@@ -4,7 +4,7 @@ from torchrl_ctfde.deploy.export import (
     ExportedPolicy,
     build_actor,
     export_policy,
-    load_policy,
+    load_exported_policy,
     make_checkpoint,
     policy_config,
 )
@@ -19,7 +19,7 @@ __all__ = [
     "build_actor",
     "compile_decision",
     "export_policy",
-    "load_policy",
+    "load_exported_policy",
     "make_checkpoint",
     "policy_config",
 ]

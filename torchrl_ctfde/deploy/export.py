@@ -23,7 +23,7 @@ the plain observation ``z^i`` (CTPDE, or CTFDE without mean field).
 
 The exported file is a ``torch.export`` program (``.pt2``) of the actor, ``[n, observation_dim]``
 observations to ``[n, 3]`` actions with ``n`` dynamic, plus the config as the extra file
-``ctfde_policy.json``. Loading it needs torch only (:func:`load_policy`).
+``ctfde_policy.json``. Loading it needs torch only (:func:`load_exported_policy`).
 """
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ __all__ = [
     "ExportedPolicy",
     "build_actor",
     "export_policy",
-    "load_policy",
+    "load_exported_policy",
     "make_checkpoint",
     "policy_config",
 ]
@@ -157,12 +157,12 @@ def export_policy(checkpoint, path: str | os.PathLike) -> Path:
 
     Examples:
         >>> import tempfile, torch
-        >>> from torchrl_ctfde.deploy import export_policy, load_policy, make_checkpoint
+        >>> from torchrl_ctfde.deploy import export_policy, load_exported_policy, make_checkpoint
         >>> from torchrl_ctfde.modules.actor_critic import make_actor
         >>> actor = make_actor(16, num_cells=[8])
         >>> ckpt = make_checkpoint(actor, observation_dim=16, num_cells=[8], mean_field=None, scenario={})
         >>> path = export_policy(ckpt, tempfile.mkdtemp() + "/policy.pt2")
-        >>> policy = load_policy(path)
+        >>> policy = load_exported_policy(path)
         >>> policy.actor(torch.zeros(5, 16)).shape, policy.config["n_observed_hazards"]
         (torch.Size([5, 3]), 1)
     """
@@ -180,7 +180,7 @@ def export_policy(checkpoint, path: str | os.PathLike) -> Path:
     return path
 
 
-def load_policy(path: str | os.PathLike) -> ExportedPolicy:
+def load_exported_policy(path: str | os.PathLike) -> ExportedPolicy:
     """Loads a file written by :func:`export_policy` (torch only, no TorchRL or training code).
 
     Args:

@@ -23,11 +23,11 @@ from typing import Callable, Mapping, NamedTuple
 import torch
 from tensordict import TensorDict
 
-from torchrl_ctfde.deploy.export import ExportedPolicy, build_actor, load_policy
+from torchrl_ctfde.deploy.export import ExportedPolicy, build_actor, load_exported_policy
+from torchrl_ctfde.policy_spec import PolicySpec
 from torchrl_ctfde.envs.observation import scenario_observation
 from torchrl_ctfde.envs.planning import swarm_ifds_command
 from torchrl_ctfde.envs.scenario import ScenarioConfig
-from torchrl_ctfde.transforms.mean_field import MeanFieldTransform
 
 __all__ = ["Decision", "SwarmRuntime", "UAVRuntime", "compile_decision"]
 
@@ -105,17 +105,13 @@ class SwarmRuntime:
         decision: str | os.PathLike | None = None,
     ):
         self.actor = actor
-        self.config = dict(config)
-        self.scenario = ScenarioConfig(**self.config["scenario"])
-        self.n_slots = int(self.config["n_observed_hazards"])
-        self.observation_dim = int(self.config["observation_dim"])
-        self.local = self.config.get("mode", "ctfde") == "ctfde" if local is None else bool(local)
-        mf = self.config.get("mean_field")
-        self.mean_field = (
-            None
-            if mf is None
-            else MeanFieldTransform(in_keys=[_OBS], out_keys=[_MF], position_key=_POS, concat=True, **mf)
-        )
+        self.spec = PolicySpec.from_config(config)  # the observation as every other consumer builds it
+        self.config = self.spec.to_config()
+        self.scenario = self.spec.scenario
+        self.n_slots = self.spec.n_observed_hazards
+        self.observation_dim = self.spec.observation_dim
+        self.local = self.spec.mode == "ctfde" if local is None else bool(local)
+        self.mean_field = self.spec.mean_field_transform(in_keys=[_OBS], out_keys=[_MF], position_key=_POS)
         self._scenarios = {self.scenario.rho_o: self.scenario}
         self.compiled = bool(compile)
         self._decide_fn = torch.compile(self._decide, dynamic=True) if self.compiled else self._decide
@@ -130,7 +126,7 @@ class SwarmRuntime:
     @classmethod
     def load(cls, path: str | os.PathLike, **kwargs) -> "SwarmRuntime":
         """A runtime on a file written by :func:`~torchrl_ctfde.deploy.export_policy`."""
-        policy: ExportedPolicy = load_policy(path)
+        policy: ExportedPolicy = load_exported_policy(path)
         return cls(policy.actor, policy.config, **kwargs)
 
     @classmethod
