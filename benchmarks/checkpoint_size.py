@@ -28,26 +28,12 @@ from torchrl.collectors import Collector
 
 from torchrl_ctfde.config import register_configs
 from torchrl_ctfde.training import build_components, build_env
+from torchrl_ctfde.training.builders import state_nbytes
 from torchrl_ctfde.training.trainer import CHECKPOINT, _write_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results"
 MB = 1e6
-
-
-def _tensor_bytes(td) -> int:
-    return sum(v.numel() * v.element_size() for v in td.values(include_nested=True, leaves_only=True))
-
-
-def _nbytes(obj) -> int:
-    """Bytes of the tensors in a (nested) state dict: networks, targets, optimiser moments."""
-    if isinstance(obj, torch.Tensor):
-        return obj.numel() * obj.element_size()
-    if isinstance(obj, dict):
-        return sum(_nbytes(v) for v in obj.values())
-    if isinstance(obj, (list, tuple)):
-        return sum(_nbytes(v) for v in obj)
-    return 0
 
 
 def main(argv=None) -> int:
@@ -79,8 +65,8 @@ def main(argv=None) -> int:
             _write_checkpoint({"frames": filled, "components": state}, tmp, keep=1, previous_frames=None)
             write_s = time.perf_counter() - t0
             size = (tmp / CHECKPOINT).stat().st_size
-            frame_bytes = _tensor_bytes(parts.buffer[:filled])
-            rest = _nbytes({k: v for k, v in state.items() if k != "buffer"})
+            frame_bytes = state_nbytes(parts.buffer[:filled])
+            rest = state_nbytes({k: v for k, v in state.items() if k != "buffer"})
             rows.append({"frames": filled, "checkpoint_mb": size / MB, "buffer_frames_mb": frame_bytes / MB,
                          "networks_optimisers_mb": rest / MB, "ratio_to_content": size / (frame_bytes + rest),
                          "write_s": write_s})

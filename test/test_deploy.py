@@ -31,13 +31,7 @@ OBS_PLAIN = 12 + 4 * N_SLOTS
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # tiny matmuls: a second OpenMP thread only adds contention on a shared machine
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _checkpoint(mean_field, seed=0, num_cells=(64, 64), mode="ctfde", spread=2.0):

@@ -30,12 +30,7 @@ GOAL = {i: [4.0, -2.5 + k, 2.0] for k, i in enumerate(IDS)}
 HAZARDS = [{"position": [0.0, 0.0, 2.0], "radius": 0.5}]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _checkpoint():

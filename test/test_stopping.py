@@ -15,7 +15,7 @@ import torch
 from torchrl_ctfde import stopping
 from torchrl_ctfde.config import CheckpointConfig, EnvConfig, TrainConfig
 from torchrl_ctfde.training import CHECKPOINT, build_components, build_env, variant_defaults
-from torchrl_ctfde.training.builders import buffer_state_dict, load_buffer_state_dict
+from torchrl_ctfde.training.builders import buffer_state_dict, load_buffer_state_dict, state_nbytes
 from torchrl_ctfde.training.trainer import _write_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -235,24 +235,12 @@ def test_load_buffer_state_refuses_more_frames_than_capacity():
         load_buffer_state_dict(b.buffer, buffer_state_dict(a.buffer))
 
 
-def _nbytes(obj) -> int:
-    if isinstance(obj, torch.Tensor):
-        return obj.numel() * obj.element_size()
-    if isinstance(obj, dict):
-        return sum(_nbytes(v) for v in obj.values())
-    if isinstance(obj, (list, tuple)):
-        return sum(_nbytes(v) for v in obj)
-    if hasattr(obj, "items") and hasattr(obj, "keys"):  # TensorDict
-        return sum(_nbytes(v) for v in obj.values(include_nested=True, leaves_only=True))
-    return 0
-
-
 def test_checkpoint_size_follows_frames_not_capacity(tmp_path):
     k = 400
     cfg, env, parts, data = _filled_parts(k)
     state = parts.state_dict()
-    frames_bytes = _nbytes(data)
-    network_bytes = sum(_nbytes(v) for key, v in state.items() if key != "buffer")
+    frames_bytes = state_nbytes(data)
+    network_bytes = sum(state_nbytes(v) for key, v in state.items() if key != "buffer")
     _write_checkpoint({"frames": k, "components": state}, tmp_path, keep=1, previous_frames=None)
     size = (tmp_path / CHECKPOINT).stat().st_size
     assert size <= 2 * (frames_bytes + network_bytes), (size, frames_bytes, network_bytes)

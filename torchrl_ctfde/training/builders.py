@@ -51,6 +51,7 @@ __all__ = [
     "buffer_state_dict",
     "load_buffer_state_dict",
     "policy_spec",
+    "state_nbytes",
     "variant_defaults",
 ]
 
@@ -152,6 +153,25 @@ def buffer_state_dict(buffer: TensorDictReplayBuffer) -> dict:
     state["filled"] = storage._storage[:n].clone() if n else None
     state["_storage"] = {k: v for k, v in state["_storage"].items() if k != "_storage"}
     return state
+
+
+def state_nbytes(obj) -> int:
+    """Bytes of the tensors in a (nested) state dict, list or TensorDict: what a checkpoint of it holds.
+
+    Examples:
+        >>> import torch
+        >>> state_nbytes({"w": torch.zeros(4), "opt": [{"m": torch.zeros(2, dtype=torch.float64)}], "step": 3})
+        32
+    """
+    if isinstance(obj, torch.Tensor):
+        return obj.numel() * obj.element_size()
+    if isinstance(obj, dict):
+        return sum(state_nbytes(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(state_nbytes(v) for v in obj)
+    if hasattr(obj, "values") and hasattr(obj, "batch_size"):  # a TensorDict
+        return sum(state_nbytes(v) for v in obj.values(include_nested=True, leaves_only=True))
+    return 0
 
 
 def load_buffer_state_dict(buffer: TensorDictReplayBuffer, state: dict) -> None:
