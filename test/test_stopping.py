@@ -283,3 +283,27 @@ def test_handler_records_signals_instead_of_raising():
     finally:
         stopping.uninstall()
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler and stopping.requested() is None
+
+
+def test_resuming_a_finished_run_logs_nothing_twice(tmp_path):
+    args = [sys.executable, str(EXAMPLE), f"hydra.run.dir={tmp_path}", *SMOKE]
+    assert subprocess.run(args, capture_output=True, cwd=tmp_path, timeout=600).returncode == 0
+    rows = {f: _steps(f) for f in (tmp_path / "seed_0" / "scalars").rglob("*.csv")}
+    res = subprocess.run([*args, f"resume={tmp_path}"], capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert {f: _steps(f) for f in rows} == rows  # e.g. the final eval/return row is not written again
+
+
+def test_training_stopped_pickles_and_rotation_ignores_other_names(tmp_path):
+    import pickle
+
+    err = pickle.loads(pickle.dumps(stopping.TrainingStopped(signal.SIGTERM, 80, "/tmp/run")))
+    assert err.frames == 80 and err.exit_status == 0 and "frame 80" in str(err)
+    torch.save({}, tmp_path / "checkpoint_best.pt")
+    torch.save({"frames": 999}, tmp_path / "checkpoint_200.pt")  # a stale file of another run
+    previous = None
+    for frames in (100, 200, 300):
+        _write_checkpoint({"frames": frames}, tmp_path, keep=2, previous_frames=previous)
+        previous = frames
+    assert sorted(p.name for p in tmp_path.glob("checkpoint*.pt")) == ["checkpoint.pt", "checkpoint_200.pt", "checkpoint_best.pt"]
+    assert torch.load(tmp_path / "checkpoint_200.pt")["frames"] == 200  # this run's, not the stale one

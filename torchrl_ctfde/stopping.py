@@ -105,6 +105,9 @@ class TrainingStopped(Exception):
         self.exit_status = exit_status(self.signum)
         super().__init__(self.message())
 
+    def __reduce__(self):  # picklable (launchers, worker pools): rebuilt from its fields, not its message
+        return type(self), (self.signum, self.frames, self.run_dir)
+
     def message(self) -> str:
         """The one line a user sees: what stopped the run, where its checkpoint is, how to resume."""
         name = signal.Signals(self.signum).name

@@ -188,7 +188,10 @@ class UAVPathfindingEnv(EnvBase):
     ``("targets", "position")``; :data:`SCENE_KEYS`) in ``env.reset(td, set_state=True)`` put
     every env (or those of ``"_reset"``) into that scene, with the hazard redraws of
     ``instance_seed`` if given, of the env's generator otherwise
-    (:func:`~torchrl_ctfde.evaluation.reset_scene`). A plain ``reset`` ignores them.
+    (:func:`~torchrl_ctfde.evaluation.reset_scene`). ``reset()`` without a tensordict, a collector's
+    partial reset and ``reset(td, set_state=False)`` ignore them; TorchRL 0.14 still honours state
+    keys in a reset tensordict when ``set_state`` is not given (with a ``FutureWarning``), so pass
+    ``set_state=False`` to reset from a carried-over tensordict.
 
     Seeded instances: ``env.reset(TensorDict(instance_seed=seeds), set_state=True)`` (or
     :func:`~torchrl_ctfde.evaluation.reset_instances`) makes env ``b`` fly instance ``seeds[b]``

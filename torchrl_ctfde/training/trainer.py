@@ -18,6 +18,7 @@ from __future__ import annotations
 import csv
 import os
 import random
+import re
 import shutil
 import time
 from pathlib import Path
@@ -107,8 +108,10 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
     """Trains one variant for one seed in ``run_dir``; resumes from ``run_dir/checkpoint.pt`` if present.
 
     SIGTERM and SIGINT stop the run cleanly (:mod:`torchrl_ctfde.stopping`): the loop finishes the
-    update or collection step it is in, writes the checkpoint and raises
+    gradient step or the collection step it is in (the rest of that iteration's updates and its
+    evaluation are skipped, not made up after resume), writes the checkpoint and raises
     :class:`~torchrl_ctfde.stopping.TrainingStopped`, whose message says where to resume from.
+    Resuming a finished run re-logs nothing.
 
     Returns:
         the final evaluation metrics (``success``, ``return``, ``collisions``, ...), plus
@@ -142,12 +145,12 @@ def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
     # the actor with the best validation score so far (what actor.pt holds with logger.select_best)
     best = {"score": -float("inf"), "frames": 0, "actor": None}
     ckpt_path = run_dir / CHECKPOINT
-    saved = {"frames": None}  # frames of the checkpoint.pt on disk
+    saved = {"frames": None, "complete": False}  # the checkpoint.pt on disk: its frames, whether it is the final one
     if ckpt_path.exists():
         state = torch.load(ckpt_path, weights_only=False)
         parts.load_state_dict(state["components"])
         iteration, frames, wall_before = state["iteration"], state["frames"], state["wall_time"]
-        saved["frames"] = frames
+        saved["frames"], saved["complete"] = frames, state.get("complete", False)
         best = state.get("best", best)
         _set_rng_state(state["rng"], env)
         _truncate_scalars(run_dir, frames)
@@ -167,8 +170,9 @@ def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
     remaining = col.total_frames - frames
     t_start = time.perf_counter()
 
-    def checkpoint():
+    def checkpoint(complete: bool = False):
         state = {
+            "complete": complete,  # the run's final checkpoint, after its final evaluation
             "iteration": iteration,
             "frames": frames,
             "wall_time": wall_before + time.perf_counter() - t_start,
@@ -252,9 +256,10 @@ def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
                 bar.close()
     if stopping.requested() is not None:
         stop_here()
-    if iteration % cfg.logger.eval_every or best["actor"] is None:  # else the loop has just evaluated it
-        evaluate_and_select()
-    checkpoint()
+    if not saved["complete"]:  # a finished run resumed (another seed's stop) logs nothing twice
+        if iteration % cfg.logger.eval_every or best["actor"] is None:  # else the loop has just evaluated it
+            evaluate_and_select()
+        checkpoint(complete=True)
     final = _evaluate_file(run_dir / ACTOR_FILE, eval_env, seed=cfg.logger.eval_seed)
     final["selected_frames"] = float(best["frames"] if cfg.logger.select_best else frames)
     if cfg.logger.plots:
@@ -277,14 +282,17 @@ def _write_checkpoint(state: dict, run_dir: Path, keep: int, previous_frames: Op
     torch.save(state, tmp)
     if keep > 1 and previous_frames is not None and path.exists() and previous_frames != state["frames"]:
         older = run_dir / f"checkpoint_{previous_frames}.pt"
-        if not older.exists():
-            try:
-                os.link(path, older)
-            except OSError:  # no hard links on this filesystem
-                shutil.copyfile(path, older)
+        staged = older.with_suffix(".pt.tmp")
+        staged.unlink(missing_ok=True)
+        try:
+            os.link(path, staged)
+        except OSError:  # no hard links on this filesystem
+            shutil.copyfile(path, staged)
+        os.replace(staged, older)  # a complete file or none, also when a stale one had that name
     os.replace(tmp, path)
-    numbered = sorted(run_dir.glob("checkpoint_*.pt"), key=lambda f: int(f.stem.split("_")[-1]))
-    for f in numbered[: max(0, len(numbered) - (keep - 1))]:
+    numbered = sorted((int(m.group(1)), f) for f in run_dir.glob("checkpoint_*.pt")
+                      if (m := re.fullmatch(r"checkpoint_(\d+)\.pt", f.name)))
+    for _, f in numbered[: max(0, len(numbered) - (keep - 1))]:
         f.unlink()
 
 
