@@ -256,7 +256,9 @@ def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
                 bar.close()
     if stopping.requested() is not None:
         stop_here()
-    if not saved["complete"]:  # a finished run resumed (another seed's stop) logs nothing twice
+    # a finished run resumed (e.g. the seeds before a stopped one) logs nothing twice; one resumed
+    # with a larger total_frames has collected new frames and is evaluated again
+    if not (saved["complete"] and saved["frames"] == frames):
         if iteration % cfg.logger.eval_every or best["actor"] is None:  # else the loop has just evaluated it
             evaluate_and_select()
         checkpoint(complete=True)
