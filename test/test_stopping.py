@@ -270,6 +270,7 @@ def test_checkpoint_config_ranges():
 
 
 def test_handler_records_signals_instead_of_raising():
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)  # SIG_IGN under nohup
     assert stopping.install()
     try:
         os.kill(os.getpid(), signal.SIGINT)  # the default handler would raise KeyboardInterrupt
@@ -282,7 +283,8 @@ def test_handler_records_signals_instead_of_raising():
         assert stopping.exit_status(signal.SIGTERM) == 0
     finally:
         stopping.uninstall()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler and stopping.requested() is None
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    assert stopping.requested() is None
 
 
 def test_resuming_a_finished_run_logs_nothing_twice(tmp_path):
