@@ -719,4 +719,7 @@ class MultiStepDDPGLoss(DDPGLoss):
                 "horizon_mean": out.get(keys.horizon).float().mean(),
             }
         loss_value = self._reduce_loss(loss_value, tensordict=tensordict, weights=weights)
+        # as the stock DDPGLoss.loss_value does: drop the parameter weakrefs under torch.compile
+        self._clear_weakrefs(tensordict, "value_network_params", "target_value_network_params",
+                             "target_actor_network_params", "actor_network_params")
         return loss_value, metadata
