@@ -17,7 +17,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from learning import RESULTS, ROOT, _fly, _tuned, ci95
@@ -47,7 +46,6 @@ def main(argv=None) -> int:
     run = args.run / "seed_0"
     state = torch.load(run / "checkpoint.pt", weights_only=False)
     seeds = list(range(args.eval_seed, args.eval_seed + args.instances))
-    method = load_actor_checkpoint(run / "actor.pt", name="CTFDE-MPC")
     spec = InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=int(state["config"]["env"]["max_steps"]))
     ref_env = UAVPathfindingEnv(num_envs=len(seeds), mode="ctfde", **{
         k: v for k, v in spec.env_kwargs().items() if k not in ("num_envs", "seed")}, seed=0)

@@ -67,6 +67,9 @@ def test_every_consumer_builds_the_same_env_from_one_spec(tmp_path):
 
 
 def test_spec_round_trip_and_observation_width():
+    from torchrl_ctfde.envs.make import MEAN_FIELD_COUNT_SCALE
+
+    assert MeanFieldSpec().normalize_count == MEAN_FIELD_COUNT_SCALE == 4.0
     spec = PolicySpec(observation_dim=57, num_cells=(64,), mean_field=MeanFieldSpec(radius=1.5, weighting="uniform"))
     assert spec.n_observed_hazards == 4 and observation_dim(4, spec.mean_field) == 57
     assert PolicySpec.from_config(spec.to_config()) == spec

@@ -77,7 +77,7 @@ class MeanFieldSpec:
 
     radius: Optional[float] = None
     weighting: str = "inverse_distance"
-    normalize_count: Any = 4.0
+    normalize_count: Any = 4.0  # envs.make.MEAN_FIELD_COUNT_SCALE (kept literal: this module imports no TorchRL)
     eps: float = 1e-3
     count_feature: bool = True
 

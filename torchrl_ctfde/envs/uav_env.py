@@ -432,7 +432,8 @@ class UAVPathfindingEnv(EnvBase):
         seeds = scene = None
         if set_state:
             seeds = None if tensordict is None else tensordict.get("instance_seed", None)
-            if tensordict is not None and any(k in tensordict.keys(True) for k in self.SCENE_KEYS.values()):
+            given = set() if tensordict is None else set(tensordict.keys(True))
+            if any(k in given for k in self.SCENE_KEYS.values()):
                 scene = tensordict
             if seeds is None and scene is None:
                 raise ValueError(
