@@ -16,6 +16,7 @@ from typing import Tuple
 import torch
 
 from torchrl_ctfde.envs.ifds import TANGENT_FRAMES
+from torchrl_ctfde.validation import require
 
 __all__ = [
     "OBSERVATION_LAYOUTS",
@@ -30,11 +31,6 @@ __all__ = [
 
 #: Layouts of the per-UAV observation (:attr:`ScenarioConfig.observation`).
 OBSERVATION_LAYOUTS = ("relative", "absolute")
-
-
-def _check(cond: bool, name: str, allowed: str, value) -> None:
-    if not cond:
-        raise ValueError(f"{name} must be {allowed}, got {value!r}.")
 
 
 @dataclass
@@ -141,8 +137,8 @@ class ScenarioConfig:
     observation: str = "relative"
 
     def __post_init__(self):
-        _check(self.tangent_frame in TANGENT_FRAMES, "tangent_frame", f"one of {TANGENT_FRAMES}", self.tangent_frame)
-        _check(self.observation in OBSERVATION_LAYOUTS, "observation", f"one of {OBSERVATION_LAYOUTS}",
+        require(self.tangent_frame in TANGENT_FRAMES, "tangent_frame", f"one of {TANGENT_FRAMES}", self.tangent_frame)
+        require(self.observation in OBSERVATION_LAYOUTS, "observation", f"one of {OBSERVATION_LAYOUTS}",
                self.observation)
         for f in fields(self):
             v = getattr(self, f.name)
@@ -151,18 +147,18 @@ class ScenarioConfig:
             if isinstance(v, (list, tuple)):
                 v = tuple(float(x) for x in v)
                 setattr(self, f.name, v)
-                _check(all(math.isfinite(x) for x in v), f.name, "finite", v)
+                require(all(math.isfinite(x) for x in v), f.name, "finite", v)
             elif isinstance(v, float) or isinstance(v, int):
-                _check(math.isfinite(v), f.name, "finite", v)
+                require(math.isfinite(v), f.name, "finite", v)
         for name in ("rho_u", "rho_o", "d_nei", "d_com", "dt", "v0", "u_max", "velocity_decay", "le_total"):
-            _check(getattr(self, name) > 0, name, "> 0", getattr(self, name))
+            require(getattr(self, name) > 0, name, "> 0", getattr(self, name))
         for name in ("d_thr", "r_a", "r_in", "r_b", "r_c", "le_min", "spawn_margin"):
-            _check(getattr(self, name) >= 0, name, ">= 0", getattr(self, name))
-        _check(int(self.hazard_candidates) >= 1, "hazard_candidates", ">= 1", self.hazard_candidates)
+            require(getattr(self, name) >= 0, name, ">= 0", getattr(self, name))
+        require(int(self.hazard_candidates) >= 1, "hazard_candidates", ">= 1", self.hazard_candidates)
         for name in ("world_low", "world_high"):
-            _check(len(getattr(self, name)) == 3, name, "a 3-tuple (x, y, z)", getattr(self, name))
+            require(len(getattr(self, name)) == 3, name, "a 3-tuple (x, y, z)", getattr(self, name))
         for a in range(3):
-            _check(
+            require(
                 self.world_low[a] < self.world_high[a],
                 "world_low",
                 f"< world_high on every axis (world_high={self.world_high})",
@@ -170,21 +166,21 @@ class ScenarioConfig:
             )
         for name in ("start_x", "target_x", "hazard_x"):
             v = getattr(self, name)
-            _check(len(v) == 2 and v[0] <= v[1], name, "a (low, high) pair with low <= high", v)
-            _check(
+            require(len(v) == 2 and v[0] <= v[1], name, "a (low, high) pair with low <= high", v)
+            require(
                 self.world_low[0] <= v[0] and v[1] <= self.world_high[0],
                 name,
                 f"inside the world's x range [{self.world_low[0]}, {self.world_high[0]}]",
                 v,
             )
-        _check(self.h_min < self.h_max, "h_min", f"< h_max (h_max={self.h_max})", self.h_min)
-        _check(
+        require(self.h_min < self.h_max, "h_min", f"< h_max (h_max={self.h_max})", self.h_min)
+        require(
             self.world_low[2] <= self.h_min and self.h_max <= self.world_high[2],
             "h_min/h_max",
             f"inside the world's z range [{self.world_low[2]}, {self.world_high[2]}]",
             (self.h_min, self.h_max),
         )
-        _check(
+        require(
             self.d_nei > self.rho_ik + self.d_thr,
             "d_nei",
             f"> rho_u + rho_o + d_thr = {self.rho_ik + self.d_thr:g} (a hazard's threat zone must "
@@ -193,7 +189,7 @@ class ScenarioConfig:
         )
         if self.goal_spacing is None:
             self.goal_spacing = 2 * self.rho_u + self.d_thr + 0.1
-        _check(self.goal_spacing > 0, "goal_spacing", "> 0", self.goal_spacing)
+        require(self.goal_spacing > 0, "goal_spacing", "> 0", self.goal_spacing)
 
     @property
     def rho_ij(self) -> float:

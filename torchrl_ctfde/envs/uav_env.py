@@ -20,6 +20,7 @@ from torchrl_ctfde.envs.scenario import (
     sample_hazards,
     sample_starts,
 )
+from torchrl_ctfde.validation import MODES, check_choice, check_int, check_number, require
 
 __all__ = ["UAVPathfindingEnv", "ACTION_LOW", "ACTION_HIGH", "Transition", "transition"]
 
@@ -27,19 +28,7 @@ __all__ = ["UAVPathfindingEnv", "ACTION_LOW", "ACTION_HIGH", "Transition", "tran
 ACTION_LOW, ACTION_HIGH = 0.1, 3.0
 # on CPU a C++ wrapper around the fused kernels saves about 60 us of Python per step at 1 env
 _COMPILE_OPTIONS = {"cpu": {"cpp_wrapper": True}}
-_MODES = ("ctpde", "ctfde")
 _DYNAMICS = ("kinematic", "point_mass")
-
-
-def _positive_int(name: str, value, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int,)) and not (
-        isinstance(value, float) and value.is_integer()
-    ):
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
-    value = int(value)
-    if value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
-    return value
 
 
 def _upper(n: int, device) -> torch.Tensor:
@@ -260,29 +249,25 @@ class UAVPathfindingEnv(EnvBase):
         device: torch.device | str = "cpu",
         seed: int | None = None,
     ):
-        num_envs = _positive_int("num_envs", num_envs)
-        self.n_uavs = _positive_int("n_uavs", n_uavs)
-        self.n_targets = _positive_int("n_targets", n_targets)
-        if self.n_targets > self.n_uavs:
-            raise ValueError(f"n_targets must be in [1, n_uavs={self.n_uavs}], got {n_targets!r}.")
+        num_envs = check_int("num_envs", num_envs)
+        self.n_uavs = check_int("n_uavs", n_uavs)
+        self.n_targets = check_int("n_targets", n_targets)
+        require(self.n_targets <= self.n_uavs, "n_targets", f"in [1, n_uavs={self.n_uavs}]", n_targets)
         if isinstance(n_hazards, (int, float)) and not isinstance(n_hazards, bool):
             n_hazards = (n_hazards, n_hazards)
         if len(tuple(n_hazards)) != 2:
             raise ValueError(f"n_hazards must be an int or a (k_min, k_max) pair, got {n_hazards!r}.")
-        k_min = _positive_int("n_hazards[0]", n_hazards[0], minimum=0)
-        k_max = _positive_int("n_hazards[1]", n_hazards[1], minimum=max(k_min, 1))
+        k_min = check_int("n_hazards[0]", n_hazards[0], minimum=0)
+        k_max = check_int("n_hazards[1]", n_hazards[1], minimum=max(k_min, 1))
         self.n_hazards = (k_min, k_max)
-        self.change_interval = _positive_int("change_interval", change_interval)
-        self.max_steps = _positive_int("max_steps", max_steps)
-        if mode not in _MODES:
-            raise ValueError(f"mode must be one of {_MODES}, got {mode!r}.")
-        if dynamics not in _DYNAMICS:
-            raise ValueError(f"dynamics must be one of {_DYNAMICS}, got {dynamics!r}.")
-        if not (isinstance(planner_dropout, (int, float)) and 0.0 <= planner_dropout <= 1.0):
-            raise ValueError(f"planner_dropout must be in [0, 1], got {planner_dropout!r}.")
+        self.change_interval = check_int("change_interval", change_interval)
+        self.max_steps = check_int("max_steps", max_steps)
+        check_choice("mode", mode, MODES)
+        check_choice("dynamics", dynamics, _DYNAMICS)
+        check_number("planner_dropout", planner_dropout, 0, 1)
         if planner_dropout > 0 and mode != "ctpde":
             raise ValueError(f"planner_dropout only applies to mode='ctpde', got mode={mode!r}.")
-        self.n_observed_hazards = _positive_int(
+        self.n_observed_hazards = check_int(
             "n_observed_hazards", k_max if n_observed_hazards is None else n_observed_hazards, minimum=0
         )
         if scenario is not None and not isinstance(scenario, ScenarioConfig):

@@ -16,15 +16,9 @@ from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 from torchrl.modules import MLP, WorldModelWrapper
 
+from torchrl_ctfde.validation import check_int
+
 __all__ = ["JointMLP", "ObservationRewardModel", "world_model_keys"]
-
-
-def _check_positive_int(value, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise TypeError(f"{name} must be an int, got {value!r} ({type(value).__name__}).")
-    if value < 1:
-        raise ValueError(f"{name} must be >= 1, got {value}.")
-    return value
 
 
 class JointMLP(nn.Module):
@@ -69,13 +63,13 @@ class JointMLP(nn.Module):
         device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
-        self.n_agents = _check_positive_int(n_agents, "n_agents")
-        self.observation_dim = _check_positive_int(observation_dim, "observation_dim")
-        self.action_dim = _check_positive_int(action_dim, "action_dim")
-        self.out_dim = _check_positive_int(out_dim, "out_dim")
+        self.n_agents = check_int("n_agents", n_agents)
+        self.observation_dim = check_int("observation_dim", observation_dim)
+        self.action_dim = check_int("action_dim", action_dim)
+        self.out_dim = check_int("out_dim", out_dim)
         num_cells = tuple(num_cells)
         for width in num_cells:
-            _check_positive_int(width, "num_cells")
+            check_int("num_cells", width)
         if residual and out_dim != observation_dim:
             raise ValueError(
                 f"residual=True needs out_dim == observation_dim, got {out_dim} != {observation_dim}."

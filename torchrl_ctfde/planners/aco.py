@@ -29,18 +29,12 @@ from typing import Dict, Sequence, Tuple
 
 import torch
 
+from torchrl_ctfde.validation import check_int, check_number
 from torchrl_ctfde.planners.base import InstanceState, Planner, segment_clearance
 
 __all__ = ["ACOPlanner"]
 
 _DIRS = torch.tensor([d for d in itertools.product((-1, 0, 1), repeat=3) if d != (0, 0, 0)], dtype=torch.int64)
-
-
-def _check_positive(name: str, value, integer: bool = False, allow_zero: bool = False) -> None:
-    ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
-    if isinstance(value, bool) or not ok_type or not (value >= 0 if allow_zero else value > 0):
-        kind = "an integer" if integer else "a number"
-        raise ValueError(f"{name} must be {kind} {'>=' if allow_zero else '>'} 0, got {value!r}.")
 
 
 class _Lattice:
@@ -121,27 +115,24 @@ class ACOPlanner(Planner):
         max_moves: int | None = None,
         seed: int | None = None,
     ):
-        _check_positive("spacing", spacing)
-        _check_positive("n_ants", n_ants, integer=True)
-        _check_positive("n_iterations", n_iterations, integer=True)
-        _check_positive("time_budget", time_budget)
-        _check_positive("alpha", alpha, allow_zero=True)
-        _check_positive("beta", beta, allow_zero=True)
-        if not (isinstance(evaporation, (int, float)) and 0.0 < evaporation < 1.0):
-            raise ValueError(f"evaporation must be in (0, 1), got {evaporation!r}.")
-        _check_positive("deposit", deposit)
-        if not (isinstance(elite_fraction, (int, float)) and 0.0 < elite_fraction <= 0.5):
-            raise ValueError(f"elite_fraction must be in (0, 0.5], got {elite_fraction!r}.")
-        _check_positive("chaos", chaos, allow_zero=True)
-        _check_positive("temperature", temperature, allow_zero=True)
-        if not (isinstance(cooling, (int, float)) and 0.0 < cooling <= 1.0):
-            raise ValueError(f"cooling must be in (0, 1], got {cooling!r}.")
+        check_number("spacing", spacing, 0, low_open=True)
+        check_int("n_ants", n_ants)
+        check_int("n_iterations", n_iterations)
+        check_number("time_budget", time_budget, 0, low_open=True)
+        check_number("alpha", alpha, 0)
+        check_number("beta", beta, 0)
+        check_number("evaporation", evaporation, 0, 1, low_open=True, high_open=True)
+        check_number("deposit", deposit, 0, low_open=True)
+        check_number("elite_fraction", elite_fraction, 0, 0.5, low_open=True)
+        check_number("chaos", chaos, 0)
+        check_number("temperature", temperature, 0)
+        check_number("cooling", cooling, 0, 1, low_open=True)
         if len(tau_bounds) != 2 or not 0 < tau_bounds[0] < tau_bounds[1]:
             raise ValueError(f"tau_bounds must be (tau_min, tau_max) with 0 < tau_min < tau_max, got {tau_bounds!r}.")
         if clearance is not None:
-            _check_positive("clearance", clearance, allow_zero=True)
+            check_number("clearance", clearance, 0)
         if max_moves is not None:
-            _check_positive("max_moves", max_moves, integer=True)
+            check_int("max_moves", max_moves)
         self.spacing, self.n_ants, self.n_iterations = float(spacing), n_ants, n_iterations
         self.time_budget, self.alpha, self.beta = float(time_budget), float(alpha), float(beta)
         self.evaporation, self.deposit, self.elite_fraction = float(evaporation), float(deposit), float(elite_fraction)
