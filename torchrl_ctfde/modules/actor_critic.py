@@ -21,43 +21,51 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.data import Bounded
-from torchrl.modules import MLP, MultiAgentMLP, TanhModule
+from torchrl.modules import MLP, MultiAgentMLP, TanhModule, ValueOperator
 
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 
-__all__ = ["AgentCentricJoint", "ConcatLastDim", "make_actor", "make_critic", "start_actor_at"]
+__all__ = ["AgentCentricMLP", "make_actor", "make_critic", "start_actor_at"]
 
 
-class ConcatLastDim(nn.Module):
-    """Concatenates its inputs along the last dim (a picklable stand-in for a lambda)."""
+class AgentCentricMLP(MultiAgentMLP):
+    """A shared-parameter :class:`~torchrl.modules.MultiAgentMLP` that gives each agent its own value of the joint input.
 
-    def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
-        return torch.cat(tensors, dim=-1)
-
-
-class AgentCentricJoint(nn.Module):
-    """``[*B, n, d]`` per-agent inputs to ``[*B, n, n d]`` joint inputs, each rolled to start at its agent.
-
-    Row ``i`` is ``(x^i, x^{i+1}, ..., x^{n-1}, x^0, ..., x^{i-1})``: every agent sees the whole
-    joint input, its own part first, so one shared network gives each agent its own value.
-    The other agents' parts of row ``i`` are detached: gradients reach agent ``i``'s input only
-    through its own value ``Q^i``, so the actor of a DDPG loss on these values follows MADDPG's
-    ``grad_{a^i} Q^i(z, a)`` (eq. 18), not the sum of every agent's value. The critic's own
+    Row ``i`` of the network's input is ``(x^i, x^{i+1}, ..., x^{n-1}, x^0, ..., x^{i-1})``, the
+    concatenated per-agent inputs rolled to start at agent ``i``: every agent sees the whole joint
+    input, its own part first, so one network gives each agent its own value. The other agents'
+    parts of row ``i`` are detached: gradients reach agent ``i``'s input only through its own
+    value ``Q^i``, so the actor of a DDPG loss on these values follows MADDPG's
+    ``grad_{a^i} Q^i(z, a)`` (eq. 18), not the sum of every agent's value. The network's own
     parameters get their gradients as usual.
+
+    Args:
+        n_agent_inputs: size of one agent's input (its observation and action).
+        n_agent_outputs, n_agents, **kwargs: as :class:`~torchrl.modules.MultiAgentMLP`.
 
     Examples:
         >>> import torch
-        >>> x = torch.arange(3.0).reshape(1, 3, 1)
-        >>> AgentCentricJoint()(x)[0].tolist()
+        >>> net = AgentCentricMLP(4, 1, 3, depth=1, num_cells=8)
+        >>> net(torch.randn(2, 3, 1), torch.randn(2, 3, 3)).shape
+        torch.Size([2, 3, 1])
+        >>> AgentCentricMLP.joint(torch.arange(3.0).reshape(1, 3, 1))[0].tolist()
         [[0.0, 1.0, 2.0], [1.0, 2.0, 0.0], [2.0, 0.0, 1.0]]
     """
 
-    def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
-        x = torch.cat(tensors, dim=-1)
+    def __init__(self, n_agent_inputs: int, n_agent_outputs: int, n_agents: int, **kwargs):
+        super().__init__(n_agent_inputs * n_agents, n_agent_outputs, n_agents, centralized=False, share_params=True,
+                         **kwargs)
+
+    @staticmethod
+    def joint(x: torch.Tensor) -> torch.Tensor:
+        """``[*B, n, d]`` per-agent inputs to ``[*B, n, n d]`` agent-centric joint inputs."""
         n = x.shape[-2]
         index = (torch.arange(n, device=x.device).unsqueeze(-1) + torch.arange(n, device=x.device)) % n
         others = x.detach()[..., index[:, 1:], :]  # [*B, n, n - 1, d]
         return torch.cat([x.unsqueeze(-2), others], -2).flatten(-2)
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return super().forward(self.joint(torch.cat(inputs, dim=-1)))
 
 
 def make_actor(
@@ -127,7 +135,7 @@ def make_critic(
     action_key=("agents", "action"),
     value_key=("agents", "state_action_value"),
     device: torch.device | str = "cpu",
-) -> TensorDictSequential:
+) -> ValueOperator:
     """Q-network ``Q^i(z, a)`` writing one value per agent.
 
     Args:
@@ -138,7 +146,7 @@ def make_critic(
         action_dim: per-agent action size.
         num_cells: hidden widths (the authors' centralised critic: 512-512).
         share_params: one critic for all agents (``True``: for the centralised critic, on the
-            agent-centric joint input of :class:`AgentCentricJoint`) or one per agent (``False``).
+            agent-centric joint input of :class:`AgentCentricMLP`) or one per agent (``False``).
         layer_norm: a ``LayerNorm`` after each hidden layer (steadier value regression at many
             updates per frame).
         observation_key, action_key, value_key: TensorDict keys.
@@ -152,26 +160,15 @@ def make_critic(
         >>> critic(actor(env.reset()))["agents", "state_action_value"].shape
         torch.Size([4, 6, 1])
     """
-    prefix = value_key[:-1] if isinstance(value_key, tuple) else ()
-    joint_key = prefix + ("observation_action",)
-    agent_centric = centralised and share_params
-    net = MultiAgentMLP(
-        n_agent_inputs=(observation_dim + action_dim) * (n_agents if agent_centric else 1),
-        n_agent_outputs=1,
-        n_agents=n_agents,
-        centralised=centralised and not agent_centric,
-        share_params=share_params,
-        depth=len(num_cells),
-        num_cells=list(num_cells),
-        activation_class=nn.ReLU,
-        device=device,
-        **({"norm_class": nn.LayerNorm, "norm_kwargs": {"normalized_shape": int(num_cells[-1])}} if layer_norm else {}),
-    )
-    return TensorDictSequential(
-        TensorDictModule(AgentCentricJoint() if agent_centric else ConcatLastDim(),
-                         in_keys=[observation_key, action_key], out_keys=[joint_key]),
-        TensorDictModule(net, in_keys=[joint_key], out_keys=[value_key]),
-    )
+    kwargs = dict(n_agent_outputs=1, n_agents=n_agents, depth=len(num_cells), num_cells=list(num_cells),
+                  activation_class=nn.ReLU, device=device)
+    if layer_norm:
+        kwargs.update(norm_class=nn.LayerNorm, norm_kwargs={"normalized_shape": int(num_cells[-1])})
+    if centralised and share_params:
+        net = AgentCentricMLP(observation_dim + action_dim, **kwargs)
+    else:
+        net = MultiAgentMLP(observation_dim + action_dim, centralized=centralised, share_params=share_params, **kwargs)
+    return ValueOperator(net, in_keys=[observation_key, action_key], out_keys=[value_key])
 
 
 @torch.no_grad()
