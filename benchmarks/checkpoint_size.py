@@ -47,8 +47,8 @@ def main(argv=None) -> int:
     register_configs()
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = OmegaConf.to_object(compose("ctfde_mpc"))
-    if max(args.frames) > cfg.algo.buffer_size:
-        p.error(f"--frames must be <= algo.buffer_size ({cfg.algo.buffer_size})")
+    if max(args.frames) > cfg.optim.buffer_size:
+        p.error(f"--frames must be <= optim.buffer_size ({cfg.optim.buffer_size})")
     torch.manual_seed(0)
     env = build_env(cfg.env, cfg.algo, seed=0)
     parts = build_components(cfg, env)
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
               f"{r['networks_optimisers_mb']:>12.1f} {r['ratio_to_content']:>13.2f} {r['write_s']:>8.2f} "
               f"{full_mb:>17.1f} {full_mb / r['checkpoint_mb']:>10.1f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"source_commit": source_commit(), "buffer_size": cfg.algo.buffer_size,
+    args.out.write_text(json.dumps({"source_commit": source_commit(), "buffer_size": cfg.optim.buffer_size,
                                     "full_capacity_mb": full_mb, "full_capacity_write_s": full_s, "rows": rows},
                                    indent=2))
     print(f"wrote {args.out}")

@@ -133,7 +133,7 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default=str(RESULTS / "learning"), help="where the runs live")
     parser.add_argument("--results", default=str(RESULTS), help="where learning.json and the figures go")
-    parser.add_argument("overrides", nargs="*", help="extra hydra overrides, e.g. algo.batch_size=256")
+    parser.add_argument("overrides", nargs="*", help="extra hydra overrides, e.g. optim.batch_size=256")
     args = parser.parse_args(argv)
     if args.frames < 1 or args.instances < 1:
         parser.error("--frames and --instances must be >= 1")

@@ -4,6 +4,5 @@ defaults:
   - env: default
   - algo: ctfde_mpc
   - collector: single
-  - logger: default
   - experiment: default
   - _self_

@@ -38,9 +38,9 @@ def test_every_consumer_builds_the_same_env_from_one_spec(tmp_path):
     from torchrl_ctfde.deploy import SwarmRuntime
 
     cfg = TrainConfig(env=EnvConfig(num_envs=2, max_steps=20), algo=variant_defaults("ctfde_mpc"))
-    cfg.algo.actor_cells = [16]
+    cfg.model.actor_cells = [16]
     train_env = build_env(cfg.env, cfg.algo, seed=0)
-    spec = policy_spec(cfg.env, cfg.algo)
+    spec = policy_spec(cfg.env, cfg.algo, cfg.model)
     config = actor_config(cfg, train_env)
     assert PolicySpec.from_config(config) == spec
     actor = spec.make_actor()
@@ -56,7 +56,7 @@ def test_every_consumer_builds_the_same_env_from_one_spec(tmp_path):
         assert _transform_settings(env) == reference
         assert env.observation_spec["agents", "observation"].shape[-1] == spec.observation_dim == 65
         assert env.base_env.mode == "ctfde" and env.base_env.n_observed_hazards == spec.n_observed_hazards
-    mf = runtime.mean_field
+    mf = runtime.mean_field[0]
     assert (mf.radius, mf.weighting, mf.normalize_count, mf.eps, mf.count_feature) == reference[:5]
     # the same observation from the same instance through the training env and the evaluation env
     from torchrl_ctfde.evaluation import reset_instances
@@ -99,6 +99,23 @@ def test_older_actor_configs_convert_on_load(tmp_path):
     torch.save({"actor": {}, "config": {"observation_dim": 65, "num_cells": [8], "mean_field": "yes"}}, tmp_path / "c.pt")
     with pytest.raises(ValueError, match="convert_actor_file"):
         load_actor_checkpoint(tmp_path / "c.pt")
+
+
+def test_make_policy_env_composes_the_extended_observation():
+    from torchrl.envs import CatTensors, check_env_specs
+
+    from torchrl_ctfde.transforms import MeanFieldTransform
+
+    spec = policy_spec(EnvConfig(), variant_defaults("ctfde"))  # the default U6 scenario
+    env = make_policy_env(spec, num_envs=2, seed=0)
+    check_env_specs(env)
+    mean_field, cat = env.transform
+    assert isinstance(mean_field, MeanFieldTransform) and isinstance(cat, CatTensors)
+    assert env.observation_spec["agents", "observation"].shape == (2, 6, 65)
+    assert env.observation_spec["agents", "mean_field_observation"].shape == (2, 6, 33)
+    td = env.rollout(3)["next"]
+    raw = env.base_env.observation_spec["agents", "observation"].shape[-1]
+    torch.testing.assert_close(td["agents", "observation"][..., raw:], td["agents", "mean_field_observation"])
 
 
 def test_make_policy_env_refuses_a_conflicting_mode():

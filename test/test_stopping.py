@@ -195,8 +195,8 @@ def test_sigterm_with_multi_collector_leaves_no_worker_running(tmp_path):
 def _filled_parts(frames: int, buffer_size: int = 200_000):
     torch.manual_seed(0)
     cfg = TrainConfig(env=EnvConfig(num_envs=4, max_steps=20, seed=0), algo=variant_defaults("ctfde_mpc"))
-    cfg.algo.actor_cells = cfg.algo.critic_cells = cfg.algo.world_model_cells = [32]
-    cfg.algo.buffer_size = buffer_size
+    cfg.model.actor_cells = cfg.model.critic_cells = cfg.model.world_model_cells = [32]
+    cfg.optim.buffer_size = buffer_size
     env = build_env(cfg.env, cfg.algo, seed=0)
     parts = build_components(cfg, env)
     with torch.no_grad():
@@ -229,9 +229,9 @@ def test_buffer_state_restores_the_same_sampled_batches(capacity):
 
 def test_load_buffer_state_refuses_more_frames_than_capacity():
     cfg, env, a, _ = _filled_parts(120)
-    cfg.algo.buffer_size = 40
+    cfg.optim.buffer_size = 40
     b = build_components(cfg, env)
-    with pytest.raises(ValueError, match="algo.buffer_size=40"):
+    with pytest.raises(ValueError, match="optim.buffer_size=40"):
         load_buffer_state_dict(b.buffer, buffer_state_dict(a.buffer))
 
 

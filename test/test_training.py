@@ -84,7 +84,7 @@ def test_resume_after_kill_continues_at_saved_iteration(tmp_path):
 
 def test_components_state_dict_round_trip_keeps_buffer_and_networks():
     cfg = TrainConfig(env=EnvConfig(num_envs=2, max_steps=20), algo=variant_defaults("ctfde_mpc"))
-    cfg.algo.actor_cells = cfg.algo.critic_cells = cfg.algo.world_model_cells = [16]
+    cfg.model.actor_cells = cfg.model.critic_cells = cfg.model.world_model_cells = [16]
     env = build_env(cfg.env, cfg.algo, seed=0)
     a = build_components(cfg, env)
     a.buffer.extend(env.rollout(10, a.policy).reshape(-1))
@@ -104,10 +104,10 @@ def _preactivation_after_update(penalty: float) -> tuple[float, float, dict]:
 
     torch.manual_seed(0)
     cfg = TrainConfig(env=EnvConfig(num_envs=2, max_steps=20), algo=variant_defaults("ctfde"))
-    cfg.algo.actor_cells = cfg.algo.critic_cells = [16]
-    cfg.algo.batch_size, cfg.algo.updates_per_iteration = 16, 40
-    cfg.algo.actor_lr, cfg.algo.critic_lr = 1e-2, 1e-9  # a frozen critic: only the penalty can move the actor off the corner
-    cfg.algo.preactivation_penalty = penalty
+    cfg.model.actor_cells = cfg.model.critic_cells = [16]
+    cfg.optim.batch_size, cfg.optim.updates_per_iteration = 16, 40
+    cfg.optim.actor_lr, cfg.optim.critic_lr = 1e-2, 1e-9  # a frozen critic: only the penalty can move the actor off the corner
+    cfg.optim.preactivation_penalty = penalty
     env = build_env(cfg.env, cfg.algo, seed=0)
     parts = build_components(cfg, env)
     with torch.no_grad():
@@ -146,11 +146,11 @@ def test_multi_process_collector_with_two_workers(tmp_path):
     "override,message",
     [
         ("algo.foo=1", "foo"),
-        ("algo.actor_lr=-0.001", "algo.actor_lr"),
+        ("optim.actor_lr=-0.001", "optim.actor_lr"),
         ("env.n_uavs=0", "n_uavs"),
         ("algo=qmix", "qmix"),
         ("algo.eps1=1.5", "algo.eps1"),
-        ("algo.preactivation_penalty=-1", "algo.preactivation_penalty"),
+        ("optim.preactivation_penalty=-1", "optim.preactivation_penalty"),
         ("collector.frames_per_batch=81", "collector.frames_per_batch"),
     ],
 )
@@ -225,9 +225,9 @@ def test_td3_option_twin_critics_and_policy_delay():
 
     torch.manual_seed(0)
     cfg = TrainConfig(env=EnvConfig(num_envs=2, max_steps=20), algo=variant_defaults("ctfde"))
-    cfg.algo.actor_cells = cfg.algo.critic_cells = [16]
-    cfg.algo.loss, cfg.algo.critic_layer_norm = "td3", True
-    cfg.algo.batch_size, cfg.algo.updates_per_iteration, cfg.algo.policy_delay = 16, 1, 2
+    cfg.model.actor_cells = cfg.model.critic_cells = [16]
+    cfg.algo.loss, cfg.model.critic_layer_norm = "td3", True
+    cfg.optim.batch_size, cfg.optim.updates_per_iteration, cfg.optim.policy_delay = 16, 1, 2
     env = build_env(cfg.env, cfg.algo, seed=0)
     parts = build_components(cfg, env)
     assert isinstance(parts.loss, TD3Loss)
@@ -238,7 +238,7 @@ def test_td3_option_twin_critics_and_policy_delay():
         parts.buffer.extend(env.rollout(10, parts.policy).reshape(-1))
 
     critic_before = [v.detach().clone() for v in twins.values()]
-    cfg.algo.updates_per_iteration, cfg.algo.policy_delay = 5, 2
+    cfg.optim.updates_per_iteration, cfg.optim.policy_delay = 5, 2
     logs = _update(cfg, parts)  # the actor steps at updates 0, 2 and 4, the critics at every one
     assert all(torch.isfinite(torch.tensor(v)) for v in logs.values())
     assert any(not torch.equal(a, b.detach()) for a, b in zip(critic_before, twins.values()))
@@ -254,7 +254,7 @@ def test_td3_option_twin_critics_and_policy_delay():
 
 
 def test_td3_with_model_based_targets_is_refused():
-    from torchrl_ctfde.config import AlgoConfig
+    import dataclasses
 
     with pytest.raises(ValueError, match="algo.loss"):
-        AlgoConfig(name="ctfde_mpc", model_based=True, loss="td3")
+        dataclasses.replace(variant_defaults("ctfde_mpc"), loss="td3")

@@ -1,24 +1,31 @@
 """Structured (dataclass) configs behind the hydra entry points, registered in hydra's ConfigStore.
 
-A wrong key or a wrongly typed value fails when hydra composes the config; a value outside its
-allowed range fails when the env is built from it (:func:`make_env`), before any work starts.
+The dataclasses are the schema and hold the defaults every run shares; the YAML files under
+``conf/`` hold only what a variant (``conf/algo/*.yaml``: the flags that make it) or an experiment
+(``conf/experiment/*.yaml``: budgets) sets, so each value has one home. A wrong key or a wrongly
+typed value fails when hydra composes the config, a value outside its range when the dataclass
+is built (``OmegaConf.to_object``, before any work starts), with a message naming the key
+(:mod:`torchrl_ctfde.validation`).
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import List, Optional
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 from torchrl_ctfde.envs import PointMassConfig, ScenarioConfig, UAVPathfindingEnv
+from torchrl_ctfde.validation import MODES, WEIGHTINGS, check_choice, check_int, check_number, require
 
 __all__ = [
     "AlgoConfig",
     "CheckpointConfig",
     "CollectorConfig",
     "EnvConfig",
+    "ExplorationConfig",
     "LoggerConfig",
+    "ModelConfig",
+    "OptimConfig",
     "RolloutConfig",
     "TrainConfig",
     "env_kwargs",
@@ -26,9 +33,7 @@ __all__ = [
     "register_configs",
 ]
 
-def _require(cond: bool, key: str, allowed: str, value) -> None:
-    if not cond:
-        raise ValueError(f"{key} must be {allowed}, got {value!r}.")
+_require = require
 
 
 @dataclass
@@ -62,26 +67,29 @@ class RolloutConfig:
 
 @dataclass
 class AlgoConfig:
-    """One training variant: CTPDE, CTFDE, CTFDE-MPC or Dec-DDPG, and its hyper-parameters.
+    """One training variant: CTPDE, CTFDE, CTFDE-MPC or Dec-DDPG (``conf/algo/*.yaml``), and its estimator.
 
-    ``name`` is a free label (each ``conf/algo/*.yaml`` sets its own: ``ctfde_uniform`` logs,
-    plots and saves as ``ctfde_uniform``); what the variant does is set by the flags below.
+    The flags that make a variant (``name``, ``env_mode``, ``mean_field``, ``critic``,
+    ``model_based``) have no default here: each ``conf/algo/<variant>.yaml`` sets them, and
+    :func:`~torchrl_ctfde.training.variant_defaults` reads them from there. ``name`` is a free
+    label (``ctfde_uniform`` logs, plots and saves as ``ctfde_uniform``).
 
-    ``env_mode`` sets the env's planning mode, ``mean_field`` the CTFDE extended observation,
-    ``critic`` MADDPG's centralised critic or Dec-DDPG's local one, ``model_based`` the world model
-    with the multi-step estimator (``horizon: null`` = the adaptive horizon of eq. 23).
-    Defaults follow the paper (``gamma = 0.99``, ``zeta = 0.99`` i.e. ``tau = 0.01``,
-    ``lr = 1e-3``, batch 128) and the authors' widths.
+    ``env_mode`` sets the env's planning mode, ``mean_field`` the CTFDE extended observation
+    (``weighting``, ``mean_field_radius``: default the scenario's ``d_nei``), ``critic`` MADDPG's
+    centralised critic or Dec-DDPG's local one, ``model_based`` the world model with the
+    multi-step estimator (``horizon: null`` = the adaptive horizon of eq. 23 with ``n_base``,
+    ``n_max``, ``eps1``, ``eps2``). ``gamma = 0.99`` and ``tau = 0.01`` (``zeta = 0.99``) are the
+    paper's.
     """
 
-    name: str = "ctfde_mpc"
-    env_mode: str = "ctfde"
-    mean_field: bool = True
+    name: str = MISSING
+    env_mode: str = MISSING
+    mean_field: bool = MISSING
+    critic: str = MISSING
+    model_based: bool = MISSING
     weighting: str = "inverse_distance"
-    mean_field_radius: Optional[float] = None  # None: the env's d_nei (the UAVs one talks to)
-    critic: str = "centralised"
-    model_based: bool = True
-    horizon: Optional[int] = None  # None: adaptive, eq. (23)
+    mean_field_radius: Optional[float] = None
+    horizon: Optional[int] = None
     # TD(0) targets until the world model has seen this many frames of training (0: none, the
     # paper: with F on the scale of eq. (21) an untrained model's error gives N = 1, i.e. TD(0),
     # and N grows as the model learns)
@@ -92,83 +100,110 @@ class AlgoConfig:
     eps2: float = 0.66
     gamma: float = 0.99
     tau: float = 0.01
-    # the paper's 1e-3 saturates the actor's tanh within ~100 updates; 1e-4 still drifts the actor
-    # to a corner of the box within 16k frames (benchmarks/README, learning experiments)
-    actor_lr: float = 3e-5
-    critic_lr: float = 1e-3
-    world_model_lr: float = 1e-3
-    actor_cells: List[int] = field(default_factory=lambda: [256, 256])
-    critic_cells: List[int] = field(default_factory=lambda: [512, 512])
-    critic_layer_norm: bool = False
-    world_model_cells: List[int] = field(default_factory=lambda: [512, 512])
-    batch_size: int = 128
-    updates_per_iteration: int = 16
-    buffer_size: int = 200_000
-    # Gaussian exploration in action units (box width 2.9): 1.0 projects a third of the noisy actions
-    # onto the box's faces; 0.2 explores around the policy
-    noise_sigma_init: float = 0.2
-    noise_sigma_end: float = 0.05
-    noise_anneal_frames: int = 40_000
-    max_grad_norm: float = 10.0
-    # L2 penalty on the actor's pre-tanh output, added to the actor loss: a saturated tanh has no
-    # gradient, so without it a DDPG actor that reaches a corner of the action box stays there
-    preactivation_penalty: float = 0.0
-    # where the untrained actor starts: "mid" (the action-box mid-point, the fixed IFDS) or
-    # "tuned" (the best constant of a grid search on tune_instances training-side instances,
-    # TunedIFDSPolicy, run at the start of training and counted in its wall time)
-    actor_init: str = "mid"
     # "ddpg" (the paper, TorchRL's DDPGLoss) or "td3" (TorchRL's TD3Loss: twin critics, target-policy
     # smoothing with target_noise clipped at target_noise_clip; TD(0) variants only)
     loss: str = "ddpg"
     target_noise: float = 0.2
     target_noise_clip: float = 0.5
-    # the actor is updated every policy_delay critic updates
+
+    def __post_init__(self):
+        require(isinstance(self.name, str) and bool(self.name) and self.name != MISSING, "algo.name",
+                "a non-empty label", self.name)
+        check_choice("algo.env_mode", self.env_mode, MODES)
+        check_choice("algo.weighting", self.weighting, WEIGHTINGS)
+        check_choice("algo.critic", self.critic, ("centralised", "local"))
+        require(self.mean_field_radius is None or self.mean_field_radius > 0, "algo.mean_field_radius",
+                "> 0 or null", self.mean_field_radius)
+        require(self.horizon is None or self.horizon >= 1, "algo.horizon", ">= 1 or null (adaptive)", self.horizon)
+        check_int("algo.n_max", self.n_max)
+        check_number("algo.n_base", self.n_base, 1)
+        check_number("algo.eps1", self.eps1, 0, 1)
+        check_number("algo.eps2", self.eps2, 0)
+        check_number("algo.gamma", self.gamma, 0, 1, low_open=True)
+        check_number("algo.tau", self.tau, 0, 1, low_open=True)
+        check_int("algo.model_warmup_frames", self.model_warmup_frames, 0)
+        check_choice("algo.loss", self.loss, ("ddpg", "td3"))
+        require(not (self.loss == "td3" and self.model_based), "algo.loss",
+                "'ddpg' for the model-based variant (its multi-step targets plug into DDPGLoss)", self.loss)
+        check_number("algo.target_noise", self.target_noise, 0)
+        check_number("algo.target_noise_clip", self.target_noise_clip, 0)
+
+
+@dataclass
+class OptimConfig:
+    """Optimisers, replay and the update schedule of a training run.
+
+    The paper's ``lr = 1e-3`` saturates the actor's ``tanh`` within about 100 updates and 1e-4 still
+    drifts it to a corner of the action box within 16k frames (benchmarks/README, learning
+    experiments), hence ``actor_lr = 3e-5``. ``policy_delay``: the actor moves every that many
+    critic updates; ``actor_delay_frames``: only the critic learns until then (without, the first
+    critic's gradient drives the actor to a corner). ``preactivation_penalty``: an L2 penalty on
+    the actor's pre-``tanh`` output added to its loss (a saturated ``tanh`` has no gradient).
+    """
+
+    actor_lr: float = 3e-5
+    critic_lr: float = 1e-3
+    world_model_lr: float = 1e-3
+    batch_size: int = 128
+    updates_per_iteration: int = 16
+    buffer_size: int = 200_000
+    max_grad_norm: float = 10.0
     policy_delay: int = 1
-    # only the critic learns during the first actor_delay_frames frames: the actor follows its
-    # gradient once it has seen data (without, the first critic's gradient drives the actor to a corner)
     actor_delay_frames: int = 16_000
+    preactivation_penalty: float = 0.0
+
+    def __post_init__(self):
+        for key in ("actor_lr", "critic_lr", "world_model_lr", "max_grad_norm"):
+            check_number(f"optim.{key}", getattr(self, key), 0, low_open=True)
+        for key in ("batch_size", "updates_per_iteration", "buffer_size", "policy_delay"):
+            check_int(f"optim.{key}", getattr(self, key))
+        check_int("optim.actor_delay_frames", self.actor_delay_frames, 0)
+        check_number("optim.preactivation_penalty", self.preactivation_penalty, 0)
+
+
+@dataclass
+class ModelConfig:
+    """Network widths (the authors': actor 256-256, critic and world model 512-512) and the actor's start.
+
+    ``actor_init``: ``"mid"`` (the action-box mid-point, the fixed IFDS) or ``"tuned"`` (the best
+    constant of a ``tune_points``-per-component grid search on ``tune_instances`` training-side
+    instances, :class:`~torchrl_ctfde.planners.TunedIFDSPolicy`, run at the start of training and
+    counted in its wall time). ``critic_layer_norm``: a ``LayerNorm`` after each hidden layer.
+    """
+
+    actor_cells: List[int] = field(default_factory=lambda: [256, 256])
+    critic_cells: List[int] = field(default_factory=lambda: [512, 512])
+    critic_layer_norm: bool = False
+    world_model_cells: List[int] = field(default_factory=lambda: [512, 512])
+    actor_init: str = "mid"
     tune_instances: int = 8
     tune_points: int = 5
 
     def __post_init__(self):
-        _require(isinstance(self.name, str) and bool(self.name), "algo.name", "a non-empty label", self.name)
-        _require(self.env_mode in ("ctpde", "ctfde"), "algo.env_mode", "'ctpde' or 'ctfde'", self.env_mode)
-        _require(self.weighting in ("inverse_distance", "uniform"), "algo.weighting",
-                 "'inverse_distance' or 'uniform'", self.weighting)
-        _require(self.critic in ("centralised", "local"), "algo.critic", "'centralised' or 'local'", self.critic)
-        _require(self.mean_field_radius is None or self.mean_field_radius > 0, "algo.mean_field_radius",
-                 "> 0 or null", self.mean_field_radius)
-        _require(self.horizon is None or self.horizon >= 1, "algo.horizon", ">= 1 or null (adaptive)", self.horizon)
-        _require(self.n_max >= 1, "algo.n_max", ">= 1", self.n_max)
-        _require(self.n_base >= 1, "algo.n_base", ">= 1", self.n_base)
-        _require(0 <= self.eps1 <= 1, "algo.eps1", "in [0, 1]", self.eps1)
-        _require(self.eps2 >= 0, "algo.eps2", ">= 0", self.eps2)
-        _require(0 < self.gamma <= 1, "algo.gamma", "in (0, 1]", self.gamma)
-        _require(0 < self.tau <= 1, "algo.tau", "in (0, 1]", self.tau)
-        for key in ("actor_lr", "critic_lr", "world_model_lr"):
-            v = getattr(self, key)
-            _require(math.isfinite(v) and v > 0, f"algo.{key}", "> 0", v)
         for key in ("actor_cells", "critic_cells", "world_model_cells"):
             v = list(getattr(self, key))
-            _require(len(v) >= 1 and all(c >= 1 for c in v), f"algo.{key}", "a non-empty list of widths >= 1", v)
-        _require(self.model_warmup_frames >= 0, "algo.model_warmup_frames", ">= 0", self.model_warmup_frames)
-        for key in ("batch_size", "updates_per_iteration", "buffer_size", "noise_anneal_frames"):
-            _require(getattr(self, key) >= 1, f"algo.{key}", ">= 1", getattr(self, key))
-        _require(self.noise_sigma_init >= self.noise_sigma_end >= 0, "algo.noise_sigma_end",
-                 f"in [0, noise_sigma_init={self.noise_sigma_init}]", self.noise_sigma_end)
-        _require(self.max_grad_norm > 0, "algo.max_grad_norm", "> 0", self.max_grad_norm)
-        _require(self.actor_init in ("mid", "tuned"), "algo.actor_init", "'mid' or 'tuned'", self.actor_init)
-        _require(self.loss in ("ddpg", "td3"), "algo.loss", "'ddpg' or 'td3'", self.loss)
-        _require(not (self.loss == "td3" and self.model_based), "algo.loss",
-                 "'ddpg' for the model-based variant (its multi-step targets plug into DDPGLoss)", self.loss)
-        _require(self.target_noise >= 0 and self.target_noise_clip >= 0, "algo.target_noise",
-                 ">= 0 (and target_noise_clip >= 0)", (self.target_noise, self.target_noise_clip))
-        _require(self.policy_delay >= 1, "algo.policy_delay", ">= 1", self.policy_delay)
-        _require(self.actor_delay_frames >= 0, "algo.actor_delay_frames", ">= 0", self.actor_delay_frames)
-        _require(self.tune_instances >= 1, "algo.tune_instances", ">= 1", self.tune_instances)
-        _require(self.tune_points >= 2, "algo.tune_points", ">= 2", self.tune_points)
-        _require(math.isfinite(self.preactivation_penalty) and self.preactivation_penalty >= 0,
-                 "algo.preactivation_penalty", ">= 0", self.preactivation_penalty)
+            require(len(v) >= 1 and all(c >= 1 for c in v), f"model.{key}", "a non-empty list of widths >= 1", v)
+        check_choice("model.actor_init", self.actor_init, ("mid", "tuned"))
+        check_int("model.tune_instances", self.tune_instances)
+        check_int("model.tune_points", self.tune_points, 2)
+
+
+@dataclass
+class ExplorationConfig:
+    """Gaussian exploration noise in action units (box width 2.9), annealed linearly over ``anneal_frames``.
+
+    ``sigma_init = 1.0`` projects a third of the noisy actions onto the box's faces; 0.2 explores
+    around the policy.
+    """
+
+    sigma_init: float = 0.2
+    sigma_end: float = 0.05
+    anneal_frames: int = 40_000
+
+    def __post_init__(self):
+        check_number("exploration.sigma_init", self.sigma_init, 0)
+        check_number("exploration.sigma_end", self.sigma_end, 0, self.sigma_init)
+        check_int("exploration.anneal_frames", self.anneal_frames)
 
 
 @dataclass
@@ -234,7 +269,10 @@ class TrainConfig:
     """``examples/ctfde_mpc.py``: train (and evaluate) one variant, for one or several seeds."""
 
     env: EnvConfig = field(default_factory=lambda: EnvConfig(num_envs=16))
-    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    algo: AlgoConfig = MISSING  # a variant: conf/algo/<name>.yaml, or variant_defaults(name)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
     collector: CollectorConfig = field(default_factory=CollectorConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
@@ -261,6 +299,8 @@ class TrainConfig:
 def make_env(cfg: EnvConfig | DictConfig, **overrides) -> UAVPathfindingEnv:
     """Builds :class:`UAVPathfindingEnv` from an :class:`EnvConfig` (or its hydra node).
 
+        require(isinstance(self.algo, AlgoConfig), "algo", "a variant (algo=<name>, or variant_defaults(name))",
+                self.algo)
     Examples:
         >>> from torchrl_ctfde.config import EnvConfig, make_env
         >>> env = make_env(EnvConfig(num_envs=2, n_uavs=4, n_targets=2))

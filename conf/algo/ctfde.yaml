@@ -2,6 +2,5 @@
 name: ctfde
 env_mode: ctfde
 mean_field: true
-weighting: inverse_distance
 critic: centralised
 model_based: false

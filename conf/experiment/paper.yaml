@@ -7,10 +7,10 @@ collector:
   frames_per_batch: 5000
   total_frames: 1500000
   init_random_frames: 10000
-algo:
-  batch_size: 128
+optim:
   updates_per_iteration: 50
-  noise_anneal_frames: 1000000
+exploration:
+  anneal_frames: 1000000
 logger:
   eval_every: 10
   eval_instances: 100

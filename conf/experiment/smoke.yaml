@@ -8,15 +8,18 @@ collector:
   total_frames: 480
   init_random_frames: 80
 algo:
+  model_warmup_frames: 240
+optim:
   batch_size: 32
   updates_per_iteration: 2
   buffer_size: 10000
+  actor_delay_frames: 160
+model:
   actor_cells: [32, 32]
   critic_cells: [32, 32]
   world_model_cells: [32, 32]
-  noise_anneal_frames: 400
-  model_warmup_frames: 240
-  actor_delay_frames: 160
+exploration:
+  anneal_frames: 400
 logger:
   eval_every: 2
   eval_instances: 2

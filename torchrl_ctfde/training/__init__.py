@@ -1,6 +1,6 @@
 """Training: builders of the CTPDE / CTFDE / CTFDE-MPC / Dec-DDPG variants and the training loop."""
 from torchrl_ctfde.training.builders import (
-    VARIANTS,
+    CONF_DIR,
     Components,
     build_collector,
     build_components,
@@ -14,7 +14,7 @@ __all__ = [
     "ACTOR_FILE",
     "CHECKPOINT",
     "Components",
-    "VARIANTS",
+    "CONF_DIR",
     "build_collector",
     "build_components",
     "build_env",

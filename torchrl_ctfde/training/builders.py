@@ -19,6 +19,7 @@ import multiprocessing
 import signal
 import threading
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Optional
 
 import torch
@@ -30,7 +31,9 @@ from torchrl.envs import RewardSum
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import DDPGLoss, SoftUpdate, TD3Loss, ValueEstimators
 
-from torchrl_ctfde.config import AlgoConfig, CollectorConfig, EnvConfig, TrainConfig, env_kwargs
+from omegaconf import OmegaConf
+
+from torchrl_ctfde.config import AlgoConfig, CollectorConfig, EnvConfig, ModelConfig, TrainConfig, env_kwargs, register_configs
 from torchrl_ctfde.envs.make import MEAN_FIELD_COUNT_SCALE
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 from torchrl_ctfde.modules import ObservationRewardModel, make_actor, make_critic
@@ -43,7 +46,7 @@ from torchrl_ctfde.objectives import (
 from torchrl_ctfde.policy_spec import MeanFieldSpec, PolicySpec, make_policy_env, observation_dim
 
 __all__ = [
-    "VARIANTS",
+    "CONF_DIR",
     "Components",
     "build_env",
     "build_components",
@@ -55,13 +58,8 @@ __all__ = [
     "variant_defaults",
 ]
 
-#: Per-variant settings of :class:`~torchrl_ctfde.config.AlgoConfig` (``conf/algo/*.yaml`` holds the same).
-VARIANTS = {
-    "ctpde": dict(env_mode="ctpde", mean_field=False, critic="centralised", model_based=False),
-    "ctfde": dict(env_mode="ctfde", mean_field=True, critic="centralised", model_based=False),
-    "ctfde_mpc": dict(env_mode="ctfde", mean_field=True, critic="centralised", model_based=True),
-    "dec_ddpg": dict(env_mode="ctfde", mean_field=False, critic="local", model_based=False),
-}
+#: Where the hydra configs live: ``algo/<variant>.yaml`` defines each variant.
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 
 _AGENT_KEYS = dict(
     state_action_value=("agents", "state_action_value"),
@@ -72,20 +70,39 @@ _AGENT_KEYS = dict(
 
 
 def variant_defaults(name: str) -> AlgoConfig:
-    """The :class:`AlgoConfig` of a named variant with the paper's hyper-parameters.
+    """The :class:`AlgoConfig` of a variant, read from its ``conf/algo/<name>.yaml`` (the one definition).
+
+    Only the ``algo`` node is returned: a variant file that also sets other keys
+    (``ctpde_interrupted``: ``env.planner_dropout``) sets those through hydra only.
 
     Examples:
         >>> from torchrl_ctfde.training import variant_defaults
         >>> cfg = variant_defaults("dec_ddpg")
         >>> cfg.critic, cfg.mean_field, cfg.model_based
         ('local', False, False)
+        >>> variant_defaults("ctfde_uniform").name, variant_defaults("ctfde_uniform").weighting
+        ('ctfde_uniform', 'uniform')
     """
-    if name not in VARIANTS:
-        raise ValueError(f"algo.name must be one of {tuple(VARIANTS)}, got {name!r}.")
-    return AlgoConfig(name=name, **VARIANTS[name])
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    variants = sorted(p.stem for p in (CONF_DIR / "algo").glob("*.yaml"))
+    if name not in variants:
+        raise ValueError(f"algo must be one of {tuple(variants)}, got {name!r}.")
+    register_configs()
+    hydra_state = GlobalHydra.instance()
+    outer = hydra_state.hydra if hydra_state.is_initialized() else None  # inside a hydra app: restored after
+    hydra_state.clear()
+    try:
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            cfg = compose(config_name="ctfde_mpc", overrides=[f"algo={name}"])
+    finally:
+        if outer is not None:
+            hydra_state.initialize(outer)
+    return OmegaConf.to_object(cfg.algo)
 
 
-def policy_spec(env_cfg: EnvConfig, algo: AlgoConfig) -> PolicySpec:
+def policy_spec(env_cfg: EnvConfig, algo: AlgoConfig, model: Optional[ModelConfig] = None) -> PolicySpec:
     """The :class:`~torchrl_ctfde.policy_spec.PolicySpec` of the actor a variant trains (written into its files).
 
     The observation has ``k_max`` hazard slots; with ``algo.mean_field`` it is the CTFDE extended
@@ -104,7 +121,7 @@ def policy_spec(env_cfg: EnvConfig, algo: AlgoConfig) -> PolicySpec:
         radius = algo.mean_field_radius if algo.mean_field_radius is not None else env_cfg.scenario.d_nei
         mean_field = MeanFieldSpec(radius=float(radius), weighting=algo.weighting, normalize_count=MEAN_FIELD_COUNT_SCALE)
     return PolicySpec(
-        observation_dim=observation_dim(k, mean_field), num_cells=tuple(algo.actor_cells), mode=algo.env_mode,
+        observation_dim=observation_dim(k, mean_field), num_cells=tuple((model or ModelConfig()).actor_cells), mode=algo.env_mode,
         mean_field=mean_field, scenario=env_cfg.scenario, n_observed_hazards=k, name=algo.name,
     )
 
@@ -185,7 +202,7 @@ def load_buffer_state_dict(buffer: TensorDictReplayBuffer, state: dict) -> None:
     if filled is not None and filled.shape[0]:
         if filled.shape[0] > buffer.storage.max_size:
             raise ValueError(
-                f"the saved buffer holds {filled.shape[0]} frames, more than algo.buffer_size={buffer.storage.max_size}."
+                f"the saved buffer holds {filled.shape[0]} frames, more than optim.buffer_size={buffer.storage.max_size}."
             )
         buffer.extend(filled)
     buffer._writer.load_state_dict(state["_writer"])
@@ -246,36 +263,36 @@ def build_components(cfg: TrainConfig, env) -> Components:
         >>> from torchrl_ctfde.config import TrainConfig, EnvConfig
         >>> from torchrl_ctfde.training import build_components, build_env, variant_defaults
         >>> cfg = TrainConfig(env=EnvConfig(num_envs=2), algo=variant_defaults("ctfde_mpc"))
-        >>> cfg.algo.actor_cells = cfg.algo.critic_cells = cfg.algo.world_model_cells = [32]
+        >>> cfg.model.actor_cells = cfg.model.critic_cells = cfg.model.world_model_cells = [32]
         >>> env = build_env(cfg.env, cfg.algo)
         >>> parts = build_components(cfg, env)
         >>> parts.use_model_targets()  # after algo.model_warmup_frames of training
         >>> type(parts.loss).__name__, type(parts.loss.value_estimator).__name__
         ('MultiStepDDPGLoss', 'MultiStepModelValueEstimator')
     """
-    algo = cfg.algo
+    algo, model, optim = cfg.algo, cfg.model, cfg.optim
     obs_dim = env.observation_spec["agents", "observation"].shape[-1]
     n_agents = env.base_env.n_uavs
     action_spec = env.full_action_spec["agents", "action"]
-    actor = make_actor(obs_dim, num_cells=algo.actor_cells)
+    actor = make_actor(obs_dim, num_cells=model.actor_cells)
     # the unbatched spec, so the same exploring policy serves envs of any batch size (workers)
     exploration = AdditiveGaussianModule(
         spec=env.full_action_spec_unbatched["agents", "action"],
-        sigma_init=float(algo.noise_sigma_init),
-        sigma_end=float(algo.noise_sigma_end),
-        annealing_num_steps=int(algo.noise_anneal_frames),
+        sigma_init=float(cfg.exploration.sigma_init),
+        sigma_end=float(cfg.exploration.sigma_end),
+        annealing_num_steps=int(cfg.exploration.anneal_frames),
         action_key=("agents", "action"),
     )
     policy = TensorDictSequential(actor, exploration)
     critic = make_critic(
-        obs_dim, n_agents, centralised=algo.critic == "centralised", num_cells=algo.critic_cells,
-        layer_norm=algo.critic_layer_norm,
+        obs_dim, n_agents, centralised=algo.critic == "centralised", num_cells=model.critic_cells,
+        layer_norm=model.critic_layer_norm,
     )
     world_model = world_model_loss = world_model_optim = model_estimator = None
     if algo.model_based:
-        world_model = ObservationRewardModel(n_agents, obs_dim, action_spec.shape[-1], num_cells=tuple(algo.world_model_cells))
+        world_model = ObservationRewardModel(n_agents, obs_dim, action_spec.shape[-1], num_cells=tuple(model.world_model_cells))
         world_model_loss = ObservationRewardModelLoss(world_model, eps1=algo.eps1)
-        world_model_optim = torch.optim.Adam(world_model.parameters(), lr=algo.world_model_lr)
+        world_model_optim = torch.optim.Adam(world_model.parameters(), lr=optim.world_model_lr)
         loss = MultiStepDDPGLoss(actor_network=actor, value_network=critic, delay_value=True, delay_actor=False)
         loss.set_keys(**_AGENT_KEYS)
         horizon = (
@@ -303,28 +320,15 @@ def build_components(cfg: TrainConfig, env) -> Components:
         loss.make_value_estimator(ValueEstimators.TD0, gamma=algo.gamma)
     target_updater = SoftUpdate(loss, tau=algo.tau)
     critic_params = loss.qvalue_network_params if isinstance(loss, TD3Loss) else loss.value_network_params
-    actor_optim = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=algo.actor_lr)
-    critic_optim = torch.optim.Adam(critic_params.flatten_keys().values(), lr=algo.critic_lr)
+    actor_optim = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=optim.actor_lr)
+    critic_optim = torch.optim.Adam(critic_params.flatten_keys().values(), lr=optim.critic_lr)
     buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(algo.buffer_size),
+        storage=LazyTensorStorage(optim.buffer_size),
         sampler=RandomSampler(),
-        batch_size=algo.batch_size,
+        batch_size=optim.batch_size,
     )
-    return Components(
-        actor=actor,
-        exploration=exploration,
-        policy=policy,
-        critic=critic,
-        loss=loss,
-        target_updater=target_updater,
-        actor_optim=actor_optim,
-        critic_optim=critic_optim,
-        buffer=buffer,
-        world_model=world_model,
-        world_model_loss=world_model_loss,
-        world_model_optim=world_model_optim,
-        model_estimator=model_estimator,
-    )
+    return Components(actor, exploration, policy, critic, loss, target_updater, actor_optim, critic_optim, buffer,
+                      world_model, world_model_loss, world_model_optim, model_estimator)
 
 
 def _env_factory(env_cfg: EnvConfig, algo: AlgoConfig, seed: int):

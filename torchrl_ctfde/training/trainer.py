@@ -159,7 +159,7 @@ def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
         baseline = evaluate_policy(eval_env, FixedIFDSPolicy(), cfg.logger.eval_seed)
         for k in ("return", "success", "collisions"):
             log(f"eval/fixed_ifds_{k}", baseline[k], step=0)
-        if cfg.algo.actor_init == "tuned":
+        if cfg.model.actor_init == "tuned":
             tuned = tune_start(cfg, seed)
             start_actor_at(parts.actor, tuned.action.tolist())
             tuned.save(run_dir / TUNED_FILE)
@@ -228,7 +228,7 @@ def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
                 if frames > col.init_random_frames and stopping.requested() is None:
                     if frames >= cfg.algo.model_warmup_frames:
                         parts.use_model_targets()
-                    stats.update(_update(cfg, parts, train_actor=frames > cfg.algo.actor_delay_frames,
+                    stats.update(_update(cfg, parts, train_actor=frames > cfg.optim.actor_delay_frames,
                                          should_stop=stopping.requested))
                     parts.exploration.step(batch.numel())
                     if col.kind == "multi":
@@ -311,10 +311,10 @@ def _evaluate_file(path: Path, eval_env, seed: int) -> Dict[str, float]:
 
 
 def tune_start(cfg: TrainConfig, seed: int):
-    """The tuned constant of ``algo.actor_init="tuned"``: a grid search on training-side instances.
+    """The tuned constant of ``model.actor_init="tuned"``: a grid search on training-side instances.
 
-    ``algo.tune_instances`` instances from seed ``TUNE_SEED_BASE + 1000 seed`` on (never the
-    evaluation instances), ``algo.tune_points`` per action component, in the training env's
+    ``model.tune_instances`` instances from seed ``TUNE_SEED_BASE + 1000 seed`` on (never the
+    evaluation instances), ``model.tune_points`` per action component, in the training env's
     scenario and planning mode.
     """
     from torchrl_ctfde.planners import TunedIFDSPolicy
@@ -322,8 +322,8 @@ def tune_start(cfg: TrainConfig, seed: int):
     env = cfg.env
     first = TUNE_SEED_BASE + 1000 * seed
     return TunedIFDSPolicy.tune(
-        range(first, first + cfg.algo.tune_instances), n_uavs=env.n_uavs, change_interval=env.change_interval,
-        n_targets=env.n_targets, mode=cfg.algo.env_mode, points=cfg.algo.tune_points, max_steps=env.max_steps,
+        range(first, first + cfg.model.tune_instances), n_uavs=env.n_uavs, change_interval=env.change_interval,
+        n_targets=env.n_targets, mode=cfg.algo.env_mode, points=cfg.model.tune_points, max_steps=env.max_steps,
         n_hazards=env.n_hazards, scenario=env.scenario, device=env.device, progress=False,
     )
 
@@ -331,38 +331,38 @@ def tune_start(cfg: TrainConfig, seed: int):
 def _update(cfg: TrainConfig, parts, train_actor: bool = True, should_stop=None) -> Dict[str, float]:
     """``updates_per_iteration`` gradient steps; returns the mean of the logged losses.
 
-    With ``train_actor=False`` (the first ``algo.actor_delay_frames`` frames) only the critic (and
+    With ``train_actor=False`` (the first ``optim.actor_delay_frames`` frames) only the critic (and
     the world model) learn: the actor follows the critic's gradient once that has seen some data.
     ``should_stop`` (a callable) is polled after each gradient step; when it returns something
     other than ``None`` the remaining steps are skipped (a signal's safe point).
     """
-    algo = cfg.algo
+    opt = cfg.optim
     logs: Dict[str, List[float]] = {}
-    for step in range(algo.updates_per_iteration):
+    for step in range(opt.updates_per_iteration):
         sample = parts.buffer.sample()
-        actor_step = train_actor and step % algo.policy_delay == 0
+        actor_step = train_actor and step % opt.policy_delay == 0
         # the critic's targets (and F, hence N) come from the world model before it has learned
         # from this batch: F measures the model on data it has not been fitted to
         out = parts.loss(sample)
         loss_actor = out["loss_actor"]
         loss_value = out["loss_value"] if "loss_value" in out.keys() else out["loss_qvalue"]  # DDPG / TD3
-        if algo.preactivation_penalty > 0:
+        if opt.preactivation_penalty > 0:
             head = parts.actor[0]  # the MLP before the TanhModule
             pre = head(sample.select(*head.in_keys)).get(head.out_keys[0])
             square = pre.pow(2).mean()
-            loss_actor = loss_actor + algo.preactivation_penalty * square
+            loss_actor = loss_actor + opt.preactivation_penalty * square
             logs.setdefault("loss/actor_preactivation_sq", []).append(square.item())
         (loss_actor + loss_value if actor_step else loss_value).backward()
         for optim in (parts.actor_optim, parts.critic_optim) if actor_step else (parts.critic_optim,):
             params = [p for g in optim.param_groups for p in g["params"]]
-            torch.nn.utils.clip_grad_norm_(params, algo.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(params, opt.max_grad_norm)
             optim.step()
             optim.zero_grad(set_to_none=True)
         parts.target_updater.step()
         if parts.world_model is not None:
             wm = parts.world_model_loss(sample)
             (wm["loss_observation"] + wm["loss_reward"]).backward()
-            torch.nn.utils.clip_grad_norm_(parts.world_model.parameters(), algo.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(parts.world_model.parameters(), opt.max_grad_norm)
             parts.world_model_optim.step()
             parts.world_model_optim.zero_grad(set_to_none=True)
             logs.setdefault("loss/world_model_observation", []).append(wm["loss_observation"].item())
@@ -385,7 +385,7 @@ def actor_config(cfg: TrainConfig, env) -> dict:
     :func:`torchrl_ctfde.deploy.export_policy` read (:meth:`PolicySpec.to_config`); ``env`` is
     the training env, checked to read what the spec says.
     """
-    spec = policy_spec(cfg.env, cfg.algo)
+    spec = policy_spec(cfg.env, cfg.algo, cfg.model)
     width = int(env.observation_spec["agents", "observation"].shape[-1])
     if width != spec.observation_dim:
         raise RuntimeError(f"the training env's observation is {width} wide, its policy spec says {spec.observation_dim}.")
