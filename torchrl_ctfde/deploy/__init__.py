@@ -8,7 +8,8 @@ from torchrl_ctfde.deploy.export import (
     make_checkpoint,
     policy_config,
 )
-from torchrl_ctfde.deploy.runtime import Decision, SwarmRuntime, UAVRuntime, compile_decision
+from torchrl_ctfde.deploy.runtime import Decision, SwarmRuntime, UAVRuntime
+from torchrl_ctfde.deploy.aot import compile_decision, load_decision
 
 __all__ = [
     "FORMAT_VERSION",
@@ -19,6 +20,7 @@ __all__ = [
     "build_actor",
     "compile_decision",
     "export_policy",
+    "load_decision",
     "load_exported_policy",
     "make_checkpoint",
     "policy_config",

@@ -29,7 +29,7 @@ from torchrl_ctfde.envs.observation import scenario_observation
 from torchrl_ctfde.envs.planning import swarm_ifds_command
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 
-__all__ = ["Decision", "SwarmRuntime", "UAVRuntime", "compile_decision"]
+__all__ = ["Decision", "SwarmRuntime", "UAVRuntime"]
 
 _OBS, _POS, _MF = ("agents", "observation"), ("agents", "position"), ("agents", "mean_field_observation")
 
@@ -49,6 +49,19 @@ def _as_tensor(name: str, x, shape_tail: tuple, dtype=torch.float32) -> torch.Te
     if tuple(x.shape[x.dim() - len(shape_tail):]) != shape_tail or x.dim() < len(shape_tail):
         raise ValueError(f"{name} must have shape [..., {', '.join(map(str, shape_tail))}], got {tuple(x.shape)}.")
     return x
+
+
+def _vectors(**named) -> list[torch.Tensor]:
+    """Each argument as a float32 ``[..., 3]`` tensor, in order (a ValueError names a misshapen one)."""
+    return [_as_tensor(name, x, (3,)) for name, x in named.items()]
+
+
+def _hazards(position, mask, lead: tuple = ()) -> tuple[torch.Tensor, torch.Tensor]:
+    """Hazard centres ``[*lead, K, 3]`` and slots in use ``[*lead, K]`` (defaults: none; all in use)."""
+    position = _as_tensor("hazard_position", torch.zeros(*lead, 0, 3) if position is None else position, (3,))
+    if mask is None:
+        return position, torch.ones(position.shape[:-1], dtype=torch.bool)
+    return position, torch.as_tensor(mask, dtype=torch.bool)
 
 
 def _check_finite(**tensors: torch.Tensor) -> None:
@@ -72,9 +85,9 @@ class SwarmRuntime:
             ``torch.compile`` with dynamic shapes (inductor fuses it into a few kernels, several
             times faster on CPU), compiled on the first call or by :meth:`warmup` (tens of seconds;
             call it before flying). Results agree with the eager ones to float32 rounding.
-        decision: a file of :func:`compile_decision`, the whole decision compiled ahead of time
-            (fastest; used for swarms of 2 or more UAVs among hazards of the trained radius, the
-            eager path serves the rest).
+        decision: a file of :func:`~torchrl_ctfde.deploy.compile_decision`, the whole decision
+            compiled ahead of time (fastest; used for swarms of 2 or more UAVs among hazards of the
+            trained radius, the eager path serves the rest).
 
     Use :meth:`load` for an exported file and :meth:`from_checkpoint` for a training checkpoint.
 
@@ -117,10 +130,9 @@ class SwarmRuntime:
         self._decide_fn = torch.compile(self._decide, dynamic=True) if self.compiled else self._decide
         self._aot = None
         if decision is not None:
-            from torch import _inductor
+            from torchrl_ctfde.deploy.aot import load_decision  # aot imports this module
 
-            self._aot = _inductor.aoti_load_package(os.fspath(decision))
-            self._check_aot(decision)
+            self._aot = load_decision(decision, self)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -136,9 +148,7 @@ class SwarmRuntime:
         obs_key, act_key = actor[0].in_keys[0], actor.out_keys[-1]
 
         def run(observation: torch.Tensor) -> torch.Tensor:
-            td = TensorDict(batch_size=observation.shape[:-1])
-            td.set(obs_key, observation)
-            return actor(td).get(act_key)
+            return actor(TensorDict({obs_key: observation}, batch_size=observation.shape[:-1])).get(act_key)
 
         return cls(run, config, **kwargs)
 
@@ -210,19 +220,8 @@ class SwarmRuntime:
         return self.actor(observation.reshape(-1, self.observation_dim)).reshape(*lead, 3)
 
     @torch.no_grad()
-    def act(
-        self,
-        position,
-        velocity,
-        start,
-        goal,
-        hazard_position=None,
-        hazard_mask=None,
-        *,
-        hazard_radius: float | None = None,
-        parked=None,
-        validate: bool = True,
-    ) -> Decision:
+    def act(self, position, velocity, start, goal, hazard_position=None, hazard_mask=None, *,
+            hazard_radius: float | None = None, parked=None, validate: bool = True) -> Decision:
         """Decides for every UAV.
 
         Args:
@@ -238,17 +237,9 @@ class SwarmRuntime:
         Returns:
             :class:`Decision` with ``[*B, n, ...]`` tensors.
         """
-        position = _as_tensor("position", position, (3,))
+        position, velocity, start, goal = _vectors(position=position, velocity=velocity, start=start, goal=goal)
         lead = position.shape[:-1]
-        velocity = _as_tensor("velocity", velocity, (3,))
-        start = _as_tensor("start", start, (3,))
-        goal = _as_tensor("goal", goal, (3,))
-        if hazard_position is None:
-            hazard_position = position.new_zeros(*lead[:-1], 0, 3)
-        hazard_position = _as_tensor("hazard_position", hazard_position, (3,))
-        if hazard_mask is None:
-            hazard_mask = torch.ones(hazard_position.shape[:-1], dtype=torch.bool)
-        hazard_mask = torch.as_tensor(hazard_mask, dtype=torch.bool)
+        hazard_position, hazard_mask = _hazards(hazard_position, hazard_mask, lead[:-1])
         if validate:
             for name, x in (("velocity", velocity), ("start", start), ("goal", goal)):
                 if x.shape != position.shape:
@@ -272,26 +263,9 @@ class SwarmRuntime:
                             position.new_zeros(*lead, self.observation_dim))
         if (self._aot is not None and cfg is self.scenario and radii is None
                 and position.dim() == 2 and position.shape[0] >= 2):
-            hazard_position, hazard_mask = _pad_hazards(hazard_position, hazard_mask, self.n_slots + 1)
-            return Decision(*self._aot(position, velocity, start, goal, hazard_position, hazard_mask, parked))
+            return self._aot(position, velocity, start, goal, hazard_position, hazard_mask, parked)
         return Decision(*self._decide_fn(cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked,
                                          radii))
-
-    def _check_aot(self, path) -> None:
-        # a decision file is compiled for one policy, scenario and mode: refuse a mismatched one
-        x = torch.linspace(-1.0, 1.0, 5)
-        p = torch.stack([x, 0.5 * x, torch.full_like(x, 2.0)], -1)
-        hz = torch.tensor([[0.0, 0.6, 2.2], [1.0, -0.5, 1.8]])
-        args = (p, torch.full_like(p, 0.2), p - 1.0, p + 3.0)
-        aot, self._aot = self._aot, None
-        ref = self.act(*args, hz, parked=torch.zeros(5, dtype=torch.bool))
-        self._aot = aot
-        got = self.act(*args, hz, parked=torch.zeros(5, dtype=torch.bool))
-        if not torch.allclose(got.command, ref.command, atol=1e-4):
-            raise ValueError(
-                f"decision file {os.fspath(path)!r} does not match this policy (compiled for another policy, "
-                f"scenario or mode?): commands differ by {float((got.command - ref.command).abs().max()):.3g}."
-            )
 
     def _decide(self, cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked, hazard_radius=None):
         observation = self.observe(position, start, goal, velocity, hazard_position, hazard_mask)
@@ -313,68 +287,6 @@ class SwarmRuntime:
                                torch.full((n_hazards,), 2.0)], -1)
         self.act(position, torch.zeros_like(position), position, position + 3.0, hazards)
         return time.perf_counter() - t0
-
-
-def _pad_hazards(position: torch.Tensor, mask: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pads the hazard slots to at least ``k`` with empty (masked) ones."""
-    missing = k - position.shape[-2]
-    if missing <= 0:
-        return position, mask
-    return (torch.cat([position, position.new_zeros(missing, 3)]),
-            torch.cat([mask, mask.new_zeros(missing)]))
-
-
-class _Decide(torch.nn.Module):
-    def __init__(self, runtime: "SwarmRuntime"):
-        super().__init__()
-        self.runtime = runtime
-        self.actor = runtime.actor if isinstance(runtime.actor, torch.nn.Module) else None
-
-    def forward(self, position, velocity, start, goal, hazard_position, hazard_mask, parked):
-        rt = self.runtime
-        return rt._decide(rt.scenario, position, velocity, start, goal, hazard_position, hazard_mask, parked)
-
-
-def compile_decision(policy: str | os.PathLike, path: str | os.PathLike, *, local: bool | None = None,
-                     max_uavs: int = 4096, max_hazards: int = 1024) -> str:
-    """Compiles a policy file's whole decision ahead of time (AOTInductor) for this machine.
-
-    The decision of :meth:`SwarmRuntime.act` (observation, mean field, actor, IFDS step) for a
-    swarm ``[n, 3]`` with ``2 <= n <= max_uavs`` among up to ``max_hazards`` hazards of the trained
-    radius is exported with dynamic sizes and compiled to native code, about a minute once; the
-    package loads with torch alone (``SwarmRuntime.load(policy, decision=path)``). It is built for
-    the CPU it was compiled on: compile it on the ground station.
-
-    Args:
-        policy: a file of :func:`~torchrl_ctfde.deploy.export_policy`.
-        path: where to write the package (``.pt2``).
-        local: as in :class:`SwarmRuntime` (default: the policy's mode); baked in.
-        max_uavs, max_hazards: the largest sizes the package accepts.
-
-    Returns:
-        the path written.
-
-    Examples:
-        >>> from torchrl_ctfde.deploy import SwarmRuntime, compile_decision
-        >>> compile_decision("policy.pt2", "decision.pt2")  # doctest: +SKIP
-        'decision.pt2'
-        >>> runtime = SwarmRuntime.load("policy.pt2", decision="decision.pt2")  # doctest: +SKIP
-    """
-    rt = SwarmRuntime.load(policy, local=local)
-    n = torch.export.Dim("n_uavs", min=2, max=max_uavs)
-    # hazard slots are padded past the observed ones (shorter sets take another code path)
-    k = torch.export.Dim("n_hazards", min=rt.n_slots + 1, max=max(max_hazards, rt.n_slots + 2))
-    x = torch.linspace(-1.0, 1.0, 6)
-    p = torch.stack([x, 0.5 * x, torch.full_like(x, 2.0)], -1)
-    hz, hm = _pad_hazards(torch.tensor([[0.0, 0.6, 2.2]]), torch.ones(1, dtype=torch.bool), rt.n_slots + 2)
-    # distinct tensors: an input passed twice would be traced as one (start "is" position)
-    example = (p, torch.full_like(p, 0.1), p - 1.0, p + 3.0, hz, hm, torch.zeros(6, dtype=torch.bool))
-    shapes = ({0: n}, {0: n}, {0: n}, {0: n}, {0: k}, {0: k}, {0: n})
-    from torch import _inductor
-
-    with torch.no_grad():
-        program = torch.export.export(_Decide(rt), example, dynamic_shapes=shapes, strict=False)
-        return _inductor.aoti_compile_and_package(program, package_path=os.fspath(path))
 
 
 class UAVRuntime:
@@ -411,42 +323,17 @@ class UAVRuntime:
 
     def observe(self, position, start, goal, velocity, hazard_position=None, hazard_mask=None) -> torch.Tensor:
         """This UAV's observation ``z^i`` (``[12 + 4 k]``): its message to its neighbours."""
-        rt = self.runtime
-        position = _as_tensor("position", position, (3,)).reshape(1, 3)
-        if hazard_position is None:
-            hazard_position = position.new_zeros(0, 3)
-        hazard_position = _as_tensor("hazard_position", hazard_position, (3,)).reshape(-1, 3)
-        if hazard_mask is None:
-            hazard_mask = torch.ones(hazard_position.shape[0], dtype=torch.bool)
-        z = scenario_observation(
-            rt.scenario,
-            position,
-            _as_tensor("start", start, (3,)).reshape(1, 3),
-            _as_tensor("goal", goal, (3,)).reshape(1, 3),
-            _as_tensor("velocity", velocity, (3,)).reshape(1, 3),
-            hazard_position,
-            torch.as_tensor(hazard_mask, dtype=torch.bool).reshape(-1),
-            rt.n_slots,
-        )
+        rows = [x.reshape(1, 3) for x in _vectors(position=position, start=start, goal=goal, velocity=velocity)]
+        hazard_position, hazard_mask = _hazards(hazard_position, hazard_mask)
+        z = scenario_observation(self.runtime.scenario, *rows, hazard_position.reshape(-1, 3), hazard_mask.reshape(-1),
+                                 self.runtime.n_slots)
         return z[0]
 
     @torch.no_grad()
-    def act(
-        self,
-        position,
-        velocity,
-        start,
-        goal,
-        neighbour_position=None,
-        neighbour_velocity=None,
-        neighbour_observation=None,
-        hazard_position=None,
-        hazard_mask=None,
-        *,
-        hazard_radius: float | None = None,
-        parked: bool | None = None,
-        swarm_size: int | None = None,
-    ) -> Decision:
+    def act(self, position, velocity, start, goal, neighbour_position=None, neighbour_velocity=None,
+            neighbour_observation=None, hazard_position=None, hazard_mask=None, *,
+            hazard_radius: float | None = None, parked: bool | None = None,
+            swarm_size: int | None = None) -> Decision:
         """Decides for this UAV.
 
         Args:
@@ -464,29 +351,18 @@ class UAVRuntime:
             :class:`Decision` of ``[3]`` tensors (``observation``: ``[observation_dim]``).
         """
         rt = self.runtime
-        position = _as_tensor("position", position, (3,)).reshape(3)
-        velocity = _as_tensor("velocity", velocity, (3,)).reshape(3)
-        start = _as_tensor("start", start, (3,)).reshape(3)
-        goal = _as_tensor("goal", goal, (3,)).reshape(3)
-        if neighbour_position is None:
-            neighbour_position = position.new_zeros(0, 3)
-        nb_pos = _as_tensor("neighbour_position", neighbour_position, (3,)).reshape(-1, 3)
-        m = nb_pos.shape[0]
-        nb_vel = (
-            torch.zeros_like(nb_pos)
-            if neighbour_velocity is None
-            else _as_tensor("neighbour_velocity", neighbour_velocity, (3,)).reshape(-1, 3)
+        position, velocity, start, goal = (
+            x.reshape(3) for x in _vectors(position=position, velocity=velocity, start=start, goal=goal)
         )
+        nb_pos = torch.zeros(0, 3) if neighbour_position is None else neighbour_position
+        nb_pos = _as_tensor("neighbour_position", nb_pos, (3,)).reshape(-1, 3)
+        m = nb_pos.shape[0]
+        nb_vel = torch.zeros_like(nb_pos) if neighbour_velocity is None else _as_tensor(
+            "neighbour_velocity", neighbour_velocity, (3,)).reshape(-1, 3)
         if nb_vel.shape[0] != m:
             raise ValueError(f"neighbour_velocity must have {m} rows like neighbour_position, got {nb_vel.shape[0]}.")
-        if hazard_position is None:
-            hazard_position = position.new_zeros(0, 3)
-        hz = _as_tensor("hazard_position", hazard_position, (3,)).reshape(-1, 3)
-        hz_mask = (
-            torch.ones(hz.shape[0], dtype=torch.bool)
-            if hazard_mask is None
-            else torch.as_tensor(hazard_mask, dtype=torch.bool).reshape(-1)
-        )
+        hz, hz_mask = _hazards(hazard_position, hazard_mask)
+        hz, hz_mask = hz.reshape(-1, 3), hz_mask.reshape(-1)
         _check_finite(position=position, velocity=velocity, start=start, goal=goal,
                       neighbour_position=nb_pos, neighbour_velocity=nb_vel)
         cfg, radii = rt.hazard_radii(hazard_radius, hz_mask)
@@ -509,7 +385,7 @@ class UAVRuntime:
             group_pos = torch.cat([position[None], nb_pos])
             td = TensorDict({_OBS: torch.cat([z[None], nb_obs]), _POS: group_pos}, batch_size=[m + 1])
             obs = rt.mean_field(td).get(_OBS)[0]
-            mf = rt.mean_field
+            mf = rt.mean_field[0]
             if mf.count_feature and mf.normalize_count is True and m:
                 # the transform normalises by the group heard from (m); the policy by the swarm
                 size = m + 1 if swarm_size is None else int(swarm_size)
@@ -519,15 +395,12 @@ class UAVRuntime:
         else:
             obs = z
         action = rt.policy(obs[None])
-        # row 0 is this UAV; the neighbours' rows are only there as its obstacles
-        group_goal = torch.cat([goal[None], nb_pos])
-        group_action = action.expand(m + 1, 3)
         if parked is None:
             parked = bool((position - goal).norm() < cfg.d_com)
-        parked_rows = torch.zeros(m + 1, dtype=torch.bool)
-        parked_rows[0] = bool(parked)
+        # row 0 is this UAV; the neighbours' rows are only there as its obstacles
         command, ubar, _ = swarm_ifds_command(
-            cfg, torch.cat([position[None], nb_pos]), torch.cat([velocity[None], nb_vel]), group_goal,
-            group_action, hz, hz_mask, local=rt.local, parked=parked_rows, hazard_radius=radii,
+            cfg, torch.cat([position[None], nb_pos]), torch.cat([velocity[None], nb_vel]),
+            torch.cat([goal[None], nb_pos]), action.expand(m + 1, 3), hz, hz_mask, local=rt.local,
+            parked=(torch.arange(m + 1) == 0) & bool(parked), hazard_radius=radii,
         )
         return Decision(command[0], ubar[0], action[0], obs)

@@ -24,11 +24,12 @@ from torchrl.objectives.value import ValueEstimatorBase
 
 from torchrl_ctfde.modules.world_model import world_model_keys
 from torchrl_ctfde.objectives.world_model_loss import (
-    check_eps1,
-    get_entry,
+    get_transition,
     model_prediction,
     per_sample_model_error,
+    transition_keys,
 )
+from torchrl_ctfde.validation import check_int, check_number
 
 __all__ = ["AdaptiveHorizon", "MultiStepDDPGLoss", "MultiStepModelValueEstimator"]
 
@@ -56,22 +57,11 @@ class AdaptiveHorizon:
     def __init__(
         self, *, n_base: float = 6, n_max: int = 5, eps1: float = 0.25, eps2: float = 0.66
     ) -> None:
-        if isinstance(n_max, bool) or not isinstance(n_max, int):
-            raise TypeError(f"n_max must be an int, got {n_max!r}.")
-        if n_max < 1:
-            raise ValueError(f"n_max must be >= 1, got {n_max}.")
-        if isinstance(n_base, bool) or not isinstance(n_base, (int, float)):
-            raise TypeError(f"n_base must be a number, got {n_base!r}.")
-        if not (math.isfinite(n_base) and n_base >= 1):
-            raise ValueError(f"n_base must be a finite number >= 1, got {n_base}.")
-        if isinstance(eps2, bool) or not isinstance(eps2, (int, float)):
-            raise TypeError(f"eps2 must be a number, got {eps2!r}.")
-        if not (math.isfinite(eps2) and eps2 >= 0):
-            raise ValueError(f"eps2 must be a finite number >= 0, got {eps2}.")
+        check_number("n_base", n_base, 1)
         self.n_base = n_base
-        self.n_max = n_max
-        self.eps1 = check_eps1(eps1)
-        self.eps2 = float(eps2)
+        self.n_max = check_int("n_max", n_max)
+        self.eps1 = check_number("eps1", eps1, 0, 1)
+        self.eps2 = check_number("eps2", eps2, 0)
 
     @property
     def max_horizon(self) -> int:
@@ -269,6 +259,7 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    last_rollout: TensorDictBase | None = None
 
     def __init__(
         self,
@@ -331,14 +322,7 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
     @property
     def in_keys(self) -> list[NestedKey]:
         keys = self.tensor_keys
-        return [
-            unravel_key(keys.observation),
-            unravel_key(keys.action),
-            unravel_key(("next", keys.observation)),
-            unravel_key(("next", keys.reward)),
-            unravel_key(("next", keys.done)),
-            unravel_key(("next", keys.terminated)),
-        ]
+        return [*transition_keys(keys), *(unravel_key(("next", k)) for k in (keys.done, keys.terminated))]
 
     @property
     def out_keys(self) -> list[NestedKey]:
@@ -374,6 +358,12 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
                 f"value_network's critic must write the value key {value!r}, got out_keys "
                 f"{self.critic.out_keys}."
             )
+
+    def _loaded(self, params: TensorDictBase | None):
+        """``params`` in ``value_network`` within a ``with`` block (its own ones if ``None``)."""
+        if params is None:
+            return nullcontext()
+        return params.to_module(self.value_network, preserve_module_state=False)
 
     def _act(self, observation: torch.Tensor, batch_size: torch.Size) -> torch.Tensor:
         keys = self.tensor_keys
@@ -426,10 +416,7 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
             )
         bdims = len(batch_size)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            observation = get_entry(tensordict, keys.observation)
-            action = get_entry(tensordict, keys.action)
-            next_observation = get_entry(tensordict, ("next", keys.observation))
-            reward = get_entry(tensordict, ("next", keys.reward))
+            observation, action, next_observation, reward = get_transition(tensordict, keys)
             if next_observation.shape != observation.shape:
                 raise ValueError(
                     f"{('next', keys.observation)!r} has shape {tuple(next_observation.shape)}, "
@@ -444,39 +431,23 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
 
             if isinstance(self.horizon, AdaptiveHorizon):
                 model_error, _, _ = per_sample_model_error(
-                    self.world_model,
-                    observation,
-                    action,
-                    next_observation,
-                    reward,
-                    batch_size,
+                    self.world_model, observation, action, next_observation, reward, batch_size,
                     eps1=self.horizon.eps1,
                 )
                 horizon = self.horizon(model_error)
             else:
                 model_error = None
-                horizon = torch.full(
-                    batch_size, self.horizon, dtype=torch.long, device=reward.device
-                )
+                horizon = torch.full(batch_size, self.horizon, dtype=torch.long, device=reward.device)
             n_steps = int(horizon.max()) if horizon.numel() else 1
 
-            params_ctx = (
-                target_params.to_module(self.value_network, preserve_module_state=False)
-                if target_params is not None
-                else nullcontext()
-            )
-            with params_ctx:
+            with self._loaded(target_params):
                 # states[j] = z_{c+j+1}, actions[j] = pi'(z_{c+j+1}), rewards[j] = r_{c+j}
                 states, actions, rewards = [next_observation], [], [reward]
                 for j in range(n_steps):
                     actions.append(self._act(states[j], batch_size))
                     if j + 1 < n_steps:
                         z, r = model_prediction(
-                            self.world_model,
-                            states[j],
-                            actions[j],
-                            batch_size,
-                            reward_shape=reward.shape,
+                            self.world_model, states[j], actions[j], batch_size, reward_shape=reward.shape
                         )
                         states.append(z)
                         rewards.append(r)
@@ -526,17 +497,13 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
             step_in = torch.arange(n_steps, device=horizon.device) < horizon.unsqueeze(-1)  # [*B, K]
             imagined = TensorDict(
                 {
-                    keys.observation: _zero_beyond(torch.cat(
-                        [observation.unsqueeze(bdims), all_states.narrow(bdims, 0, n_steps - 1)],
-                        bdims,
-                    ), step_in),
-                    keys.action: _zero_beyond(torch.cat(
-                        [
-                            action.to(all_actions.dtype).unsqueeze(bdims),
-                            all_actions.narrow(bdims, 0, n_steps - 1),
-                        ],
-                        bdims,
-                    ), step_in),
+                    keys.observation: _zero_beyond(
+                        torch.stack([observation, *states[: n_steps - 1]], bdims), step_in
+                    ),
+                    keys.action: _zero_beyond(
+                        torch.stack([action.to(all_actions.dtype), *actions[: n_steps - 1]], bdims),
+                        step_in,
+                    ),
                     keys.value_target: torch.stack(targets, bdims).nan_to_num(0.0, 0.0, 0.0),  # finite where masked
                     keys.mask: mask,
                 },
@@ -547,12 +514,6 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
                 out.set(keys.model_error, model_error)
         return out
 
-    def _write_horizon(self, tensordict: TensorDictBase, imagined: TensorDictBase) -> None:
-        keys = self.tensor_keys
-        tensordict.set(keys.horizon, imagined.get(keys.horizon))
-        if keys.model_error in imagined.keys(True):
-            tensordict.set(keys.model_error, imagined.get(keys.model_error))
-
     def value_estimate(
         self,
         tensordict: TensorDictBase,
@@ -562,7 +523,9 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
     ) -> torch.Tensor:
         """Returns the target ``y_c`` of every sample, shaped like the reward (e.g. ``[*B, n_agents, 1]``).
 
-        Also writes the per-sample ``horizon`` (and ``model_error``) into ``tensordict``.
+        Also writes the per-sample ``horizon`` (and ``model_error``) into ``tensordict`` and keeps
+        the output of :meth:`imagine` until the next call (under ``last_rollout``), from which
+        :class:`MultiStepDDPGLoss` reads the imagined steps.
 
         Args:
             tensordict (TensorDictBase): replay samples.
@@ -575,10 +538,10 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
                 "next_value is not supported by MultiStepModelValueEstimator: it bootstraps from "
                 "imagined states, not from the real next state."
             )
-        out = self.imagine(tensordict, target_params=target_params)
-        self._write_horizon(tensordict, out)
-        targets = out.get("imagined").get(self.tensor_keys.value_target)
-        return targets.select(tensordict.batch_dims, 0)
+        keys = self.tensor_keys
+        self.last_rollout = out = self.imagine(tensordict, target_params=target_params)
+        tensordict.update(out.select(keys.horizon, keys.model_error, strict=False))
+        return out.get(("imagined", keys.value_target)).select(tensordict.batch_dims, 0)
 
     def forward(
         self,
@@ -598,12 +561,7 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
         value = tensordict.get(keys.value, None)
         if value is None:
             td = tensordict.select(*self.critic.in_keys, strict=False).copy()
-            ctx = (
-                params.to_module(self.value_network, preserve_module_state=False)
-                if params is not None
-                else nullcontext()
-            )
-            with torch.no_grad(), ctx:
+            with torch.no_grad(), self._loaded(params):
                 value = self.critic(td).get(keys.value)
         value_target = self.value_estimate(tensordict, target_params=target_params)
         tensordict.set(keys.advantage, value_target - value)
@@ -624,10 +582,14 @@ class MultiStepDDPGLoss(DDPGLoss):
     as in the paper) and then reduced over the batch and agents with ``reduction``. Step 0 uses
     the real ``(z_c, a_c)``; steps ``n >= 1`` the imagined states and the policy's actions, which
     are detached, so only the critic receives gradients. An agent whose real step terminated
-    contributes its step-0 term only (nothing is imagined past a real termination). ``td_error`` (the replay priority),
-    ``pred_value`` and ``target_value`` refer to step 0, as in the stock loss; the output also has
-    ``horizon_mean``. With any other value estimator the loss is the stock
-    :class:`~torchrl.objectives.DDPGLoss`.
+    contributes its step-0 term only (nothing is imagined past a real termination).
+
+    The step-0 term is the stock :meth:`DDPGLoss.loss_value <torchrl.objectives.DDPGLoss>`,
+    whose target ``y_c`` comes from the estimator's ``value_estimate``; the terms ``n >= 1`` are
+    added from the rollout that call left in :attr:`MultiStepModelValueEstimator.last_rollout`.
+    Hence ``td_error`` (the replay priority), ``pred_value`` and ``target_value`` refer to step 0,
+    as in the stock loss; the output also has ``horizon_mean``. With any other value estimator the
+    loss is the stock :class:`~torchrl.objectives.DDPGLoss`.
 
     Unlike the stock loss, :meth:`make_value_estimator` forwards the loss's keys to an estimator
     given as an instance, so ``set_keys`` and ``make_value_estimator`` can come in any order.
@@ -676,50 +638,33 @@ class MultiStepDDPGLoss(DDPGLoss):
             defaults, current = self.default_keys(), self.tensor_keys
             names = {"value": "state_action_value", "reward": "reward", "done": "done",
                      "terminated": "terminated"}
-            changed = {
-                est_name: getattr(current, name)
-                for est_name, name in names.items()
+            estimator.set_keys(**{
+                ours: getattr(current, name) for ours, name in names.items()
                 if getattr(current, name) != getattr(defaults, name)
-            }
-            if changed:
-                estimator.set_keys(**changed)
+            })
         return self
 
     def loss_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        # the stock loss is the n = 0 term: its target y_c comes from estimator.value_estimate
+        loss_value, metadata = super().loss_value(tensordict)
         estimator = self.value_estimator
         if not isinstance(estimator, MultiStepModelValueEstimator):
-            return super().loss_value(tensordict)
-        weights = self._maybe_get_priority_weight(tensordict)
+            return loss_value, metadata
         keys = estimator.tensor_keys
-        out = estimator.imagine(tensordict, target_params=self._cached_target_params)
-        estimator._write_horizon(tensordict, out)
-        imagined = out.get("imagined")
-        bdims = tensordict.batch_dims
+        rollout, estimator.last_rollout = estimator.last_rollout, None
+        imagined = rollout.get("imagined")[..., 1:]  # the imagined steps n >= 1
         td_in = imagined.select(*self.value_network.in_keys, strict=False)
         with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
             self.value_network(td_in)
-        pred = td_in.get(self.tensor_keys.state_action_value).squeeze(-1)  # [*B, K, n_agents]
-        target = imagined.get(keys.value_target).squeeze(-1)
-        mask = imagined.get(keys.mask).squeeze(-1)
-        per_step = distance_loss(pred, target, loss_function=self.loss_function)
-        loss_value = torch.where(mask, per_step, torch.zeros_like(per_step)).sum(bdims)
-
-        pred_val, target_value = pred.select(bdims, 0), target.select(bdims, 0)
-        td_error = (pred_val - target_value).pow(2).detach()
-        if tensordict.device is not None:
-            td_error = td_error.to(tensordict.device)
-        tensordict.set(self.tensor_keys.priority, td_error, inplace=True)
-        with torch.no_grad():
-            metadata = {
-                "td_error": td_error,
-                "pred_value": pred_val.detach(),
-                "target_value": target_value,
-                "target_value_max": target_value.max(),
-                "pred_value_max": pred_val.detach().max(),
-                "horizon_mean": out.get(keys.horizon).float().mean(),
-            }
-        loss_value = self._reduce_loss(loss_value, tensordict=tensordict, weights=weights)
-        # as the stock DDPGLoss.loss_value does: drop the parameter weakrefs under torch.compile
-        self._clear_weakrefs(tensordict, "value_network_params", "target_value_network_params",
-                             "target_actor_network_params", "actor_network_params")
+        per_step = distance_loss(
+            td_in.get(self.tensor_keys.state_action_value), imagined.get(keys.value_target),
+            loss_function=self.loss_function,
+        ).squeeze(-1)
+        per_step = torch.where(imagined.get(keys.mask).squeeze(-1), per_step, torch.zeros_like(per_step))
+        weights = self._maybe_get_priority_weight(tensordict)
+        loss_value = loss_value + self._reduce_loss(
+            per_step.sum(tensordict.batch_dims), tensordict=tensordict, weights=weights
+        )
+        metadata["horizon_mean"] = rollout.get(keys.horizon).float().mean()
+        self._clear_weakrefs(tensordict, "value_network_params")
         return loss_value, metadata

@@ -11,30 +11,33 @@ from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import distance_loss
 
 from torchrl_ctfde.modules.world_model import ObservationRewardModel, world_model_keys
+from torchrl_ctfde.validation import check_choice, check_number
 
-__all__ = ["ObservationRewardModelLoss", "check_eps1", "get_entry", "model_prediction", "per_sample_model_error"]
-
-
-def get_entry(tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
-    """``tensordict.get(key)`` raising a :class:`KeyError` that names the missing key."""
-    value = tensordict.get(key, None)
-    if value is None:
-        raise KeyError(
-            f"key {key!r} not found in the tensordict; configure the keys with set_keys(...)."
-        )
-    return value
-
-_LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
+__all__ = [
+    "ObservationRewardModelLoss", "get_transition", "model_prediction", "per_sample_model_error",
+    "transition_keys",
+]
 
 
-def check_eps1(eps1) -> float:
-    """Validates the weighting factor ``eps1`` of eq. (22) (a number in ``[0, 1]``)."""
-    if isinstance(eps1, bool) or not isinstance(eps1, (int, float)):
-        raise TypeError(f"eps1 must be a float in [0, 1], got {eps1!r}.")
-    eps1 = float(eps1)
-    if not 0.0 <= eps1 <= 1.0:
-        raise ValueError(f"eps1 must be in [0, 1], got {eps1}.")
-    return eps1
+def transition_keys(keys) -> list[NestedKey]:
+    """The keys of a real transition ``(z_c, a_c, z_{c+1}, r_c)``.
+
+    ``keys.observation``, ``keys.action``, ``("next", keys.observation)`` and
+    ``("next", keys.reward)``, for the ``tensor_keys`` of a loss or value estimator.
+    """
+    return [unravel_key(key) for key in
+            (keys.observation, keys.action, ("next", keys.observation), ("next", keys.reward))]
+
+
+def get_transition(tensordict: TensorDictBase, keys) -> list[torch.Tensor]:
+    """The entries at :func:`transition_keys`, raising a :class:`KeyError` that names a missing key."""
+    entries = {key: tensordict.get(key, None) for key in transition_keys(keys)}
+    for key, value in entries.items():
+        if value is None:
+            raise KeyError(
+                f"key {key!r} not found in the tensordict; configure the keys with set_keys(...)."
+            )
+    return list(entries.values())
 
 
 def model_prediction(
@@ -127,7 +130,7 @@ def per_sample_model_error(
         >>> f.shape
         torch.Size([5])
     """
-    eps1 = check_eps1(eps1)
+    eps1 = check_number("eps1", eps1, 0, 1)
     pred_obs, pred_reward = model_prediction(
         world_model, observation, action, batch_size, reward_shape=reward.shape
     )
@@ -220,40 +223,22 @@ class ObservationRewardModelLoss(LossModule):
         loss_function: str = "l2",
         reduction: str | None = None,
     ) -> None:
-        if reduction is None:
-            reduction = "mean"
-        if reduction not in ("none", "mean", "sum"):
-            raise ValueError(f"reduction must be 'none', 'mean' or 'sum', got {reduction!r}.")
-        if loss_function not in _LOSS_FUNCTIONS:
-            raise ValueError(f"loss_function must be one of {_LOSS_FUNCTIONS}, got {loss_function!r}.")
         super().__init__()
         world_model_keys(world_model)  # validates the in/out-key contract
         self.world_model = world_model
-        self.eps1 = check_eps1(eps1)
-        self.loss_function = loss_function
-        self.reduction = reduction
+        self.eps1 = check_number("eps1", eps1, 0, 1)
+        self.loss_function = check_choice("loss_function", loss_function, ("l2", "l1", "smooth_l1"))
+        self.reduction = check_choice("reduction", "mean" if reduction is None else reduction,
+                                      ("none", "mean", "sum"))
 
     @property
     def in_keys(self) -> list[NestedKey]:
-        keys = self.tensor_keys
-        return [
-            unravel_key(keys.observation),
-            unravel_key(keys.action),
-            unravel_key(("next", keys.observation)),
-            unravel_key(("next", keys.reward)),
-        ]
+        return transition_keys(self.tensor_keys)
 
     def _errors(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        keys = self.tensor_keys
         return per_sample_model_error(
-            self.world_model,
-            get_entry(tensordict, keys.observation),
-            get_entry(tensordict, keys.action),
-            get_entry(tensordict, ("next", keys.observation)),
-            get_entry(tensordict, ("next", keys.reward)),
-            tensordict.batch_size,
-            eps1=self.eps1,
-            loss_function=self.loss_function,
+            self.world_model, *get_transition(tensordict, self.tensor_keys), tensordict.batch_size,
+            eps1=self.eps1, loss_function=self.loss_function,
         )
 
     def model_error(self, tensordict: TensorDictBase) -> torch.Tensor:
