@@ -1,7 +1,8 @@
 """Cost of MeanFieldTransform per call, beside one UAVPathfindingEnv step.
 
 Sizes: 4096 envs x 8 agents, and 1 env x 8, 128 and 1024 agents, for both
-weightings, with and without a radius (``concat=True``, the CTFDE wiring). The
+weightings, with and without a radius (the extended observation of
+``MeanFieldSpec.transform``: MeanFieldTransform + CatTensors, the CTFDE wiring). The
 reference is one step of an 8-UAV ``UAVPathfindingEnv`` at 4096 envs, measured
 in the same run; the target is a transform cost of at most 20% of that step.
 
@@ -31,7 +32,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from torchrl_ctfde.transforms import MeanFieldTransform
+from torchrl_ctfde.policy_spec import MeanFieldSpec
 
 SIZES = [(4096, 8), (1, 8), (1, 128), (1, 1024)]
 VARIANTS = [
@@ -78,7 +79,7 @@ def make_data(num_envs, n_agents, obs_dim, device, seed=0):
 
 def _wrap(obs, pos, num_envs, n_agents):
     # a new tensordict around the same raw tensors (no copy) for every call:
-    # with concat=True the transform overwrites the observation entry
+    # the extended observation overwrites the observation entry
     return TensorDict(
         {"agents": TensorDict({"observation": obs, "position": pos}, [num_envs, n_agents])},
         batch_size=[num_envs],
@@ -116,7 +117,7 @@ def env_calls(num_envs, n_uavs, device):
         "base": base,
         # the wrapper alone, to tell its cost from the transform's
         "wrapped": TransformedEnv(make()),
-        "transformed": TransformedEnv(make(), MeanFieldTransform(concat=True)),
+        "transformed": TransformedEnv(make(), MeanFieldSpec(normalize_count=True).transform()),
     }
     action = base.rand_action(base.reset()).get(("agents", "action")).clone()
     calls = {}
@@ -151,7 +152,7 @@ def main(argv=None):
         fresh = functools.partial(_wrap, obs, pos, num_envs, n_agents)
         harness[f"{num_envs}x{n_agents}"] = fresh
         for weighting, radius in VARIANTS:
-            t = MeanFieldTransform(weighting=weighting, radius=radius, concat=True)
+            t = MeanFieldSpec(radius=radius, weighting=weighting, normalize_count=True).transform()
             rows.append(
                 dict(
                     num_envs=num_envs,
@@ -221,7 +222,7 @@ def main(argv=None):
             f"\nUAVPathfindingEnv.step, {ENV_SIZE[0]} envs x {ENV_SIZE[1]} UAVs (median / min): "
             f"base {1e3 * base_med:.2f} / {1e3 * base_min:.2f} ms, "
             f"TransformedEnv without transform {1e3 * step_t['wrapped'][0]:.2f} ms, "
-            f"with MeanFieldTransform(concat=True) {1e3 * step_t['transformed'][0]:.2f} ms"
+            f"with the extended observation {1e3 * step_t['transformed'][0]:.2f} ms"
         )
         print(
             f"end-to-end step overhead: {100 * e2e:+.2f}% vs base, {100 * e2e_wrap:+.2f}% vs the bare wrapper"

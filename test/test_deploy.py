@@ -7,6 +7,7 @@ import sys
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs import CatTensors, Compose
 
 from torchrl_ctfde.deploy import (
     SwarmRuntime,
@@ -125,7 +126,10 @@ def test_swarm_runtime_commands_equal_env_next_position(policy_file, tmp_path, m
     path = policy_file[1] if mean_field is not None else export_policy(ckpt, tmp_path / "plain.pt2")
     runtime = SwarmRuntime.load(path)  # the exported actor
     actor, _ = build_actor(ckpt)  # the checkpoint's actor drives the env
-    transform = MeanFieldTransform(concat=True, **mean_field) if mean_field is not None else None
+    transform = None
+    if mean_field is not None:  # the extended observation: the transform's out-key appended by CatTensors
+        obs_key, mf_key = ("agents", "observation"), ("agents", "mean_field_observation")
+        transform = Compose(MeanFieldTransform(**mean_field), CatTensors([obs_key, mf_key], out_key=obs_key, sort=False))
     env = UAVPathfindingEnv(num_envs=3, n_uavs=6, n_targets=4, change_interval=5, mode=mode, seed=3)
     td = env.reset()
     moved = 0.0

@@ -27,6 +27,7 @@ from torchrl.data import (
     Unbounded,
 )
 from torchrl.envs import (
+    CatTensors,
     Compose,
     EnvBase,
     ParallelEnv,
@@ -35,6 +36,7 @@ from torchrl.envs import (
     check_env_specs,
 )
 
+from torchrl_ctfde.policy_spec import MeanFieldSpec
 from torchrl_ctfde.transforms import MeanFieldTransform
 
 from torchrl_ctfde.envs import UAVPathfindingEnv
@@ -199,11 +201,15 @@ def make_base_env(kind, num_envs=2, n_agents=3, seed=0):
     raise ValueError(kind)
 
 
-def make_transform(kind, **kwargs):
+def make_transform(kind, extended=False, **kwargs):
+    """The transform for `kind`; ``extended=True``: composed into the extended observation as the
+    library builds it (MeanFieldSpec.transform: MeanFieldTransform + CatTensors)."""
     if kind == "vmas":
         kwargs.setdefault("position_dims", (0, 2))
     else:
         kwargs.setdefault("position_key", POS_KEY)
+    if extended:
+        return MeanFieldSpec(normalize_count=True).transform(**kwargs)
     return MeanFieldTransform(**kwargs)
 
 
@@ -244,15 +250,15 @@ class TestMeanFieldTransform:
     """TorchRL transform contract (cf. ``TransformBase`` in pytorch/rl)."""
 
     @pytest.mark.parametrize("kind", ENV_KINDS)
-    @pytest.mark.parametrize("concat", [False, True])
-    def test_single_trans_env_check(self, kind, concat):
-        env = make_transformed_env(kind, concat=concat, radius=1.5)
+    @pytest.mark.parametrize("extended", [False, True])
+    def test_single_trans_env_check(self, kind, extended):
+        env = make_transformed_env(kind, extended=extended, radius=1.5)
         check_env_specs(env)
         assert MF_KEY in env.observation_spec.keys(True, True)
 
     @pytest.mark.parametrize("kind", ENV_KINDS)
     def test_serial_trans_env_check(self, kind):
-        env = SerialEnv(2, functools.partial(make_transformed_env, kind, concat=True))
+        env = SerialEnv(2, functools.partial(make_transformed_env, kind, extended=True))
         try:
             check_env_specs(env)
             assert env.observation_spec[MF_KEY].shape[:3] == (2, 2, 3)
@@ -263,7 +269,7 @@ class TestMeanFieldTransform:
     def test_parallel_trans_env_check(self, kind):
         env = ParallelEnv(
             2,
-            functools.partial(make_transformed_env, kind, concat=True),
+            functools.partial(make_transformed_env, kind, extended=True),
             mp_start_method=MP_CTX,
         )
         try:
@@ -275,7 +281,7 @@ class TestMeanFieldTransform:
     def test_trans_serial_env_check(self, kind):
         env = TransformedEnv(
             SerialEnv(2, functools.partial(make_base_env, kind)),
-            make_transform(kind, concat=True),
+            make_transform(kind, extended=True),
         )
         try:
             check_env_specs(env)
@@ -295,7 +301,7 @@ class TestMeanFieldTransform:
     def test_trans_parallel_env_check(self, kind):
         env = TransformedEnv(
             ParallelEnv(2, functools.partial(make_base_env, kind), mp_start_method=MP_CTX),
-            make_transform(kind, concat=True),
+            make_transform(kind, extended=True),
         )
         try:
             check_env_specs(env)
@@ -335,12 +341,13 @@ class TestMeanFieldTransform:
         assert mf_spec.shape == (*batch, 4, 6)
         assert mf_spec.dtype == torch.float32 and mf_spec.device == device
         assert mf_spec.is_in(out[MF_KEY])
-        assert isinstance(spec[OBS_KEY], Bounded)  # untouched without concat
+        assert isinstance(spec[OBS_KEY], Bounded)  # untouched: only the out-key is written
 
     @pytest.mark.parametrize("device", DEVICES)
     def test_transform_compose(self, device):
         td = dummy_data(batch=(3,), device=device)
-        t = Compose(MeanFieldTransform(position_key=POS_KEY, concat=True))
+        t = MeanFieldSpec(normalize_count=True).transform(position_key=POS_KEY)
+        assert isinstance(t, Compose)
         raw = td[OBS_KEY].clone()
         expected = brute_force(raw, td[POS_KEY])
         for out in (t(td.clone()), t._call(td.clone())):
@@ -361,13 +368,13 @@ class TestMeanFieldTransform:
 
     @pytest.mark.parametrize("kind", ENV_KINDS)
     @pytest.mark.parametrize("weighting", ["inverse_distance", "uniform"])
-    @pytest.mark.parametrize("concat", [False, True])
-    def test_transform_env(self, kind, weighting, concat):
+    @pytest.mark.parametrize("extended", [False, True])
+    def test_transform_env(self, kind, weighting, extended):
         env = make_transformed_env(kind, num_envs=3, n_agents=4, weighting=weighting,
-                                   radius=1.0, concat=concat)
+                                   radius=1.0, extended=extended)
         f = env.base_env.observation_spec[OBS_KEY].shape[-1]
         assert env.observation_spec[MF_KEY].shape == (3, 4, f + 1)
-        assert env.observation_spec[OBS_KEY].shape == (3, 4, 2 * f + 1 if concat else f)
+        assert env.observation_spec[OBS_KEY].shape == (3, 4, 2 * f + 1 if extended else f)
         assert OBS_KEY in env.base_env.observation_spec.keys(True, True)
         assert MF_KEY not in env.base_env.observation_spec.keys(True, True)
 
@@ -377,7 +384,7 @@ class TestMeanFieldTransform:
             expected = brute_force(raw, positions_of(kind, data, raw), weighting=weighting,
                                    radius=1.0)
             torch.testing.assert_close(data[MF_KEY].double(), expected, rtol=1e-5, atol=1e-5)
-            if concat:
+            if extended:
                 torch.testing.assert_close(obs[..., f:], data[MF_KEY])
 
         # reset and step are checked independently
@@ -400,7 +407,7 @@ class TestMeanFieldTransform:
             from torchrl.envs.libs.vmas import VmasEnv
 
             base = VmasEnv("navigation", num_envs=2, n_agents=3, max_steps=2)
-        env = TransformedEnv(base, make_transform(kind, concat=True, radius=1.0))
+        env = TransformedEnv(base, make_transform(kind, extended=True, radius=1.0))
         f = base.observation_spec[OBS_KEY].shape[-1]
         td = env.rollout(5, break_when_any_done=False)
         assert td["next", "done"].any()
@@ -415,7 +422,7 @@ class TestMeanFieldTransform:
         env = TransformedEnv(
             make_base_env(kind),
             Compose(
-                make_transform(kind, concat=True),
+                make_transform(kind, extended=True),
                 RewardSum(in_keys=[("agents", "reward")], out_keys=[("agents", "episode_reward")]),
             ),
         )
@@ -426,7 +433,7 @@ class TestMeanFieldTransform:
     def test_transform_model(self):
         td = dummy_data(batch=(6,), n=4, f=5)
         head = TensorDictModule(nn.Linear(11, 2), in_keys=[OBS_KEY], out_keys=[("agents", "out")])
-        model = nn.Sequential(MeanFieldTransform(position_key=POS_KEY, concat=True), head)
+        model = nn.Sequential(make_transform("mock", extended=True), head)
         out = model(td.clone())
         assert out["agents", "out"].shape == (6, 4, 2)
         expected = brute_force(td[OBS_KEY], td[POS_KEY])
@@ -459,7 +466,7 @@ class TestMeanFieldTransform:
         torch.testing.assert_close(sample[(*prefix, *MF_KEY)].double(), expected, rtol=1e-5, atol=1e-6)
 
     def test_transform_inverse(self):
-        t = MeanFieldTransform(position_key=POS_KEY, concat=True)
+        t = make_transform("mock", extended=True)
         assert not t.in_keys_inv and not t.out_keys_inv
         td = dummy_data(batch=(3,))
         td.set(("agents", "action"), torch.rand(3, 4, 3))
@@ -549,7 +556,7 @@ class TestMeanFieldNumerics:
             ),
             shape=(2,),
         )
-        t = MeanFieldTransform(position_key=POS_KEY, count_feature=False, concat=True)
+        t = make_transform("mock", extended=True, count_feature=False)
         spec = t.transform_observation_spec(spec)
         assert spec[MF_KEY].shape == (2, 5, 3) and spec[OBS_KEY].shape == (2, 5, 6)
 
@@ -558,7 +565,7 @@ class TestMeanFieldNumerics:
         obs = torch.randn(2, 4, 3, 5, generator=g)  # [B, n, 3, 5], agent_dim=-3
         pos = torch.randn(2, 4, 3, generator=g)
         td = TensorDict({"agents": {"observation": obs, "position": pos}}, [2])
-        out = MeanFieldTransform(position_key=POS_KEY, agent_dim=-3, concat=True)(td)
+        out = make_transform("mock", extended=True, agent_dim=-3)(td)
         mf = out[MF_KEY]
         assert mf.shape == (2, 4, 3, 6)
         expected = brute_force(obs.reshape(2, 4, 15), pos, count_feature=False)
@@ -574,16 +581,14 @@ class TestMeanFieldNumerics:
             mf.double(), brute_force(obs[..., 0, :1], pos), rtol=1e-5, atol=1e-6
         )
 
-    def test_multiple_in_keys_and_concat_keys(self):
+    def test_multiple_in_keys_composed_with_cat_tensors(self):
         td = dummy_data(batch=(2,), n=4, f=3)
         td.set(("agents", "other"), torch.randn(2, 4, 2))
-        t = MeanFieldTransform(
-            in_keys=[OBS_KEY, ("agents", "other")],
-            position_key=POS_KEY,
-            concat_keys=[("agents", "obs_ext"), ("agents", "other_ext")],
-        )
-        assert t.concat
-        assert t.out_keys == [("agents", "observation_mean_field"), ("agents", "other_mean_field")]
+        mf = MeanFieldTransform(in_keys=[OBS_KEY, ("agents", "other")], position_key=POS_KEY)
+        assert mf.out_keys == [("agents", "observation_mean_field"), ("agents", "other_mean_field")]
+        # the extended observations in new keys, the observations kept
+        t = Compose(mf, *(CatTensors([key, out], out_key=("agents", name), sort=False, del_keys=False)
+                          for key, out, name in zip(mf.in_keys, mf.out_keys, ("obs_ext", "other_ext"))))
         out = t(td.clone())
         for key in (OBS_KEY, ("agents", "other")):
             expected = brute_force(td[key], td[POS_KEY])
@@ -592,6 +597,25 @@ class TestMeanFieldNumerics:
         assert out["agents", "obs_ext"].shape == (2, 4, 7)
         assert out["agents", "other_ext"].shape == (2, 4, 5)
         torch.testing.assert_close(out[OBS_KEY], td[OBS_KEY])
+
+    def test_applying_twice_is_harmless(self):
+        t = MeanFieldTransform(position_key=POS_KEY, radius=2.0)
+        td = dummy_data(batch=(3,), n=5, f=4)
+        once = t(td.clone())
+        twice = t(t(td.clone()))
+        assert set(twice.keys(True, True)) == set(once.keys(True, True))
+        for key in once.keys(True, True):
+            assert (twice[key] == once[key]).all(), key
+        # on data that already holds the extended observation (an env rollout, a replay buffer):
+        # it averages what it reads and writes only its out-key; the observation stays as it is
+        env = TransformedEnv(MockUAVEnv(num_envs=2, n_uavs=4), make_transform("mock", extended=True))
+        data = env.rollout(2)["next"]
+        again = env.transform[0](data.clone())
+        for key in data.keys(True, True):
+            if key != MF_KEY:
+                assert (again[key] == data[key]).all(), key
+        expected = brute_force(data[OBS_KEY], data[POS_KEY])
+        torch.testing.assert_close(again[MF_KEY].double(), expected, rtol=1e-5, atol=1e-6)
 
     def test_gradients(self):
         obs = torch.randn(3, 5, 4, dtype=torch.float64, requires_grad=True)
@@ -715,8 +739,9 @@ class TestMeanFieldErrors:
             (dict(position_dims=(0, 4)), "position_dims"),
             (dict(position_dims=(0, 2), agent_dim=-3), "agent_dim"),
             (dict(out_keys=["a", "b"]), "out_keys"),
-            (dict(concat=True, agent_dim=-1), "concat"),
-            (dict(concat_keys=[POS_KEY]), "position"),
+            (dict(out_keys=[POS_KEY], position_key=POS_KEY), "position"),
+            (dict(out_keys=[OBS_KEY]), "in_keys"),
+            (dict(out_keys=[MF_KEY, MF_KEY], in_keys=[OBS_KEY, "x"]), "differ"),
         ],
     )
     def test_bad_parameters(self, kwargs, match):
@@ -762,7 +787,7 @@ def test_make_uav_env():
 
     env = make_uav_env(num_envs=2, n_uavs=3, n_targets=2, seed=0, radius=5.0)
     assert isinstance(env, TransformedEnv)
-    assert isinstance(env.transform, MeanFieldTransform) and env.transform.concat
+    assert isinstance(env.transform[0], MeanFieldTransform) and isinstance(env.transform[1], CatTensors)
     f = env.base_env.observation_spec[OBS_KEY].shape[-1]
     assert env.observation_spec[OBS_KEY].shape == (2, 3, 2 * f + 1)
     check_env_specs(env)
@@ -771,13 +796,13 @@ def test_make_uav_env():
     assert MF_KEY not in plain.observation_spec.keys(True, True)
     assert plain.observation_spec[OBS_KEY].shape == (2, 3, f)
     uniform = make_uav_env(num_envs=2, n_uavs=3, n_targets=2, weighting="uniform",
-                           concat=False, mean_field_kwargs=dict(eps=0.01))
-    assert uniform.transform.weighting == "uniform" and uniform.transform.eps == 0.01
-    assert uniform.observation_spec[OBS_KEY].shape == (2, 3, f)
+                           mean_field_kwargs=dict(eps=0.01))
+    assert uniform.transform[0].weighting == "uniform" and uniform.transform[0].eps == 0.01
+    assert uniform.observation_spec[MF_KEY].shape == (2, 3, f + 1)
     local = make_uav_env(num_envs=2, n_uavs=3, n_targets=2, radius="d_nei")
-    assert local.transform.radius == local.base_env.scenario.d_nei
+    assert local.transform[0].radius == local.base_env.scenario.d_nei
     # the default is the training's radius (build_env / make_policy_env), not every other UAV
-    assert make_uav_env(num_envs=2, n_uavs=3, n_targets=2).transform.radius == local.base_env.scenario.d_nei
+    assert make_uav_env(num_envs=2, n_uavs=3, n_targets=2).transform[0].radius == local.base_env.scenario.d_nei
     with pytest.raises(ValueError, match="radius"):
         make_uav_env(num_envs=2, n_uavs=3, n_targets=2, radius="far")
     with pytest.raises(ValueError, match="mean_field_kwargs"):

@@ -88,18 +88,31 @@ class MeanFieldSpec:
             raise ValueError(f"mean_field.radius must be > 0 or None (every other UAV), got {self.radius!r}.")
 
     def transform(self, **overrides):
-        """The :class:`~torchrl_ctfde.transforms.MeanFieldTransform` of these settings.
+        """The extended observation of these settings: the one place it is built.
 
-        By default it reads ``("agents", "observation")`` and ``("agents", "position")`` and
-        replaces the observation by the extended one ``(z^i, z~^i)``; ``overrides`` changes any
-        transform argument (``concat``, ``in_keys``, ``out_keys``, ``position_key``...).
+        A :class:`~torchrl_ctfde.transforms.MeanFieldTransform` writing only its out-key
+        (``("agents", "mean_field_observation")``: ``z~^i`` and the count) composed with
+        :class:`~torchrl.envs.transforms.CatTensors`, which writes ``(z^i, z~^i, count)`` in place
+        of ``("agents", "observation")`` (compose it once: it reads what it overwrites).
+        ``overrides`` changes any transform argument (``in_keys``, ``position_key``...).
+
+        Returns:
+            a :class:`~torchrl.envs.transforms.Compose`; ``[0]`` is the mean-field transform.
+
+        Examples:
+            >>> t = MeanFieldSpec(radius=2.0).transform()
+            >>> t[0].radius, t[1].out_keys
+            (2.0, [('agents', 'observation')])
         """
+        from torchrl.envs.transforms import CatTensors, Compose
+
         from torchrl_ctfde.transforms import MeanFieldTransform
 
-        kwargs = dict(in_keys=[("agents", "observation")], out_keys=[("agents", "mean_field_observation")],
-                      position_key=("agents", "position"), concat=True, **dataclasses.asdict(self))
-        kwargs.update(overrides)
-        return MeanFieldTransform(**kwargs)
+        mean_field = MeanFieldTransform(**{**dataclasses.asdict(self), **overrides})
+        # sort=False: z^i first, the order the actor was trained on
+        cats = [CatTensors([key, out], out_key=key, sort=False, del_keys=False)
+                for key, out in zip(mean_field.in_keys, mean_field.out_keys)]
+        return Compose(mean_field, *cats)
 
 
 def observation_dim(n_observed_hazards: int, mean_field: Optional[MeanFieldSpec]) -> int:
@@ -133,7 +146,7 @@ class PolicySpec:
         >>> from torchrl_ctfde.policy_spec import MeanFieldSpec, PolicySpec, make_policy_env
         >>> spec = PolicySpec(observation_dim=65, num_cells=(256, 256), mean_field=MeanFieldSpec(radius=2.0))
         >>> env = make_policy_env(spec, num_envs=2, n_uavs=6, seed=0)
-        >>> env.observation_spec["agents", "observation"].shape[-1], env.transform.radius
+        >>> env.observation_spec["agents", "observation"].shape[-1], env.transform[0].radius
         (65, 2.0)
         >>> PolicySpec.from_config(spec.to_config()) == spec
         True
@@ -266,7 +279,7 @@ class PolicySpec:
 
     # ------------------------------------------------------------------ what consumers build
     def mean_field_transform(self, **overrides):
-        """The mean-field transform of the extended observation (:meth:`MeanFieldSpec.transform`), or ``None``."""
+        """The extended observation's transforms (:meth:`MeanFieldSpec.transform`), or ``None`` without a mean field."""
         return None if self.mean_field is None else self.mean_field.transform(**overrides)
 
     def make_actor(self):

@@ -18,7 +18,6 @@ def make_uav_env(
     mean_field: bool = True,
     weighting: str = "inverse_distance",
     radius: float | str | None = "d_nei",
-    concat: bool = True,
     *,
     mean_field_kwargs: dict[str, Any] | None = None,
     **env_kwargs: Any,
@@ -26,12 +25,13 @@ def make_uav_env(
     """Builds a :class:`~torchrl_ctfde.envs.UAVPathfindingEnv`, with the CTFDE mean field if asked.
 
     With ``mean_field=True`` the env is wrapped in a
-    :class:`~torchrl.envs.TransformedEnv` carrying a
+    :class:`~torchrl.envs.TransformedEnv` carrying the extended observation of
+    :meth:`~torchrl_ctfde.policy_spec.MeanFieldSpec.transform`: a
     :class:`~torchrl_ctfde.transforms.MeanFieldTransform` that reads
     ``("agents", "observation")`` and ``("agents", "position")`` and writes
     ``("agents", "mean_field_observation")`` (:math:`\\tilde z^i` plus the
-    neighbour count over :data:`MEAN_FIELD_COUNT_SCALE`); with ``concat=True`` (default) the observation
-    itself becomes the extended observation :math:`z^i_{ext} = (z^i, \\tilde z^i)`
+    neighbour count over :data:`MEAN_FIELD_COUNT_SCALE`), then a ``CatTensors`` that
+    makes the observation the extended observation :math:`z^i_{ext} = (z^i, \\tilde z^i)`
     of eq. (7.1), so an actor reading ``("agents", "observation")`` gets the
     CTFDE input. With ``mean_field=False`` the env is wrapped in a
     ``TransformedEnv`` without transforms (same return type, so more transforms
@@ -46,8 +46,6 @@ def make_uav_env(
             ``"d_nei"`` (default) uses the env's neighbourhood radius
             ``env.scenario.d_nei`` (the UAVs a UAV communicates with: what training and
             :func:`~torchrl_ctfde.policy_spec.make_policy_env` use); ``None`` uses every other UAV.
-        concat (bool, optional): replace the observation by the extended one.
-            Defaults to ``True``.
 
     Keyword Args:
         mean_field_kwargs (dict, optional): further
@@ -67,7 +65,7 @@ def make_uav_env(
         >>> base_dim = env.base_env.observation_spec["agents", "observation"].shape[-1]
         >>> env.observation_spec["agents", "observation"].shape[-1] == 2 * base_dim + 1
         True
-        >>> env.transform.radius == env.base_env.scenario.d_nei  # the default, as in training
+        >>> env.transform[0].radius == env.base_env.scenario.d_nei  # the default, as in training
         True
         >>> everyone = make_uav_env(radius=None, num_envs=4, n_uavs=6, n_targets=4)
         >>> ablation = make_uav_env(weighting="uniform", num_envs=4, n_uavs=6, n_targets=4)
@@ -91,4 +89,4 @@ def make_uav_env(
     extra = dict(mean_field_kwargs or {})
     settings = {k: extra.pop(k) for k in MeanFieldSpec.__dataclass_fields__ if k in extra}
     spec = MeanFieldSpec(**{"radius": radius, "weighting": weighting, "normalize_count": MEAN_FIELD_COUNT_SCALE, **settings})
-    return TransformedEnv(base, spec.transform(concat=concat, **extra))
+    return TransformedEnv(base, spec.transform(**extra))

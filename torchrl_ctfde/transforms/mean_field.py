@@ -20,6 +20,10 @@ _DEFAULT_POS_KEY = ("agents", "position")
 _DEFAULT_OUT_KEY = ("agents", "mean_field_observation")
 
 
+def _missing(key: NestedKey, keys) -> KeyError:
+    return KeyError(f"MeanFieldTransform: {key!r} not found (keys: {sorted(map(str, keys))}).")
+
+
 def _as_key_list(keys, name: str) -> list[NestedKey]:
     if isinstance(keys, (str, tuple)):
         keys = [keys]
@@ -72,13 +76,17 @@ class MeanFieldTransform(Transform):
     the mean). The floor is never lower than the square root of the smallest
     normal number of the computation dtype, so the weights stay finite.
 
-    With ``concat=True`` the *extended observation*
-    :math:`z^i_{ext} = (z^i, \tilde z^i, |\mathcal{N}^i|)` is also written, by
-    default in place of the observation (``concat_keys`` picks other keys), so
-    a policy reading the observation key sees the CTFDE input unchanged. When
-    the observation is overwritten, do not apply the transform a second time to
-    data it already produced (e.g. an env rollout stored in a replay buffer
-    that carries this transform): the concatenation would be applied twice.
+    Only the out-keys are written (they must differ from the in-keys and the
+    position key): the observations and positions are read, never changed, so
+    applying the transform again, or to data that already carries its output,
+    writes the mean field of what it reads and nothing else. The *extended
+    observation* :math:`z^i_{ext} = (z^i, \tilde z^i, |\mathcal{N}^i|)` of
+    CTFDE is the concatenation of an in-key and its out-key: compose with
+    :class:`~torchrl.envs.transforms.CatTensors` (``sort=False`` keeps
+    :math:`z^i` first, ``del_keys=False`` keeps the mean field), as in the
+    example below and in
+    :meth:`~torchrl_ctfde.policy_spec.MeanFieldSpec.transform`, which is how this
+    library's envs and runtimes build it.
 
     All agents are processed at once: pairwise distances by ``torch.cdist`` (in
     its difference-based mode, exact for coincident agents) and the weighted
@@ -115,12 +123,6 @@ class MeanFieldTransform(Transform):
         agent_dim (int, optional): the (negative) agent dimension of the
             observations. Defaults to ``-2``. Positions always have their agent
             dimension at ``-2``.
-        concat (bool, optional): also write the concatenation
-            ``cat([z, mean_field], -1)``. Defaults to ``False``.
-        concat_keys (NestedKey or sequence of NestedKey, optional): where the
-            concatenations go, one per in_key. Defaults to the in_keys
-            themselves (the observation is replaced by the extended one).
-            Giving ``concat_keys`` implies ``concat=True``.
         count_feature (bool, optional): append the neighbour count. Defaults to
             ``True``.
         normalize_count (bool or float, optional): ``True`` divides the count
@@ -130,7 +132,8 @@ class MeanFieldTransform(Transform):
 
     Raises:
         ValueError: bad parameters (unknown weighting, non-positive radius or
-            eps, positive agent_dim, both position sources...), a position whose
+            eps, positive agent_dim, both position sources, an out_key that is
+            an in_key or the position key...), a position whose
             last dimension is not 2 or 3, or an observation without an agent
             dimension.
         KeyError: an in_key or the position key is missing from the data or
@@ -138,17 +141,23 @@ class MeanFieldTransform(Transform):
 
     Examples:
         >>> import torch
-        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl.envs import CatTensors, Compose, TransformedEnv
         >>> from torchrl_ctfde.envs import UAVPathfindingEnv
         >>> from torchrl_ctfde.transforms import MeanFieldTransform
+        >>> obs, mf = ("agents", "observation"), ("agents", "mean_field_observation")
         >>> base = UAVPathfindingEnv(num_envs=4, n_uavs=6, n_targets=4, mode="ctfde", seed=0)
-        >>> env = TransformedEnv(base, MeanFieldTransform(radius=5.0, concat=True))
-        >>> obs_dim = base.observation_spec["agents", "observation"].shape[-1]
-        >>> td = env.rollout(3)
-        >>> td["next", "agents", "mean_field_observation"].shape == (4, 3, 6, obs_dim + 1)
-        True
-        >>> td["next", "agents", "observation"].shape == (4, 3, 6, 2 * obs_dim + 1)
-        True
+        >>> td = TransformedEnv(base, MeanFieldTransform(radius=5.0)).rollout(3)
+        >>> td["next", *mf].shape, td["next", *obs].shape  # z~ and the count; z untouched
+        (torch.Size([4, 3, 6, 33]), torch.Size([4, 3, 6, 32]))
+
+        The extended observation ``(z, z~, count)`` in place of the observation:
+
+        >>> extended = Compose(
+        ...     MeanFieldTransform(radius=5.0),
+        ...     CatTensors([obs, mf], out_key=obs, sort=False, del_keys=False),
+        ... )
+        >>> TransformedEnv(base, extended).observation_spec[obs].shape
+        torch.Size([4, 6, 65])
 
         VMAS keeps the agent positions in the first two observation features:
 
@@ -192,8 +201,6 @@ class MeanFieldTransform(Transform):
         radius: float | None = None,
         eps: float = 1e-3,
         agent_dim: int = -2,
-        concat: bool = False,
-        concat_keys: NestedKey | Sequence[NestedKey] | None = None,
         count_feature: bool = True,
         normalize_count: bool | float = True,
     ):
@@ -264,31 +271,11 @@ class MeanFieldTransform(Transform):
                 _DEFAULT_POS_KEY if position_key is None else position_key
             )
 
-        if concat_keys is not None:
-            concat = True
-        if concat and agent_dim == -1:
+        written = set(out_keys)
+        if len(written) != len(out_keys) or written & {*in_keys, position_key}:
             raise ValueError(
-                "MeanFieldTransform: concat is not supported with agent_dim=-1 "
-                "(one scalar per agent: there is no feature dimension to concatenate along)."
-            )
-        if concat:
-            concat_keys = _as_key_list(
-                in_keys if concat_keys is None else concat_keys, "concat_keys"
-            )
-            if len(concat_keys) != len(in_keys):
-                raise ValueError(
-                    f"MeanFieldTransform: concat_keys ({concat_keys}) must have one key per in_key ({in_keys})."
-                )
-        else:
-            concat_keys = []
-        written = list(out_keys) + list(concat_keys)
-        if position_key is not None and position_key in written:
-            raise ValueError(
-                f"MeanFieldTransform: the position key {position_key!r} cannot be overwritten by an output."
-            )
-        if len(set(out_keys)) != len(out_keys) or any(k in concat_keys for k in out_keys):
-            raise ValueError(
-                f"MeanFieldTransform: out_keys {out_keys} and concat_keys {concat_keys} must all differ."
+                f"MeanFieldTransform: out_keys {out_keys} must differ from each other, from the "
+                f"in_keys {in_keys} and from the position key {position_key!r} (only out_keys are written)."
             )
 
         super().__init__(in_keys=in_keys, out_keys=out_keys)
@@ -298,8 +285,6 @@ class MeanFieldTransform(Transform):
         self.radius = radius
         self.eps = eps
         self.agent_dim = agent_dim
-        self.concat = bool(concat)
-        self.concat_keys = concat_keys
         self.count_feature = bool(count_feature)
         if not isinstance(normalize_count, bool):
             try:
@@ -315,9 +300,6 @@ class MeanFieldTransform(Transform):
         self.normalize_count = normalize_count
 
     # ------------------------------------------------------------------ maths
-    def _extra_features(self) -> int:
-        return 1 if self.count_feature else 0
-
     def mean_field(self, observation: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
         """Computes the mean field (plus the count feature) of one observation tensor.
 
@@ -383,87 +365,67 @@ class MeanFieldTransform(Transform):
         return torch.stack([out, count], dim=-1)
 
     # ------------------------------------------------------------ tensordicts
-    def _get_position(
-        self, tensordict: TensorDictBase, observation: torch.Tensor | None
-    ) -> torch.Tensor:
-        if self.position_dims is not None:
-            start, stop = self.position_dims
-            if observation.shape[-1] < stop:
-                raise ValueError(
-                    f"MeanFieldTransform: position_dims={self.position_dims} does not fit the "
-                    f"observation {self.in_keys[0]!r} of shape {tuple(observation.shape)}."
-                )
-            return observation[..., start:stop]
-        position = tensordict.get(self.position_key, None)
-        if position is None:
-            raise KeyError(
-                f"MeanFieldTransform: position key {self.position_key!r} not found in the tensordict "
-                f"(keys: {sorted(map(str, tensordict.keys(True, True)))})."
+    def _fit_position_dims(self, shape) -> tuple[int, ...]:
+        """The shape of the positions that ``position_dims`` reads from an observation of ``shape``."""
+        start, stop = self.position_dims
+        if len(shape) < 1 or shape[-1] < stop:
+            raise ValueError(
+                f"MeanFieldTransform: position_dims={self.position_dims} does not fit the "
+                f"observation {self.in_keys[0]!r} of shape {tuple(shape)}."
             )
-        return position
+        return (*shape[:-1], stop - start)
 
-    def _position_name(self) -> str:
+    @property
+    def _positions(self) -> str:
         if self.position_dims is not None:
             return f"position_dims={self.position_dims}"
-        return f"position key {self.position_key!r}"
+        return f"position_key={self.position_key!r}"
 
-    def _check(self, key, observation: torch.Tensor, position: torch.Tensor) -> None:
+    def _check(self, key, shape, pos_shape, env_batch_dims: int = 0) -> None:
+        """Raises unless observation ``key`` and the positions have matching shapes (of data or of specs)."""
         agent_dim = self.agent_dim
-        if observation.ndim < max(2, -agent_dim):
+        if len(shape) < max(2, -agent_dim) or len(shape) + agent_dim < env_batch_dims:
+            behind = f" behind the {env_batch_dims} env batch dims" if env_batch_dims else ""
             raise ValueError(
-                f"MeanFieldTransform: observation {key!r} of shape {tuple(observation.shape)} has no "
-                f"agent dimension at agent_dim={agent_dim}; expected [*batch, n_agents, *features]."
+                f"MeanFieldTransform: observation {key!r} of shape {tuple(shape)} has no agent dimension at "
+                f"agent_dim={agent_dim}{behind}; expected [*batch, n_agents, *features]."
             )
-        if position.ndim < 2 or position.shape[-1] not in (2, 3):
+        if len(pos_shape) < 2 or pos_shape[-1] not in (2, 3):
             raise ValueError(
-                f"MeanFieldTransform: {self._position_name()} must hold 2-D or 3-D positions "
-                f"[*batch, n_agents, 2 | 3], got shape {tuple(position.shape)}."
+                f"MeanFieldTransform: {self._positions} must hold 2-D or 3-D positions "
+                f"[*batch, n_agents, 2 | 3], got shape {tuple(pos_shape)}."
             )
-        if (
-            position.shape[-2] != observation.shape[agent_dim]
-            or position.shape[:-2] != observation.shape[:agent_dim]
-        ):
+        if tuple(pos_shape[:-1]) != (*shape[:agent_dim], shape[agent_dim]):
             raise ValueError(
-                f"MeanFieldTransform: {self._position_name()} of shape {tuple(position.shape)} does not match "
-                f"observation {key!r} of shape {tuple(observation.shape)} (agent_dim={agent_dim})."
+                f"MeanFieldTransform: {self._positions} of shape {tuple(pos_shape)} does not match "
+                f"observation {key!r} of shape {tuple(shape)} (agent_dim={agent_dim})."
             )
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         observations = [next_tensordict.get(key, None) for key in self.in_keys]
         missing = [key for key, obs in zip(self.in_keys, observations) if obs is None]
         if missing and not self.missing_tolerance:
-            raise KeyError(
-                f"MeanFieldTransform: observation key {missing[0]!r} not found in the tensordict "
-                f"(keys: {sorted(map(str, next_tensordict.keys(True, True)))})."
-            )
+            raise _missing(missing[0], next_tensordict.keys(True, True))
         if self.position_dims is not None:
-            # positions come from the raw first observation, before any concatenation
-            if observations[0] is None:
+            if observations[0] is None:  # the positions are its features
                 return next_tensordict
-            position = self._get_position(next_tensordict, observations[0])
-        elif len(missing) == len(observations):
-            return next_tensordict
+            self._fit_position_dims(observations[0].shape)
+            position = observations[0][..., slice(*self.position_dims)]
         else:
             position = next_tensordict.get(self.position_key, None)
             if position is None:
                 if self.missing_tolerance:
                     return next_tensordict
-                position = self._get_position(next_tensordict, None)  # raises KeyError
-        results = []
-        for key, obs in zip(self.in_keys, observations):
-            if obs is None:
-                results.append(None)
-                continue
-            self._check(key, obs, position)
-            results.append(self.mean_field(obs, position))
-        for i, (obs, mf) in enumerate(zip(observations, results)):
-            if mf is None:
-                continue
-            next_tensordict.set(self.out_keys[i], mf)
-            if self.concat:
-                next_tensordict.set(
-                    self.concat_keys[i], torch.cat([obs.to(mf.dtype), mf], dim=-1)
-                )
+                raise _missing(self.position_key, next_tensordict.keys(True, True))
+        present = [
+            (key, out, obs)
+            for key, out, obs in zip(self.in_keys, self.out_keys, observations)
+            if obs is not None
+        ]
+        for key, _, obs in present:
+            self._check(key, obs.shape, position.shape)
+        for _, out, obs in present:
+            next_tensordict.set(out, self.mean_field(obs, position))
         return next_tensordict
 
     forward = _call
@@ -483,77 +445,28 @@ class MeanFieldTransform(Transform):
                 f"{self.in_keys} and the positions, got {type(observation_spec).__name__}."
             )
         keys = set(observation_spec.keys(True, True))
-        env_batch_dims = len(observation_spec.shape)
-        agent_dim = self.agent_dim
-        if self.position_key is not None:
-            if self.position_key not in keys:
-                raise KeyError(
-                    f"MeanFieldTransform: position key {self.position_key!r} is not in the "
-                    f"observation spec (keys: {sorted(map(str, keys))})."
-                )
+        for key in (*self.in_keys, self.position_key):
+            if key is not None and key not in keys:
+                raise _missing(key, keys)
+        if self.position_dims is not None:
+            pos_shape = self._fit_position_dims(observation_spec[self.in_keys[0]].shape)
+        else:
             pos_shape = observation_spec[self.position_key].shape
-            if len(pos_shape) < 2 or pos_shape[-1] not in (2, 3):
-                raise ValueError(
-                    f"MeanFieldTransform: position key {self.position_key!r} must hold 2-D or 3-D "
-                    f"positions [*batch, n_agents, 2 | 3], got spec shape {tuple(pos_shape)}."
-                )
-        new_specs = {}
-        for i, key in enumerate(self.in_keys):
-            if key not in keys:
-                raise KeyError(
-                    f"MeanFieldTransform: observation key {key!r} is not in the observation spec "
-                    f"(keys: {sorted(map(str, keys))})."
-                )
+        for key, out in zip(self.in_keys, self.out_keys):
             spec = observation_spec[key]
             shape = spec.shape
-            if len(shape) < max(2, -agent_dim) or len(shape) + agent_dim < env_batch_dims:
-                raise ValueError(
-                    f"MeanFieldTransform: observation {key!r} of spec shape {tuple(shape)} has no "
-                    f"agent dimension at agent_dim={agent_dim} (env batch size "
-                    f"{tuple(observation_spec.shape)}); expected [*batch, n_agents, *features]."
-                )
-            if self.position_dims is not None and shape[-1] < self.position_dims[1]:
-                raise ValueError(
-                    f"MeanFieldTransform: position_dims={self.position_dims} does not fit the "
-                    f"observation {key!r} of spec shape {tuple(shape)}."
-                )
-            if self.position_key is not None:
-                pos_shape = observation_spec[self.position_key].shape
-                if pos_shape[-2] != shape[agent_dim]:
-                    raise ValueError(
-                        f"MeanFieldTransform: position key {self.position_key!r} has "
-                        f"{pos_shape[-2]} agents but observation {key!r} has {shape[agent_dim]}."
-                    )
-            dtype = spec.dtype if spec.dtype.is_floating_point else torch.get_default_dtype()
-            extra = self._extra_features()
-            if agent_dim == -1:
-                mf_shape = (*shape, 1 + extra) if extra else tuple(shape)
-                base_last = 1
+            self._check(key, shape, pos_shape, env_batch_dims=len(observation_spec.shape))
+            if self.agent_dim == -1:  # a scalar per agent: (value, count) along a new last dim
+                shape = (*shape, 2) if self.count_feature else shape
             else:
-                mf_shape = (*shape[:-1], shape[-1] + extra)
-                base_last = shape[-1]
-            new_specs[self.out_keys[i]] = Unbounded(
-                shape=mf_shape, dtype=dtype, device=spec.device
-            )
-            if self.concat:
-                new_specs[self.concat_keys[i]] = Unbounded(
-                    shape=(*shape[:-1], base_last + mf_shape[-1]),
-                    dtype=dtype,
-                    device=spec.device,
-                )
-        for key, spec in new_specs.items():
-            observation_spec[key] = spec
+                shape = (*shape[:-1], shape[-1] + int(self.count_feature))
+            dtype = spec.dtype if spec.dtype.is_floating_point else torch.get_default_dtype()
+            observation_spec[out] = Unbounded(shape=shape, dtype=dtype, device=spec.device)
         return observation_spec
 
     def __repr__(self) -> str:
-        pos = (
-            f"position_dims={self.position_dims}"
-            if self.position_dims is not None
-            else f"position_key={self.position_key}"
-        )
-        concat = f", concat_keys={self.concat_keys}" if self.concat else ""
         return (
-            f"{type(self).__name__}(in_keys={self.in_keys}, out_keys={self.out_keys}, {pos}, "
+            f"{type(self).__name__}(in_keys={self.in_keys}, out_keys={self.out_keys}, {self._positions}, "
             f"weighting={self.weighting!r}, radius={self.radius}, eps={self.eps}, "
-            f"agent_dim={self.agent_dim}{concat})"
+            f"agent_dim={self.agent_dim})"
         )
