@@ -65,12 +65,8 @@ def ifds_velocity(
     *,
     v0: float = 1.0,
     arrival_radius: float = 0.1,
-    u_max: float = 5.0,
-    velocity_decay: float = 8.0,
-    surface_floor: float = 0.0,
     eps: float = 1e-6,
-    exp_clip: float = 30.0,
-    tangent_frame: str = "obstacle",
+    **flow_kwargs,
 ) -> torch.Tensor:
     """Disturbed flow ``ubar`` of every UAV, vectorised over any batch of UAVs and obstacles.
 
@@ -84,14 +80,9 @@ def ifds_velocity(
         obstacle_velocity: ``[*B, C, 3]`` obstacle velocities ``v_c``, or ``None`` (static).
         v0: speed of the initial flow.
         arrival_radius: distance to the goal under which the initial flow shrinks linearly.
-        u_max: bound on ``||ubar||``.
-        velocity_decay: ``lambda`` in ``exp(-Gamma/lambda)``.
-        surface_floor: floor of the surface distance ``||p - p_c|| - rho_ic`` in eq. (9.1) for
-            UAVs outside the obstacle (``0`` is the paper's formula).
         eps: floor of distances and of ``Gamma - 1`` in the weights.
-        exp_clip: bound on the exponent of eq. (9.1).
-        tangent_frame: ``"obstacle"`` (default: ``kappa`` in each obstacle's frame) or
-            ``"world"`` (the ablation), see the module docstring.
+        **flow_kwargs: the flow's constants, as :func:`ifds_flow` (``u_max``, ``velocity_decay``,
+            ``surface_floor``, ``exp_clip``, ``tangent_frame``).
 
     Returns:
         ``[*B, 3]`` disturbed flow ``ubar``; ``position + ubar * dt`` is the next position.
@@ -112,11 +103,7 @@ def ifds_velocity(
     rel = position.unsqueeze(-2) - obstacle_position  # [*B, C, 3]
     dist = rel.norm(dim=-1)
     rel_v = None if obstacle_velocity is None else (rel * obstacle_velocity).sum(-1)
-    return ifds_flow(
-        u, d_goal, action, rel, dist, obstacle_radius, obstacle_mask, rel_v,
-        u_max=u_max, velocity_decay=velocity_decay, surface_floor=surface_floor, eps=eps, exp_clip=exp_clip,
-        tangent_frame=tangent_frame,
-    )
+    return ifds_flow(u, d_goal, action, rel, dist, obstacle_radius, obstacle_mask, rel_v, eps=eps, **flow_kwargs)
 
 
 def ifds_flow(
@@ -143,6 +130,14 @@ def ifds_flow(
         action: ``[*B, 3]``; ``rel``: ``[*B, C, 3]`` = ``p - p_c``; ``dist``: ``[*B, C]`` = ``||rel||``.
         obstacle_radius, obstacle_mask: as in :func:`ifds_velocity`.
         rel_v: ``[*B, C]`` = ``(p - p_c) . v_c`` for moving obstacles, or ``None``.
+        u_max: bound on ``||ubar||``.
+        velocity_decay: ``lambda`` in ``exp(-Gamma/lambda)``.
+        surface_floor: floor of the surface distance ``||p - p_c|| - rho_ic`` in eq. (9.1) for
+            UAVs outside the obstacle (``0`` is the paper's formula).
+        eps: floor of distances and of ``Gamma - 1`` in the weights.
+        exp_clip: bound on the exponent of eq. (9.1).
+        tangent_frame: ``"obstacle"`` (default: ``kappa`` in each obstacle's frame) or
+            ``"world"`` (the ablation), see the module docstring.
 
     Both frames are computed without building a 3x3 matrix per obstacle: with unit normals
     ``nh_c`` and normalised weights ``w_c``,

@@ -21,10 +21,10 @@ def build_observation(
     velocity: torch.Tensor,
     hazard_position: torch.Tensor,
     hazard_mask: torch.Tensor,
-    d_nei: float,
     n_slots: int,
     hazard_distance: torch.Tensor | None = None,
     *,
+    d_nei: float,
     layout: str = "relative",
     world_low: Sequence[float] = (-5.0, -5.0, 0.0),
     world_high: Sequence[float] = (5.0, 5.0, 4.0),
@@ -51,9 +51,9 @@ def build_observation(
     Args:
         position, start, goal, velocity: ``[*B, n, 3]``.
         hazard_position: ``[*B, K, 3]``; hazard_mask: ``[*B, K]`` bool (slots in use).
-        d_nei: neighbourhood radius.
         n_slots: hazard slots in the observation.
         hazard_distance: ``[*B, n, K]`` UAV-hazard distances if already computed.
+        d_nei: neighbourhood radius.
         layout: ``"relative"`` or ``"absolute"``.
         world_low, world_high: corners of the world box (``"relative"`` only).
         v0: speed of the goal flow (``"relative"`` only).
@@ -104,22 +104,11 @@ def build_observation(
     return torch.cat(parts, -1)
 
 
-def scenario_observation(
-    cfg,
-    position: torch.Tensor,
-    start: torch.Tensor,
-    goal: torch.Tensor,
-    velocity: torch.Tensor,
-    hazard_position: torch.Tensor,
-    hazard_mask: torch.Tensor,
-    n_slots: int,
-    hazard_distance: torch.Tensor | None = None,
-) -> torch.Tensor:
+def scenario_observation(cfg, *tensors: torch.Tensor, **kwargs) -> torch.Tensor:
     """:func:`build_observation` with the layout and scales of a :class:`~torchrl_ctfde.envs.ScenarioConfig`.
 
-    What the env, the planners and the runtimes call, so they all observe alike.
+    What the env, the planners and the runtimes call, so they all observe alike. ``tensors`` and
+    ``kwargs``: the arguments of :func:`build_observation` from ``position`` to ``hazard_distance``.
     """
-    return build_observation(
-        position, start, goal, velocity, hazard_position, hazard_mask, cfg.d_nei, n_slots, hazard_distance,
-        layout=cfg.observation, world_low=cfg.world_low, world_high=cfg.world_high, v0=cfg.v0,
-    )
+    return build_observation(*tensors, d_nei=cfg.d_nei, layout=cfg.observation, world_low=cfg.world_low,
+                             world_high=cfg.world_high, v0=cfg.v0, **kwargs)
