@@ -57,18 +57,6 @@ class ClosedLoopResult:
         }
 
 
-def _frame(k, t, ids, pos, vel, hazards, radius, targets=None):
-    frame = {
-        "frame": k,
-        "t": t,
-        "uavs": {i: ({"position": p, "velocity": v} if v is not None else p) for i, p, v in zip(ids, pos, vel)},
-        "hazards": [{"position": h, "radius": radius} for h in hazards],
-    }
-    if targets is not None:
-        frame["targets"] = targets
-    return frame
-
-
 def run_closed_loop(
     make_station: Callable[[], GroundStation],
     seeds: Sequence[int],
@@ -125,11 +113,14 @@ def run_closed_loop(
         errors = steps = 0
         for k in range(max_steps):
             pos, vel = td["agents", "position"][0], td["agents", "velocity"][0]
-            hz_mask = td["hazards", "mask"][0, :, 0]
-            frame = _frame(
-                k, round(k * cfg.dt, 9), ids, pos.tolist(), vel.tolist() if send_velocity else [None] * n_uavs,
-                td["hazards", "position"][0][hz_mask].tolist(), cfg.rho_o, targets if k == 0 else None,
-            )
+            uavs = dict(zip(ids, pos.tolist()))
+            if send_velocity:
+                uavs = {i: {"position": p, "velocity": v} for i, p, v in zip(ids, pos.tolist(), vel.tolist())}
+            hazards = td["hazards", "position"][0][td["hazards", "mask"][0, :, 0]].tolist()
+            frame = {"frame": k, "t": round(k * cfg.dt, 9), "uavs": uavs,
+                     "hazards": [{"position": h, "radius": cfg.rho_o} for h in hazards]}
+            if k == 0:
+                frame["targets"] = targets
             reply = station.handle_line(json.dumps(frame))
             errors += not reply["ok"]
             commands = reply["commands"]

@@ -99,17 +99,6 @@ def make_checkpoint(actor: nn.Module, **config) -> dict:
     return {"actor": {k: v.detach().clone() for k, v in actor.state_dict().items()}, "config": policy_config(config)}
 
 
-def _read_checkpoint(checkpoint) -> tuple[dict, dict]:
-    if isinstance(checkpoint, (str, os.PathLike)):
-        checkpoint = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    if not isinstance(checkpoint, Mapping):
-        raise ValueError(f"checkpoint must be a dict or a file holding one, got {type(checkpoint).__name__}.")
-    for key in ("actor", "config"):
-        if key not in checkpoint:
-            raise ValueError(f"checkpoint is missing {key!r} (has {sorted(checkpoint)}).")
-    return checkpoint["actor"], policy_config(checkpoint["config"])
-
-
 class _ActorOnTensors(nn.Module):
     """The checkpoint's TensorDict actor as a tensor-in, tensor-out module (what gets exported)."""
 
@@ -130,10 +119,17 @@ def build_actor(checkpoint) -> tuple[nn.Module, dict]:
     """The checkpoint's actor (a ``TensorDictSequential``) with its weights loaded, and its config."""
     from torchrl_ctfde.modules.actor_critic import make_actor
 
-    state, config = _read_checkpoint(checkpoint)
+    if isinstance(checkpoint, (str, os.PathLike)):
+        checkpoint = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    if not isinstance(checkpoint, Mapping):
+        raise ValueError(f"checkpoint must be a dict or a file holding one, got {type(checkpoint).__name__}.")
+    for key in ("actor", "config"):
+        if key not in checkpoint:
+            raise ValueError(f"checkpoint is missing {key!r} (has {sorted(checkpoint)}).")
+    config = policy_config(checkpoint["config"])
     actor = make_actor(config["observation_dim"], num_cells=config["num_cells"])
     try:
-        actor.load_state_dict(state, strict=True)
+        actor.load_state_dict(checkpoint["actor"], strict=True)
     except RuntimeError as err:
         raise ValueError(
             f"checkpoint['actor'] does not fit make_actor({config['observation_dim']}, "
@@ -167,8 +163,7 @@ def export_policy(checkpoint, path: str | os.PathLike) -> Path:
         (torch.Size([5, 3]), 1)
     """
     actor, config = build_actor(checkpoint)
-    first = actor[0]
-    wrapped = _ActorOnTensors(actor, first.in_keys[0], actor.out_keys[-1]).eval()
+    wrapped = _ActorOnTensors(actor, actor[0].in_keys[0], actor.out_keys[-1]).eval()
     example = torch.zeros(2, config["observation_dim"])
     n = torch.export.Dim("n_uavs", min=1, max=_MAX_UAVS)
     with torch.no_grad():
@@ -202,8 +197,6 @@ def load_exported_policy(path: str | os.PathLike) -> ExportedPolicy:
     if version != FORMAT_VERSION:
         raise ValueError(f"{os.fspath(path)!r} has policy format version {version!r}, expected {FORMAT_VERSION}.")
     meta.pop("torch", None)
-    # the runtime checks shapes itself; the per-call guard check costs more than the MLP
-    actor = program.module(check_guards=False)
-    actor.requires_grad_(False)  # inference only
-    return ExportedPolicy(actor, meta)
+    # inference only; the runtime checks shapes itself, the per-call guard check costs more than the MLP
+    return ExportedPolicy(program.module(check_guards=False).requires_grad_(False), meta)
 

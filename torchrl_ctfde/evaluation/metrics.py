@@ -47,16 +47,15 @@ def episode_metrics(rollout: TensorDictBase) -> List[Dict[str, float]]:
     keep = torch.arange(T, device=done.device).unsqueeze(0) <= last.unsqueeze(1)  # [B, T]
     reward = nxt.get(("agents", "reward"))[..., 0]  # [B, T, n]
     per_agent = (reward * keep.unsqueeze(-1)).sum(1)  # [B, n]
-    at_end = lambda key: nxt.get(("agents", "info", key))[torch.arange(B), last][..., 0]  # noqa: E731
-    success = nxt.get("terminated")[..., 0][torch.arange(B), last]
+    at_end = lambda *key: nxt.get(key)[torch.arange(B), last][..., 0]  # noqa: E731
     out = {
-        "success": success.float(),
+        "success": at_end("terminated").float(),
         "steps": (last + 1).float(),
         "return": per_agent.mean(-1),
         "return_total": per_agent.sum(-1),
-        "collisions": at_end("collisions").sum(-1).float(),
-        "path_length": at_end("path_length").mean(-1),
-        "reached_fraction": at_end("reached").float().mean(-1),
+        "collisions": at_end("agents", "info", "collisions").sum(-1).float(),
+        "path_length": at_end("agents", "info", "path_length").mean(-1),
+        "reached_fraction": at_end("agents", "info", "reached").float().mean(-1),
     }
     cols = {k: v.tolist() for k, v in out.items()}
     return [{k: cols[k][b] for k in METRIC_NAMES} for b in range(B)]

@@ -11,6 +11,26 @@ from tensordict import TensorDictBase
 __all__ = ["plot_trajectories_3d"]
 
 
+def _pyplot():
+    """``matplotlib.pyplot`` on the file-only Agg backend (no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: str | Path, dpi: int) -> Path:
+    """Lays out ``fig``, writes it to ``path`` (creating the folder) and closes it."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    _pyplot().close(fig)
+    return path
+
+
 def _sphere(ax, centre, radius, color):
     u, v = np.mgrid[0 : 2 * math.pi : 16j, 0 : math.pi : 9j]
     ax.plot_wireframe(
@@ -53,11 +73,7 @@ def plot_trajectories_3d(
         >>> out.exists()
         True
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     td = rollout[env_index]
     done = td.get(("next", "done"))[..., 0].cpu().numpy()
     T = int(np.argmax(done)) + 1 if done.any() else done.shape[0]
@@ -84,21 +100,11 @@ def plot_trajectories_3d(
         ax.scatter(targets[:, 0], targets[:, 1], targets[:, 2], color="k", marker="*", s=90, label="target areas")
         for k in np.nonzero(hz_mask[t - 1])[0]:
             _sphere(ax, hz_pos[t - 1, k], hz_rad[t - 1, k], "red")
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_zlim(lo[2], hi[2])
+        ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), zlim=(lo[2], hi[2]), xlabel="x", ylabel="y", zlabel="z",
+               title=f"t = {t} steps, collisions so far: {int(collisions[t - 1].sum())}")
         ax.set_box_aspect(tuple(hi - lo))  # true proportions: hazards are spheres
-        ax.set_xlabel("x")
-        ax.set_ylabel("y")
-        ax.set_zlabel("z")
-        ax.set_title(f"t = {t} steps, collisions so far: {int(collisions[t - 1].sum())}")
         if p_idx == 0:
             ax.legend(loc="upper left", fontsize=8)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=110)

@@ -29,8 +29,7 @@ PAPER_TABLE1: Dict[tuple, tuple] = {
 }
 
 #: Table II of the paper: ``(V, method, n_uavs) -> (Ti. s, Re., Co.)``.
-PAPER_TABLE2: Dict[tuple, tuple] = {}
-for _v, _rows in {
+PAPER_TABLE2: Dict[tuple, tuple] = {(v, m, u): cell for v, rows in {
     15: {"RRT*": [(2.46, -861, 0), (4.02, -951, 0), (7.13, -1178, 1)],
          "ACO": [(5.57, -817, 0), (9.39, -870, 0), (18.16, -1004, 0)],
          "Dec-DDPG": [(0.95, -2759, 10), (0.98, -2872, 11), (0.99, -3080, 13)],
@@ -43,10 +42,7 @@ for _v, _rows in {
         "ACO": [(13.72, -912, 0), (23.09, -977, 0), (39.16, -1131, 0)],
         "Dec-DDPG": [(1.26, -2869, 11), (1.27, -3044, 13), (1.29, -3263, 16)],
         "CTFDE": [(1.66, -1081, 0), (1.69, -1155, 0), (1.70, -1256, 0)]},
-}.items():
-    for _m, _cells in _rows.items():
-        for _u, _cell in zip((8, 10, 12), _cells):
-            PAPER_TABLE2[(_v, _m, _u)] = _cell
+}.items() for m, cells in rows.items() for u, cell in zip((8, 10, 12), cells)}  # cells: U8, U10, U12
 
 #: Columns of :func:`summarize`'s rows.
 SUMMARY_FIELDS = (
@@ -62,6 +58,10 @@ def _num(x) -> float:
         return float(x)
     except (TypeError, ValueError):
         return math.nan
+
+
+def _mean(values: List[float]) -> float:
+    return sum(values) / len(values) if values else math.nan
 
 
 def summarize(rows: Iterable[Mapping], keys: Sequence[str] = ("method", "n_uavs", "V")) -> List[Dict]:
@@ -86,12 +86,9 @@ def summarize(rows: Iterable[Mapping], keys: Sequence[str] = ("method", "n_uavs"
         row: Dict = dict(zip(keys, key))
         row["instances"], row["errors"] = len(rs), len(rs) - len(ok)
         for f in _MEAN_FIELDS:
-            vals = [_num(r.get(f)) for r in ok if not math.isnan(_num(r.get(f)))]
-            row[f] = sum(vals) / len(vals) if vals else math.nan
-        succ = [_num(r.get("success")) for r in ok]
-        row["success_rate"] = sum(succ) / len(succ) if succ else math.nan
-        fails = [_num(r.get("failed_plans", 0)) for r in ok]
-        row["failed_plans"] = sum(fails) / len(fails) if fails else math.nan
+            row[f] = _mean([_num(r.get(f)) for r in ok if not math.isnan(_num(r.get(f)))])
+        row["success_rate"] = _mean([_num(r.get("success")) for r in ok])
+        row["failed_plans"] = _mean([_num(r.get("failed_plans", 0)) for r in ok])
         row["status"] = "ok" if ok else "all instances failed"
         out.append(row)
     return out
@@ -99,9 +96,8 @@ def summarize(rows: Iterable[Mapping], keys: Sequence[str] = ("method", "n_uavs"
 
 def not_trained_row(method: str, n_uavs: int, V: int) -> Dict:
     """A summary row for a learned method without a checkpoint yet."""
-    row = {f: math.nan for f in SUMMARY_FIELDS}
-    row.update(method=method, n_uavs=n_uavs, V=V, instances=0, errors=0, status="not trained yet")
-    return row
+    return dict.fromkeys(SUMMARY_FIELDS, math.nan) | dict(
+        method=method, n_uavs=n_uavs, V=V, instances=0, errors=0, status="not trained yet")
 
 
 def write_csv(rows: Sequence[Mapping], path: str | Path, fields: Sequence[str] | None = None) -> Path:
@@ -112,8 +108,7 @@ def write_csv(rows: Sequence[Mapping], path: str | Path, fields: Sequence[str] |
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
-        for r in rows:
-            w.writerow(r)
+        w.writerows(rows)
     return path
 
 
@@ -125,9 +120,7 @@ def read_csv(path: str | Path) -> List[Dict]:
 
 def _fmt(x, digits: int) -> str:
     v = _num(x)
-    if math.isnan(v):
-        return "-"
-    return f"{v:.{digits}f}"
+    return "-" if math.isnan(v) else f"{v:.{digits}f}"
 
 
 #: What the tables' Co. column counts (printed under every table).

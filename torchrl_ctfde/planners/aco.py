@@ -29,7 +29,7 @@ from typing import Dict, Sequence, Tuple
 
 import torch
 
-from torchrl_ctfde.validation import check_int, check_number
+from torchrl_ctfde.validation import check_int, check_number, require
 from torchrl_ctfde.planners.base import InstanceState, Planner, segment_clearance
 
 __all__ = ["ACOPlanner"]
@@ -42,20 +42,14 @@ class _Lattice:
 
     def __init__(self, lo: torch.Tensor, hi: torch.Tensor, spacing: float):
         counts = [int(math.floor(float(hi[a] - lo[a]) / spacing + 1e-6)) + 1 for a in range(3)]
-        axes = [lo[a] + spacing * torch.arange(counts[a], dtype=torch.float32) for a in range(3)]
-        grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)  # [nx, ny, nz, 3]
-        self.counts = counts
-        self.coords = grid.reshape(-1, 3)
-        idx = torch.stack(torch.meshgrid(*[torch.arange(c) for c in counts], indexing="ij"), -1).reshape(-1, 1, 3)
-        nb = idx + _DIRS.unsqueeze(0)  # [N, 26, 3]
+        idx = torch.stack(torch.meshgrid(*[torch.arange(c) for c in counts], indexing="ij"), -1).reshape(-1, 3)
+        self.counts, self.coords = counts, lo + spacing * idx.float()  # x-major node order
+        self.n_nodes = int(idx.shape[0])
+        nb = idx.unsqueeze(1) + _DIRS  # [N, 26, 3]
         inside = ((nb >= 0) & (nb < torch.tensor(counts))).all(-1)
         flat = (nb[..., 0] * counts[1] + nb[..., 1]) * counts[2] + nb[..., 2]
         self.neighbours = torch.where(inside, flat, torch.full_like(flat, -1))
         self.move_length = _DIRS.float().norm(dim=-1) * spacing  # [26]
-
-    @property
-    def n_nodes(self) -> int:
-        return int(self.coords.shape[0])
 
 
 class ACOPlanner(Planner):
@@ -115,31 +109,24 @@ class ACOPlanner(Planner):
         max_moves: int | None = None,
         seed: int | None = None,
     ):
-        check_number("spacing", spacing, 0, low_open=True)
-        check_int("n_ants", n_ants)
-        check_int("n_iterations", n_iterations)
-        check_number("time_budget", time_budget, 0, low_open=True)
-        check_number("alpha", alpha, 0)
-        check_number("beta", beta, 0)
-        check_number("evaporation", evaporation, 0, 1, low_open=True, high_open=True)
-        check_number("deposit", deposit, 0, low_open=True)
-        check_number("elite_fraction", elite_fraction, 0, 0.5, low_open=True)
-        check_number("chaos", chaos, 0)
-        check_number("temperature", temperature, 0)
-        check_number("cooling", cooling, 0, 1, low_open=True)
-        if len(tau_bounds) != 2 or not 0 < tau_bounds[0] < tau_bounds[1]:
-            raise ValueError(f"tau_bounds must be (tau_min, tau_max) with 0 < tau_min < tau_max, got {tau_bounds!r}.")
-        if clearance is not None:
-            check_number("clearance", clearance, 0)
-        if max_moves is not None:
-            check_int("max_moves", max_moves)
-        self.spacing, self.n_ants, self.n_iterations = float(spacing), n_ants, n_iterations
-        self.time_budget, self.alpha, self.beta = float(time_budget), float(alpha), float(beta)
-        self.evaporation, self.deposit, self.elite_fraction = float(evaporation), float(deposit), float(elite_fraction)
-        self.chaos, self.temperature, self.cooling = float(chaos), float(temperature), float(cooling)
+        self.spacing = check_number("spacing", spacing, 0, low_open=True)
+        self.n_ants = check_int("n_ants", n_ants)
+        self.n_iterations = check_int("n_iterations", n_iterations)
+        self.time_budget = check_number("time_budget", time_budget, 0, low_open=True)
+        self.alpha = check_number("alpha", alpha, 0)
+        self.beta = check_number("beta", beta, 0)
+        self.evaporation = check_number("evaporation", evaporation, 0, 1, low_open=True, high_open=True)
+        self.deposit = check_number("deposit", deposit, 0, low_open=True)
+        self.elite_fraction = check_number("elite_fraction", elite_fraction, 0, 0.5, low_open=True)
+        self.chaos = check_number("chaos", chaos, 0)
+        self.temperature = check_number("temperature", temperature, 0)
+        self.cooling = check_number("cooling", cooling, 0, 1, low_open=True)
+        require(len(tau_bounds) == 2 and 0 < tau_bounds[0] < tau_bounds[1], "tau_bounds",
+                "(tau_min, tau_max) with 0 < tau_min < tau_max", tau_bounds)
         self.tau_bounds = (float(tau_bounds[0]), float(tau_bounds[1]))
-        self.clearance = None if clearance is None else float(clearance)
-        self.shortcut, self.max_moves, self.seed = bool(shortcut), max_moves, seed
+        self.clearance = None if clearance is None else check_number("clearance", clearance, 0)
+        self.max_moves = None if max_moves is None else check_int("max_moves", max_moves)
+        self.shortcut, self.seed = bool(shortcut), seed
         self._lattices: Dict[tuple, _Lattice] = {}
         self.reset()
 
@@ -156,9 +143,7 @@ class ACOPlanner(Planner):
     # ---------------------------------------------------------------- geometry
     @staticmethod
     def _clear(a: torch.Tensor, b: torch.Tensor, centres: torch.Tensor, radii: torch.Tensor) -> torch.Tensor:
-        if centres.shape[0] == 0:
-            return torch.ones(a.shape[:-1], dtype=torch.bool)
-        return (segment_clearance(a, b, centres) > radii).all(-1)
+        return (segment_clearance(a, b, centres) > radii).all(-1)  # no obstacle: all clear
 
     def _snap(self, lat, point, node_ok, centres, radii, k: int = 27):
         """Nearest valid node reachable from ``point`` in a straight clear line, or ``-1``."""
@@ -191,45 +176,36 @@ class ACOPlanner(Planner):
         centres, radii = state.obstacles(margin)
         hard_c, hard_r = state.obstacles(0.0)
         N, D = lat.n_nodes, lat.neighbours.shape[1]
-        if centres.shape[0]:
-            node_ok = (torch.cdist(lat.coords, centres) > radii).all(-1)
-        else:
-            node_ok = torch.ones(N, dtype=torch.bool)
+        dist = torch.cdist(lat.coords, centres)  # [N, m]; with no obstacle every node and edge is free
+        node_ok = (dist > radii).all(-1)
         nb = lat.neighbours
         nb_c = nb.clamp(min=0)
         edge_ok = (nb >= 0) & node_ok.unsqueeze(-1) & node_ok[nb_c]
-        if centres.shape[0]:
-            # only edges leaving a node within one diagonal move of an obstacle can cut it
-            near = (torch.cdist(lat.coords, centres) < radii + self.spacing * math.sqrt(3)).any(-1).nonzero().squeeze(-1)
-            if near.numel():
-                edge_ok[near] &= self._clear(
-                    lat.coords[near].unsqueeze(1).expand(near.numel(), D, 3), lat.coords[nb_c[near]], centres, radii
-                )
+        # only edges leaving a node within one diagonal move of an obstacle can cut it
+        near = (dist < radii + self.spacing * math.sqrt(3)).any(-1).nonzero().squeeze(-1)
+        if near.numel():
+            edge_ok[near] &= self._clear(
+                lat.coords[near].unsqueeze(1).expand(near.numel(), D, 3), lat.coords[nb_c[near]], centres, radii
+            )
 
         paths, statuses = [None] * len(uavs), ["no_path"] * len(uavs)
-        plan_rows, starts, goals, s_nodes, g_nodes, uav_obs = [], [], [], [], [], []
+        in_box = lambda x: bool(((x >= lo - 1e-6) & (x <= hi + 1e-6)).all())  # noqa: E731
+        plans = []
         for r, i in enumerate(uavs):
             p, g = state.position[i], state.goal[i]
-            in_box = lambda x: bool(((x >= lo - 1e-6) & (x <= hi + 1e-6)).all())  # noqa: E731
-            if not in_box(p) or (hard_c.shape[0] and bool(((hard_c - p).norm(dim=-1) <= hard_r).any())):
+            if not in_box(p) or bool(((hard_c - p).norm(dim=-1) <= hard_r).any()):
                 statuses[r] = "start_invalid"
                 continue
             oc, orad = state.obstacles_for(i, margin)
-            if not in_box(g) or (oc.shape[0] and bool(((oc - g).norm(dim=-1) <= orad).any())):
+            if not in_box(g) or bool(((oc - g).norm(dim=-1) <= orad).any()):
                 statuses[r] = "goal_invalid"
                 continue
-            sn = self._snap(lat, p, node_ok, oc, orad)
-            gn = self._snap(lat, g, node_ok, oc, orad)
-            if sn < 0 or gn < 0:
-                continue
-            plan_rows.append(r)
-            starts.append(p)
-            goals.append(g)
-            s_nodes.append(sn)
-            g_nodes.append(gn)
-            uav_obs.append((oc, orad))
-        if not plan_rows:
+            sn, gn = self._snap(lat, p, node_ok, oc, orad), self._snap(lat, g, node_ok, oc, orad)
+            if sn >= 0 and gn >= 0:
+                plans.append((r, p, g, sn, gn, (oc, orad)))
+        if not plans:
             return paths, statuses, {"iterations": 0.0}
+        plan_rows, starts, goals, s_nodes, g_nodes, uav_obs = zip(*plans)
 
         U, A = len(plan_rows), self.n_ants
         gen = self._gen
@@ -243,7 +219,6 @@ class ACOPlanner(Planner):
         extra = (start_t - lat.coords[s_nodes_t]).norm(dim=-1) + (goal_t - lat.coords[g_nodes_t]).norm(dim=-1)
         eta = 1.0 / ((lat.coords.unsqueeze(0) - lat.coords[g_nodes_t].unsqueeze(1)).norm(dim=-1) + 0.5 * self.spacing)
         eta_b = eta.pow(self.beta)  # [U, N]
-        tau_min, tau_max = self.tau_bounds
         z = torch.rand(U, N, D, generator=gen).clamp(1e-3, 1 - 1e-3)
         for _ in range(5):
             z = self._chaos(z)
@@ -340,7 +315,7 @@ class ACOPlanner(Planner):
             if self.chaos > 0:
                 z = self._chaos(z)
                 tau = tau + self.chaos * tau.mean() * (z - 0.5)
-            tau = tau.clamp(tau_min, tau_max)
+            tau = tau.clamp(*self.tau_bounds)
 
         for u, r in enumerate(plan_rows):
             if not bool(torch.isfinite(best_len[u])):

@@ -1,13 +1,8 @@
 """One interface for every non-learning planner, and the closed loop that flies their plans.
 
-A :class:`Planner` looks at one instance (:class:`InstanceState`: where the UAVs are, where they
-go, where the hazards are now) and returns a :class:`PlanResult`: one waypoint path per UAV, or a
-failure status saying why there is none. :class:`PlannerController` runs a planner in closed loop
-on :class:`~torchrl_ctfde.envs.position_command.PositionCommandEnv`: it plans at the start, RE-PLANS
-EVERY TIME THE HAZARDS CHANGE (so planning time grows as the change interval ``V`` shrinks),
-retries UAVs whose plan failed, and turns the paths into per-step position commands (at most
-``V0 dt`` along the path per step). It keeps the planning time (the tables' "Ti.") and a record of
-every failed plan.
+A :class:`Planner` looks at one instance (:class:`InstanceState`) and returns a :class:`PlanResult`:
+one waypoint path per UAV, or a failure status saying why there is none. :class:`PlannerController`
+flies the plans on :class:`~torchrl_ctfde.envs.position_command.PositionCommandEnv`.
 """
 from __future__ import annotations
 
@@ -19,6 +14,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_ctfde.envs.scenario import ScenarioConfig
+from torchrl_ctfde.validation import check_int, check_number, require
 
 __all__ = [
     "PLAN_STATUSES",
@@ -135,17 +131,13 @@ class InstanceState:
             ``(low [3], high [3])``.
         """
         cfg = self.scenario
-        pts = torch.cat([self.position, self.goal], 0)
-        lo = torch.tensor([min(cfg.world_low[0], float(pts[:, 0].min())), min(cfg.world_low[1], float(pts[:, 1].min())),
-                           cfg.h_min])
-        hi = torch.tensor([max(cfg.world_high[0], float(pts[:, 0].max())),
-                           max(cfg.world_high[1], float(pts[:, 1].max())), cfg.h_max])
+        xy = torch.cat([self.position, self.goal], 0)[:, :2]
+        box_lo, box_hi = torch.tensor(cfg.world_low[:2]), torch.tensor(cfg.world_high[:2])
+        lo, hi = torch.minimum(box_lo, xy.min(0).values), torch.maximum(box_hi, xy.max(0).values)
         if quantum > 0:
-            base_lo = torch.tensor(cfg.world_low[:2])
-            lo[:2] = base_lo - torch.ceil((base_lo - lo[:2]) / quantum - 1e-6).clamp(min=0) * quantum
-            base_hi = torch.tensor(cfg.world_high[:2])
-            hi[:2] = base_hi + torch.ceil((hi[:2] - base_hi) / quantum - 1e-6).clamp(min=0) * quantum
-        return lo, hi
+            lo = box_lo - torch.ceil((box_lo - lo) / quantum - 1e-6).clamp(min=0) * quantum
+            hi = box_hi + torch.ceil((hi - box_hi) / quantum - 1e-6).clamp(min=0) * quantum
+        return torch.cat([lo, torch.tensor([cfg.h_min])]), torch.cat([hi, torch.tensor([cfg.h_max])])
 
     def obstacles(self, clearance: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         """Static obstacles of a path search, with the collision radii a UAV centre must keep out of.
@@ -156,16 +148,10 @@ class InstanceState:
         Returns:
             ``(centres [m, 3], radii [m])``.
         """
-        cfg = self.scenario
-        parked = self.position[~self.active]
-        centres = torch.cat([self.hazard_position.reshape(-1, 3), parked], 0)
-        radii = torch.cat(
-            [
-                torch.full((self.hazard_position.reshape(-1, 3).shape[0],), cfg.rho_ik + clearance),
-                torch.full((parked.shape[0],), cfg.rho_ij + clearance),
-            ]
-        )
-        return centres, radii
+        hazards, parked = self.hazard_position.reshape(-1, 3), self.position[~self.active]
+        radii = torch.cat([torch.full((hazards.shape[0],), self.scenario.rho_ik + clearance),
+                           torch.full((parked.shape[0],), self.scenario.rho_ij + clearance)])
+        return torch.cat([hazards, parked], 0), radii
 
     def obstacles_for(self, uav: int, clearance: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`obstacles` for one UAV's search, with the margin given up where the UAV is already in it.
@@ -177,8 +163,6 @@ class InstanceState:
         neighbour's goal, which stays reachable as long as it is outside the collision radius.
         """
         centres, radii = self.obstacles(clearance)
-        if centres.shape[0] == 0:
-            return centres, radii
         _, hard = self.obstacles(0.0)
         for point in (self.position[uav], self.goal[uav]):
             dist = (centres - point).norm(dim=-1)
@@ -206,8 +190,7 @@ class PlanResult:
         if len(self.paths) != len(self.status):
             raise ValueError(f"paths and status must have one entry per UAV, got {len(self.paths)} and {len(self.status)}.")
         bad = [s for s in self.status if s not in PLAN_STATUSES]
-        if bad:
-            raise ValueError(f"status entries must be in {PLAN_STATUSES}, got {bad!r}.")
+        require(not bad, "status entries", f"in {PLAN_STATUSES}", bad)
 
     @property
     def ok(self) -> List[bool]:
@@ -280,8 +263,7 @@ class PlannerController:
     ``retry_interval`` steps in a row, and ``retry_interval`` steps after a plan with failures.
 
     Call it with the env's current tensordict; it returns the ``[num_envs=1, n, 3]`` position
-    command of every UAV (at most ``max_speed * dt`` further along its path). A UAV without a
-    usable plan hovers and is re-planned after ``retry_interval`` steps.
+    command of every UAV: at most ``max_speed * dt`` further along its path, or its position (no usable plan).
 
     The path planners plan each UAV among the hazards only; to keep the flying UAVs apart the
     controller applies fixed-priority yielding (``yield_distance``): UAV ``i`` holds its position
@@ -328,18 +310,11 @@ class PlannerController:
     ):
         if not isinstance(planner, Planner):
             raise TypeError(f"planner must be a Planner, got {type(planner).__name__}.")
-        if not isinstance(retry_interval, int) or retry_interval < 1:
-            raise ValueError(f"retry_interval must be an integer >= 1, got {retry_interval!r}.")
         self.planner, self.scenario = planner, scenario
-        self.max_speed = float(scenario.v0 if max_speed is None else max_speed)
-        if not self.max_speed > 0:
-            raise ValueError(f"max_speed must be > 0, got {max_speed!r}.")
-        self.retry_interval = retry_interval
+        self.retry_interval = check_int("retry_interval", retry_interval)
+        self.max_speed = check_number("max_speed", scenario.v0 if max_speed is None else max_speed, 0, low_open=True)
         yd = scenario.rho_ij + 0.05 if yield_distance is None else yield_distance
-        if isinstance(yd, bool) or not isinstance(yd, (int, float)) or yd < 0:
-            raise ValueError(f"yield_distance must be a number >= 0, got {yield_distance!r}.")
-        self.yield_distance = float(yd)
-        self.n_yields = 0
+        self.yield_distance = check_number("yield_distance", yd, 0)
         self.reset()
 
     def reset(self) -> None:
@@ -356,20 +331,16 @@ class PlannerController:
         self._last_plan_step = 0
         self._any_failed = False
         self._step = 0
-        self.n_yields = 0
 
     def _needs_plan(self, state: InstanceState) -> bool:
         if self._paths is None or self.planner.replan_every_step:
             return True
-        if self._hazards.shape != state.hazard_position.shape or not torch.equal(self._hazards, state.hazard_position):
+        # the hazards changed, a UAV parked (a new static obstacle) or yielded too long (go around)
+        if not torch.equal(self._hazards, state.hazard_position) or not torch.equal(self._active, state.active):
             return True
-        if not torch.equal(self._active, state.active):  # a UAV parked: a new static obstacle
+        if any(w >= self.retry_interval for w in self._waiting):
             return True
-        if any(w >= self.retry_interval for w in self._waiting):  # a UAV yielded too long: go around
-            return True
-        if self._any_failed:
-            return self._step - self._last_plan_step >= self.retry_interval
-        return False
+        return self._any_failed and self._step - self._last_plan_step >= self.retry_interval
 
     def _replan(self, state: InstanceState) -> None:
         result = self.planner.plan(state)
@@ -377,7 +348,7 @@ class PlannerController:
         self.n_plans += 1
         self.failures.extend((self._step, i, s) for i, s in result.failures)
         self._any_failed = bool(result.failures)
-        self._paths = [None if s not in ("exact", "approximate", "parked") else p for p, s in zip(result.paths, result.status)]
+        self._paths = [p if ok else None for p, ok in zip(result.paths, result.ok)]
         self._next = [1] * state.n_uavs  # waypoint 0 is where the UAV was when planned
         self._hazards = state.hazard_position.clone()
         self._active = state.active.clone()
@@ -409,7 +380,7 @@ class PlannerController:
         for i in range(n):
             if not bool(state.active[i]):
                 continue
-            cursor = self._next[i] if self._paths is not None else 0
+            cursor = self._next[i]
             proposal = self._advance(i, state.position[i])
             if self.yield_distance > 0 and n > 1:
                 # where the others will be: this step's commands for j < i, current positions for j > i
@@ -418,7 +389,6 @@ class PlannerController:
                 before = (others - state.position[i]).norm(dim=-1)
                 if bool(((after < self.yield_distance) & (after < before)).any()):
                     self._next[i] = cursor
-                    self.n_yields += 1
                     self._waiting[i] += 1
                     continue
             self._waiting[i] = 0

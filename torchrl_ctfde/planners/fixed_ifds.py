@@ -8,6 +8,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
+from torchrl_ctfde.validation import require
 
 __all__ = ["FixedIFDSPolicy"]
 
@@ -41,8 +42,8 @@ class FixedIFDSPolicy(TensorDictModuleBase):
         super().__init__()
         mid = 0.5 * (ACTION_LOW + ACTION_HIGH)
         action = [mid] * 3 if action is None else [float(a) for a in action]
-        if len(action) != 3 or not all(ACTION_LOW <= a <= ACTION_HIGH for a in action):
-            raise ValueError(f"action must be three values (psi, theta, phi) in [{ACTION_LOW}, {ACTION_HIGH}], got {action!r}.")
+        require(len(action) == 3 and all(ACTION_LOW <= a <= ACTION_HIGH for a in action), "action",
+                f"three values (psi, theta, phi) in [{ACTION_LOW}, {ACTION_HIGH}]", action)
         self.register_buffer("action", torch.tensor(action, dtype=torch.float32))
         self.action_key, self.observation_key = action_key, observation_key
         self.in_keys, self.out_keys = [observation_key], [action_key]

@@ -1,9 +1,8 @@
 """A privileged lookahead IFDS planner: the upper reference around every learned policy.
 
-Each UAV, at each step, tries every action of a small grid by flying its own IFDS flow ``H`` steps
-ahead and keeps the one that scores best. It is *privileged*: it reads the full state (every UAV's
-position and velocity, every hazard) and the true flow, so no decentralised policy can be expected
-to match it; a learned actor is measured by the share of the gap between the tuned constant
+It is *privileged*: it reads the full state (every UAV's position and velocity, every hazard) and
+the true flow to look ahead, so no decentralised policy can be expected to match it; a learned
+actor is measured by the share of the gap between the tuned constant
 (:class:`~torchrl_ctfde.planners.TunedIFDSPolicy`) and this planner that it closes.
 """
 from __future__ import annotations
@@ -18,6 +17,8 @@ from torchrl_ctfde.envs.planning import obstacle_flow
 from torchrl_ctfde.envs.reward import path_reward
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
+from torchrl_ctfde.planners.tuned_ifds import action_grid
+from torchrl_ctfde.validation import MODES, check_choice, check_int, check_number
 
 __all__ = ["LookaheadIFDSPolicy"]
 
@@ -69,23 +70,15 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         gamma: float = 1.0,
     ):
         super().__init__()
-        if mode not in ("ctfde", "ctpde"):
-            raise ValueError(f"mode must be 'ctfde' or 'ctpde', got {mode!r}.")
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}.")
-        if not 0 < gamma <= 1:
-            raise ValueError(f"gamma must be in (0, 1], got {gamma!r}.")
-        if actions is None:
-            from torchrl_ctfde.planners.tuned_ifds import action_grid
-
-            actions = action_grid(3)
-        actions = torch.as_tensor(actions, dtype=torch.float32)
+        self.mode = check_choice("mode", mode, MODES)
+        self.horizon = check_int("horizon", horizon)
+        self.gamma = check_number("gamma", gamma, 0, 1, low_open=True)
+        actions = torch.as_tensor(action_grid(3) if actions is None else actions, dtype=torch.float32)
         if actions.dim() != 2 or actions.shape[-1] != 3 or actions.shape[0] < 1:
             raise ValueError(f"actions must have shape [A, 3], got {tuple(actions.shape)}.")
         if not bool(((actions >= ACTION_LOW) & (actions <= ACTION_HIGH)).all()):
             raise ValueError(f"actions must lie in [{ACTION_LOW}, {ACTION_HIGH}]^3.")
         self.scenario = scenario if scenario is not None else ScenarioConfig()
-        self.mode, self.horizon, self.gamma = mode, horizon, float(gamma)
         self.register_buffer("actions", actions)
         self.in_keys = [("agents", k) for k in ("position", "velocity", "start", "goal")] + [
             ("agents", "info", "path_length"), ("agents", "info", "reached"),

@@ -15,6 +15,7 @@ from typing import Sequence
 import torch
 
 from torchrl_ctfde.planners.base import InstanceState, Planner
+from torchrl_ctfde.validation import check_int, check_number
 
 __all__ = ["ORCAPlanner"]
 
@@ -62,18 +63,12 @@ class ORCAPlanner(Planner):
         static_margin: float = 0.15,
         max_speed: float | None = None,
     ):
-        for name, v in (("time_horizon", time_horizon), ("neighbor_dist", neighbor_dist)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
-                raise ValueError(f"{name} must be a number > 0, got {v!r}.")
-        if isinstance(max_neighbors, bool) or not isinstance(max_neighbors, int) or max_neighbors < 1:
-            raise ValueError(f"max_neighbors must be an integer >= 1, got {max_neighbors!r}.")
-        for name, v in (("clearance", clearance), ("static_margin", static_margin)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
-                raise ValueError(f"{name} must be a number >= 0, got {v!r}.")
-        if max_speed is not None and (isinstance(max_speed, bool) or not isinstance(max_speed, (int, float)) or not max_speed > 0):
-            raise ValueError(f"max_speed must be a number > 0, got {max_speed!r}.")
-        self.time_horizon, self.neighbor_dist, self.max_neighbors = float(time_horizon), float(neighbor_dist), max_neighbors
-        self.clearance, self.static_margin, self.max_speed = float(clearance), float(static_margin), max_speed
+        self.time_horizon = check_number("time_horizon", time_horizon, 0, low_open=True)
+        self.neighbor_dist = check_number("neighbor_dist", neighbor_dist, 0, low_open=True)
+        self.max_neighbors = check_int("max_neighbors", max_neighbors)
+        self.clearance = check_number("clearance", clearance, 0)
+        self.static_margin = check_number("static_margin", static_margin, 0)
+        self.max_speed = None if max_speed is None else check_number("max_speed", max_speed, 0, low_open=True)
         self._rvo = _rvo()
 
     def plan_uavs(self, state: InstanceState, uavs: Sequence[int]):
@@ -83,44 +78,33 @@ class ORCAPlanner(Planner):
         r_uav = cfg.rho_u + self.clearance
         sim = self._rvo.PyRVOSimulator(dt, self.neighbor_dist, self.max_neighbors, self.time_horizon, r_uav, speed)
         hard_c, hard_r = state.obstacles(0.0)
-        statuses, ids, flying = {}, {}, []
+        inside = lambda x: bool(((hard_c - x).norm(dim=-1) < hard_r).any())  # noqa: E731
+        statuses, ids = {}, {}
         for i in uavs:
             p, g = state.position[i], state.goal[i]
-            if hard_c.shape[0] and bool(((hard_c - p).norm(dim=-1) < hard_r).any()):
+            if inside(p):
                 statuses[i] = "start_invalid"
-            elif hard_c.shape[0] and bool(((hard_c - g).norm(dim=-1) < hard_r).any()) or not (
-                cfg.h_min <= float(g[2]) <= cfg.h_max
-            ):
+            elif inside(g) or not cfg.h_min <= float(g[2]) <= cfg.h_max:
                 statuses[i] = "goal_invalid"
             if i in statuses:
                 continue
-            flying.append(i)
-            ids[i] = sim.addAgent(
-                tuple(float(v) for v in p), self.neighbor_dist, self.max_neighbors, self.time_horizon, r_uav, speed,
-                tuple(float(v) for v in state.velocity[i]),
-            )
-            to_goal = state.goal[i] - p
+            ids[i] = sim.addAgent(tuple(p.tolist()), self.neighbor_dist, self.max_neighbors, self.time_horizon, r_uav,
+                                  speed, tuple(state.velocity[i].tolist()))
+            to_goal = g - p
             dist = float(to_goal.norm())
-            pref = to_goal * (min(speed, dist / dt) / max(dist, 1e-9))
-            sim.setAgentPrefVelocity(ids[i], tuple(float(v) for v in pref))
+            sim.setAgentPrefVelocity(ids[i], tuple((to_goal * (min(speed, dist / dt) / max(dist, 1e-9))).tolist()))
         # static agents: hazards (their collision radius with a UAV is rho_u + rho_o) and parked UAVs
         statics = [(c, cfg.rho_o) for c in state.hazard_position.reshape(-1, 3)]
         statics += [(state.position[j], cfg.rho_u) for j in range(state.n_uavs) if not bool(state.active[j])]
         for c, radius in statics:
-            sid = sim.addAgent(
-                tuple(float(v) for v in c), self.neighbor_dist, self.max_neighbors, self.time_horizon,
-                radius + self.static_margin, 0.0, (0.0, 0.0, 0.0),
-            )
+            sid = sim.addAgent(tuple(c.tolist()), self.neighbor_dist, self.max_neighbors, self.time_horizon,
+                               radius + self.static_margin, 0.0, (0.0, 0.0, 0.0))
             sim.setAgentPrefVelocity(sid, (0.0, 0.0, 0.0))
         sim.doStep()
-        paths = []
-        for i in uavs:
-            if i not in ids:
-                paths.append(None)
-                continue
-            v = torch.tensor(sim.getAgentVelocity(ids[i]), dtype=torch.float32)
-            nxt = state.position[i] + v * dt
+        paths = {}
+        for i, sid in ids.items():
+            nxt = state.position[i] + torch.tensor(sim.getAgentVelocity(sid), dtype=torch.float32) * dt
             nxt[2] = nxt[2].clamp(cfg.h_min, cfg.h_max)  # ORCA knows no altitude band
-            paths.append(torch.stack([state.position[i].clone(), nxt]))
-            statuses[i] = "exact"
-        return paths, [statuses[i] for i in uavs], {"agents": float(len(flying) + len(statics))}
+            paths[i] = torch.stack([state.position[i].clone(), nxt])
+        info = {"agents": float(len(ids) + len(statics))}
+        return [paths.get(i) for i in uavs], [statuses.get(i, "exact") for i in uavs], info

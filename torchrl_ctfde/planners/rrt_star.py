@@ -7,11 +7,9 @@ the goal when the goal is a ``GoalSampleableRegion``. :class:`RRTStarPlanner` ha
 goal whose ``sampleGoal`` is the APF-biased sampler: with probability ``goal_sample_prob`` the
 goal itself, otherwise a uniform random point pushed one ``apf_step`` along the potential-field
 force there (unit attraction toward the goal plus the classic repulsion
-``k_rep (1/d - 1/d0) / d^2`` from every obstacle whose surface is closer than ``d0``). So a share
-``goal_bias`` of the tree's growth is pulled toward the goal and out of the hazards' neighbourhood
-and the rest is OMPL's uniform sampling; goal satisfaction stays the real test
-``||p - goal|| <= goal_tolerance``. Everything else (steering, near-neighbour rewiring, cost) is
-OMPL's; the found path is shortcut by OMPL's ``PathSimplifier`` for ``simplify_time`` seconds.
+``k_rep (1/d - 1/d0) / d^2`` from every obstacle whose surface is closer than ``d0``). Goal
+satisfaction stays the real test ``||p - goal|| <= goal_tolerance``. Everything else (steering,
+near-neighbour rewiring, cost, the ``PathSimplifier`` shortcut) is OMPL's.
 """
 from __future__ import annotations
 
@@ -21,34 +19,30 @@ import numpy as np
 import torch
 
 from torchrl_ctfde.planners.base import InstanceState, Planner
+from torchrl_ctfde.validation import check_number
 
 __all__ = ["RRTStarPlanner"]
 
 
-def _ompl():
+def _ompl(seed: int | None):
     try:
         from ompl import base as ob, geometric as og, util as ou
     except ImportError as err:  # pragma: no cover - depends on the install
         raise ImportError("RRTStarPlanner needs OMPL's Python bindings: pip install ompl") from err
     ou.setLogLevel(ou.LOG_NONE)
+    if seed is not None and hasattr(ou, "RNG") and hasattr(ou.RNG, "setSeed"):
+        ou.RNG.setSeed(int(seed) + 1)
     return ob, og
-
-
-def _positive(name: str, value, allow_zero: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value >= 0 if allow_zero else value > 0):
-        raise ValueError(f"{name} must be a number {'>=' if allow_zero else '>'} 0, got {value!r}.")
-    return float(value)
 
 
 class RRTStarPlanner(Planner):
     """Per-UAV RRT* (OMPL) in the 3-D world box, with an APF-biased goal sampler.
 
     Each active UAV gets its own search in ``R^3`` bounded by the world box in ``x, y`` and by
-    ``[h_min, h_max]`` in ``z`` (:meth:`InstanceState.bounds`); a state is valid when it is outside every hazard inflated to
-    ``rho_u + rho_o + clearance`` (and outside the UAVs parked in their target areas, radius
-    ``2 rho_u + clearance``). Motions are checked at ``resolution`` (a fraction of the space's
-    extent). The UAVs still flying are not obstacles of each other's search (as in the paper's
-    baseline); their contacts show up in "Co.".
+    ``[h_min, h_max]`` in ``z`` (:meth:`InstanceState.bounds`); a state is valid when it is outside
+    every hazard inflated to ``rho_u + rho_o + clearance`` (and outside the UAVs parked in their
+    target areas, radius ``2 rho_u + clearance``). The UAVs still flying are not obstacles of each
+    other's search (as in the paper's baseline); their contacts show up in "Co.".
 
     Args:
         time_budget: seconds of RRT* per UAV and plan (OMPL keeps improving the path until then).
@@ -98,28 +92,20 @@ class RRTStarPlanner(Planner):
         resolution: float = 0.01,
         seed: int | None = None,
     ):
-        self.time_budget = _positive("time_budget", time_budget)
-        if not (isinstance(goal_bias, (int, float)) and 0.0 <= goal_bias <= 1.0):
-            raise ValueError(f"goal_bias must be in [0, 1], got {goal_bias!r}.")
-        if not (isinstance(goal_sample_prob, (int, float)) and 0.0 <= goal_sample_prob <= 1.0):
-            raise ValueError(f"goal_sample_prob must be in [0, 1], got {goal_sample_prob!r}.")
-        self.goal_bias, self.goal_sample_prob = float(goal_bias), float(goal_sample_prob)
-        self.apf_step = _positive("apf_step", apf_step, allow_zero=True)
-        self.k_rep = _positive("k_rep", k_rep, allow_zero=True)
-        self.d0 = _positive("d0", d0)
-        self.range = _positive("range", range, allow_zero=True)
-        self.clearance = _positive("clearance", clearance, allow_zero=True)
-        self.goal_tolerance = _positive("goal_tolerance", goal_tolerance)
-        self.resolution = _positive("resolution", resolution)
-        self.simplify_time = _positive("simplify_time", simplify_time, allow_zero=True)
+        self.time_budget = check_number("time_budget", time_budget, 0, low_open=True)
+        self.goal_bias = check_number("goal_bias", goal_bias, 0, 1)
+        self.goal_sample_prob = check_number("goal_sample_prob", goal_sample_prob, 0, 1)
+        self.apf_step = check_number("apf_step", apf_step, 0)
+        self.k_rep = check_number("k_rep", k_rep, 0)
+        self.d0 = check_number("d0", d0, 0, low_open=True)
+        self.range = check_number("range", range, 0)
+        self.clearance = check_number("clearance", clearance, 0)
+        self.goal_tolerance = check_number("goal_tolerance", goal_tolerance, 0, low_open=True)
+        self.resolution = check_number("resolution", resolution, 0, low_open=True)
+        self.simplify_time = check_number("simplify_time", simplify_time, 0)
         self.seed = seed
-        self._rng = np.random.default_rng(seed)
-        self._ob, self._og = _ompl()
-        if seed is not None:
-            from ompl import util as ou
-
-            if hasattr(ou, "RNG") and hasattr(ou.RNG, "setSeed"):
-                ou.RNG.setSeed(int(seed) + 1)
+        self._ob, self._og = _ompl(seed)
+        self.reset()
 
     def reset(self) -> None:
         self._rng = np.random.default_rng(self.seed)
@@ -131,22 +117,23 @@ class RRTStarPlanner(Planner):
         q = lo + (hi - lo) * self._rng.random(3)
         to_goal = goal - q
         force = to_goal / max(np.linalg.norm(to_goal), 1e-9)
-        if centres.shape[0]:
-            rel = q - centres
-            dc = np.linalg.norm(rel, axis=1)
-            d = np.maximum(dc - radii, 1e-3)
-            near = d < self.d0
-            if near.any():
-                mag = self.k_rep * (1.0 / d[near] - 1.0 / self.d0) / d[near] ** 2
-                force = force + (mag[:, None] * rel[near] / np.maximum(dc[near], 1e-9)[:, None]).sum(0)
+        rel = q - centres
+        dc = np.linalg.norm(rel, axis=1)
+        d = np.maximum(dc - radii, 1e-3)
+        near = d < self.d0  # none when there is no obstacle
+        if near.any():
+            mag = self.k_rep * (1.0 / d[near] - 1.0 / self.d0) / d[near] ** 2
+            force = force + (mag[:, None] * rel[near] / np.maximum(dc[near], 1e-9)[:, None]).sum(0)
         norm = np.linalg.norm(force)
         if norm > 1e-9:
             q = q + self.apf_step * force / norm
         return np.clip(q, lo, hi)
 
     # ---------------------------------------------------------------- one UAV
-    def _plan_one(self, start, goal, lo, hi, centres, radii):
+    def _plan_one(self, state: InstanceState, uav: int, lo: np.ndarray, hi: np.ndarray):
         ob, og = self._ob, self._og
+        start, goal = state.position[uav].double().numpy(), state.goal[uav].double().numpy()
+        centres, radii = (x.double().numpy() for x in state.obstacles_for(uav, self.clearance))
         r2 = radii**2
 
         def valid_point(p) -> bool:
@@ -170,18 +157,14 @@ class RRTStarPlanner(Planner):
         si.setStateValidityCheckingResolution(self.resolution)
         si.setup()
 
-        planner_self = self
+        apf_sample = self._apf_sample
 
         class APFGoal(ob.GoalSampleableRegion):
-            def __init__(self):
-                super().__init__(si)
-                self.setThreshold(planner_self.goal_tolerance)
-
             def distanceGoal(self, s):
                 return float(np.sqrt((s[0] - goal[0]) ** 2 + (s[1] - goal[1]) ** 2 + (s[2] - goal[2]) ** 2))
 
             def sampleGoal(self, s):
-                q = planner_self._apf_sample(lo, hi, goal, centres, radii)
+                q = apf_sample(lo, hi, goal, centres, radii)
                 s[0], s[1], s[2] = float(q[0]), float(q[1]), float(q[2])
 
             def maxSampleCount(self):
@@ -191,7 +174,8 @@ class RRTStarPlanner(Planner):
         st[0], st[1], st[2] = (float(v) for v in start)
         pdef = ob.ProblemDefinition(si)
         pdef.addStartState(st)
-        goal_region = APFGoal()
+        goal_region = APFGoal(si)  # kept referenced while OMPL calls back into it
+        goal_region.setThreshold(self.goal_tolerance)
         pdef.setGoal(goal_region)
         pdef.setOptimizationObjective(ob.PathLengthOptimizationObjective(si))
         rrt = og.RRTstar(si)
@@ -214,16 +198,6 @@ class RRTStarPlanner(Planner):
         return torch.as_tensor(pts, dtype=torch.float32), ("exact" if exact else "approximate"), iterations
 
     def plan_uavs(self, state: InstanceState, uavs: Sequence[int]):
-        lo_t, hi_t = state.bounds()
-        lo, hi = lo_t.double().numpy(), hi_t.double().numpy()
-        paths, statuses, iters = [], [], 0
-        for i in uavs:
-            centres, radii = state.obstacles_for(i, self.clearance)
-            centres, radii = centres.double().numpy(), radii.double().numpy()
-            p, s, it = self._plan_one(
-                state.position[i].double().numpy(), state.goal[i].double().numpy(), lo, hi, centres, radii
-            )
-            paths.append(p)
-            statuses.append(s)
-            iters += it
-        return paths, statuses, {"iterations": float(iters)}
+        lo, hi = (b.double().numpy() for b in state.bounds())
+        out = [self._plan_one(state, i, lo, hi) for i in uavs]
+        return [o[0] for o in out], [o[1] for o in out], {"iterations": float(sum(o[2] for o in out))}

@@ -1,10 +1,8 @@
 """The tuned-constant IFDS baseline: one action for every UAV and state, picked by a grid search.
 
 This is the bar a learned policy must clear: what a user gets by tuning the three IFDS
-parameters by hand for an afternoon, done exhaustively. The grid search flies every grid point on
-every tuning instance in one batched env (``points^3 x len(seeds)`` envs, each replaying its seeded
-instance, :func:`~torchrl_ctfde.evaluation.reset_instances`), so a 125-point grid on 32 instances
-is one rollout. Tune on seeds disjoint from the evaluation seeds.
+parameters by hand for an afternoon, done exhaustively (:meth:`TunedIFDSPolicy.tune`: a 125-point
+grid on 32 instances is one batched rollout).
 """
 from __future__ import annotations
 
@@ -14,11 +12,11 @@ from pathlib import Path
 from typing import Sequence
 
 import torch
-from tensordict import TensorDictBase
 
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 from torchrl_ctfde.planners.fixed_ifds import FixedIFDSPolicy
+from torchrl_ctfde.validation import MODES, check_choice, check_int, check_number
 
 __all__ = ["COLLISION_PENALTY", "TunedIFDSPolicy", "action_grid"]
 
@@ -36,24 +34,17 @@ def action_grid(points: int = 5, low: float = ACTION_LOW, high: float = ACTION_H
         >>> g.shape, g[0].tolist(), g[13].tolist()
         (torch.Size([27, 3]), [0.10000000149011612, 0.10000000149011612, 0.10000000149011612], [1.5499999523162842, 1.5499999523162842, 1.5499999523162842])
     """
-    if isinstance(points, bool) or not isinstance(points, int) or points < 1:
-        raise ValueError(f"points must be an integer >= 1, got {points!r}.")
+    points = check_int("points", points)
     axis = torch.linspace(low, high, points) if points > 1 else torch.tensor([0.5 * (low + high)])
     return torch.cartesian_prod(axis, axis, axis)
 
 
-class _GridPolicy(torch.nn.Module):
+class _GridPolicy(FixedIFDSPolicy):
     """Writes action ``grid[b // per_point]`` for env ``b`` (every env of a grid point flies it)."""
 
-    def __init__(self, grid: torch.Tensor, per_point: int, action_key, observation_key):
+    def __init__(self, grid: torch.Tensor, per_point: int):
         super().__init__()
-        self.register_buffer("actions", grid.repeat_interleave(per_point, 0))
-        self.action_key, self.observation_key = action_key, observation_key
-
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        obs = td.get(self.observation_key)
-        action = self.actions.to(obs.device).unsqueeze(-2).expand(*obs.shape[:-1], 3)
-        return td.set(self.action_key, action.contiguous())
+        self.action = grid.repeat_interleave(per_point, 0).unsqueeze(-2)  # [envs, 1, 3]: one per env
 
 
 class TunedIFDSPolicy(FixedIFDSPolicy):
@@ -78,9 +69,7 @@ class TunedIFDSPolicy(FixedIFDSPolicy):
 
     def __init__(self, action: Sequence[float], mode: str = "ctfde", scores: dict | None = None, **kwargs):
         super().__init__(action, **kwargs)
-        if mode not in ("ctfde", "ctpde"):
-            raise ValueError(f"mode must be 'ctfde' or 'ctpde', got {mode!r}.")
-        self.mode = mode
+        self.mode = check_choice("mode", mode, MODES)
         self.scores = scores or {}
 
     @classmethod
@@ -104,7 +93,8 @@ class TunedIFDSPolicy(FixedIFDSPolicy):
         """Grid search of the constant action on the tuning instances ``seeds``.
 
         Every grid point of :func:`action_grid` ``(points)`` flies every instance once, all in
-        one batched env; a point's score is its mean return per UAV minus
+        one batched env of ``points^3 x len(seeds)`` envs (each replaying its seeded instance,
+        :func:`~torchrl_ctfde.evaluation.reset_instances`); a point's score is its mean return per UAV minus
         ``collision_penalty`` times its mean number of collisions per instance (Co.), and the
         best point wins (the first of equal ones).
 
@@ -127,15 +117,14 @@ class TunedIFDSPolicy(FixedIFDSPolicy):
         seeds = [int(s) for s in seeds]
         if not seeds:
             raise ValueError("seeds must name at least one tuning instance.")
-        if not collision_penalty >= 0:
-            raise ValueError(f"collision_penalty must be >= 0, got {collision_penalty!r}.")
+        check_number("collision_penalty", collision_penalty, 0)
         grid = action_grid(points)
         env = UAVPathfindingEnv(
             num_envs=len(grid) * len(seeds), n_uavs=n_uavs, n_targets=min(n_targets, n_uavs), n_hazards=tuple(n_hazards),
             change_interval=change_interval, mode=mode, max_steps=max_steps, scenario=scenario, device=device,
             validate_actions=False, seed=0,
         )
-        policy = _GridPolicy(grid, len(seeds), ("agents", "action"), ("agents", "observation")).to(env.device)
+        policy = _GridPolicy(grid, len(seeds)).to(env.device)
         td = reset_instances(env, seeds * len(grid))
         out = episode_summary(env, policy, tensordict=td, progress=progress)
         per_point = {k: out[k].reshape(len(grid), len(seeds)).mean(-1).cpu() for k in ("return", "collisions", "success")}

@@ -3,10 +3,13 @@ world-model losses and mean horizon (Fig. 6)."""
 from __future__ import annotations
 
 import csv
+import functools
 from pathlib import Path
 from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
+
+from torchrl_ctfde.evaluation.plots import _pyplot, _save
 
 __all__ = ["read_scalars", "plot_run", "plot_seeds"]
 
@@ -23,21 +26,11 @@ def read_scalars(run_dir: str | Path) -> Dict[str, Tuple[np.ndarray, np.ndarray]
     return out
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_run(run_dir: str | Path, title: str = "") -> List[Path]:
     """Writes ``learning_curve.png`` (and ``world_model.png`` for model-based runs) into ``run_dir``."""
-    plt = _plt()
+    plt = _pyplot()
     run_dir = Path(run_dir)
     s = read_scalars(run_dir)
-    written = []
     panels = [("eval/return", "evaluation return (per UAV)"), ("eval/success", "evaluation success rate"),
               ("eval/collisions", "evaluation collisions / instance"), ("train/episode_return", "training episode return")]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4))
@@ -52,10 +45,7 @@ def plot_run(run_dir: str | Path, title: str = "") -> List[Path]:
         ax.set_xlabel("env steps")
         ax.set_title(label, fontsize=10)
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(run_dir / "learning_curve.png", dpi=100)
-    plt.close(fig)
-    written.append(run_dir / "learning_curve.png")
+    written = [_save(fig, run_dir / "learning_curve.png", dpi=100)]
     wm = [("loss/world_model_observation", r"$L_\lambda$"), ("loss/world_model_reward", r"$L_\mu$"),
           ("train/horizon_mean", "mean prediction step N")]
     if any(k in s for k, _ in wm):
@@ -63,39 +53,27 @@ def plot_run(run_dir: str | Path, title: str = "") -> List[Path]:
         for ax, (key, label) in zip(axes, wm):
             if key in s:
                 ax.plot(*s[key])
-            ax.set_xlabel("env steps")
-            ax.set_title(label)
+            ax.set(xlabel="env steps", title=label)
             if key.startswith("loss"):
                 ax.set_yscale("log")
         fig.suptitle(f"{title}: world model and horizon (Fig. 6)")
-        fig.tight_layout()
-        fig.savefig(run_dir / "world_model.png", dpi=100)
-        plt.close(fig)
-        written.append(run_dir / "world_model.png")
+        written.append(_save(fig, run_dir / "world_model.png", dpi=100))
     return written
 
 
 def plot_seeds(run_dirs: Sequence[str | Path], path: str | Path, key: str = "eval/return", title: str = "") -> Path:
     """Mean +- std over seeds of ``key`` against env steps (steps shared by all runs)."""
-    plt = _plt()
+    plt = _pyplot()
     curves = [read_scalars(d).get(key) for d in run_dirs]
     curves = [c for c in curves if c is not None]
     if not curves:
         raise ValueError(f"no run in {list(map(str, run_dirs))} has logged {key!r}.")
-    steps = curves[0][0]
-    for c in curves[1:]:
-        steps = np.intersect1d(steps, c[0])
+    steps = functools.reduce(np.intersect1d, [c[0] for c in curves])
     values = np.stack([np.interp(steps, c[0], c[1]) for c in curves])
     mean, std = values.mean(0), values.std(0)
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     ax.plot(steps, mean, label=f"mean of {len(curves)} seeds")
     ax.fill_between(steps, mean - std, mean + std, alpha=0.3, label="± std")
-    ax.set_xlabel("env steps")
-    ax.set_ylabel(key)
-    ax.set_title(title)
+    ax.set(xlabel="env steps", ylabel=key, title=title)
     ax.legend()
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=100)
