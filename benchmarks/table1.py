@@ -9,28 +9,40 @@ checkpoints exist (``<checkpoint-dir>/{dec_ddpg,ctpde,ctfde,ctfde_mpc}.pt``, see
 ``torchrl_ctfde.evaluation.load_actor_checkpoint``); otherwise those rows say "not trained yet".
 
 Writes ``table1_instances.csv`` (one row per method and instance), ``table1.csv`` (means) and
-``table1.md`` (with the paper's numbers alongside) under ``--out``.
+``table1.md`` (with the paper's numbers alongside) under ``--out``. The instance rows stream into
+``table1_instances.csv`` as they finish (one flushed line each), so an interrupted table keeps
+them; ``--resume`` flies only the rows that file lacks (with the same row-shaping arguments,
+recorded in ``table1_instances.json``). ``--backend ray`` flies every (method, instance) as a Ray
+task, on a local loopback-only Ray (``--ray-num-cpus`` CPUs) or on the cluster at
+``--ray-address host:port``: the same rows as ``--backend serial``, wall-clock Ti. apart, and
+RRT* and ACO apart where a plan runs into its time budget (then two serial runs differ as well).
 
     python benchmarks/table1.py                      # 30 instances per cell: about 30 min (10 took 10 min)
     python benchmarks/table1.py --instances 5        # a quick look
+    python benchmarks/table1.py --backend ray        # every instance a Ray task (pip install -e ".[distributed]")
+    python benchmarks/table1.py --resume             # after an interruption: only the missing rows
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import torch
 
 from provenance import source_commit
 from torchrl_ctfde.evaluation import (
+    BACKENDS,
     PAPER_TABLE1,
     ROW_FIELDS,
+    EvaluationTask,
     PolicyMethod,
+    RowLog,
     SUMMARY_FIELDS,
-    evaluate,
+    evaluate_tasks,
     load_actor_checkpoint,
     make_instances,
     markdown_table,
@@ -38,6 +50,7 @@ from torchrl_ctfde.evaluation import (
     summarize,
     write_csv,
 )
+from torchrl_ctfde.evaluation.backends import row_key
 from torchrl_ctfde.planners import (
     ACOPlanner,
     FixedIFDSPolicy,
@@ -68,6 +81,13 @@ def add_common_args(p: argparse.ArgumentParser, instances: int, learned: List[st
     p.add_argument("--tune-seed", type=int, default=20000, help="seed of the first tuning instance")
     p.add_argument("--out", type=Path, default=RESULTS)
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--backend", choices=BACKENDS, default="serial",
+                   help="serial: one instance after another; ray: every (method, instance) a Ray task")
+    p.add_argument("--ray-address", default=None,
+                   help="--backend ray: a running Ray cluster (host:port); unset: a local loopback-only Ray")
+    p.add_argument("--ray-num-cpus", type=int, default=None, help="--backend ray: CPUs of the local Ray (default: all)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the rows already in <name>_instances.csv and fly only the missing ones")
 
 
 def build_parser_defaults(argv=()) -> argparse.Namespace:
@@ -86,6 +106,12 @@ def check_args(args) -> None:
     bad = [m for m in args.methods if m not in known]
     if bad:
         raise SystemExit(f"--methods: unknown {bad}; choose from {sorted(known)}")
+    if args.backend != "ray" and (args.ray_address is not None or args.ray_num_cpus is not None):
+        raise SystemExit("--ray-address and --ray-num-cpus need --backend ray")
+    if args.ray_num_cpus is not None and args.ray_num_cpus < 1:
+        raise SystemExit(f"--ray-num-cpus must be >= 1, got {args.ray_num_cpus}")
+    if args.ray_address is not None and args.ray_num_cpus is not None:
+        raise SystemExit("--ray-num-cpus bounds a local Ray only: leave it unset with --ray-address")
 
 
 def tuned_ifds(args, n_uavs: int, V: int) -> TunedIFDSPolicy:
@@ -124,11 +150,41 @@ def build_method(name: str, args, n_uavs: int = 6, V: int = 15):
     return load_actor_checkpoint(path, name=name) if path.is_file() else None
 
 
-def run_cells(args, sizes: List[int]) -> tuple[list, list]:
-    """Every method on every ``(n_uavs, V)`` cell; returns (instance rows, summary rows)."""
+#: The arguments that shape the instance rows: a resumed table must have been run with the same.
+ROW_ARGS = ("seed", "max_steps", "rrt_budget", "aco_iterations", "aco_ants", "tune_instances", "tune_seed", "checkpoint_dir")
+
+
+def _row_args(args) -> Dict:
+    return {k: str(getattr(args, k)) if k == "checkpoint_dir" else getattr(args, k) for k in ROW_ARGS}
+
+
+def _open_rows(args, rows_path: Path) -> RowLog:
+    """The streamed instance CSV; with ``--resume`` its rows are kept if the row-shaping arguments match."""
+    meta = rows_path.with_suffix(".json")
+    if args.resume and rows_path.is_file() and meta.is_file():
+        before = json.loads(meta.read_text())
+        changed = [k for k in ROW_ARGS if before.get(k) != _row_args(args)[k]]
+        if changed:
+            raise SystemExit(
+                f"--resume: {rows_path} was made with other " + ", ".join(f"--{k.replace('_', '-')}={before.get(k)!r}"
+                                                                        for k in changed)
+                + "; give the same values or run without --resume"
+            )
+    log = RowLog(rows_path, ROW_FIELDS, resume=args.resume)
+    meta.write_text(json.dumps(_row_args(args), indent=1) + "\n")
+    return log
+
+
+def run_cells(args, sizes: List[int], rows_path: Optional[Path] = None) -> tuple[list, list]:
+    """Every method on every ``(n_uavs, V)`` cell; returns (instance rows, summary rows).
+
+    With ``rows_path`` each instance row is appended to that CSV as it finishes, and with
+    ``args.resume`` the rows already there are kept and not flown again; the file ends with every
+    row in table order.
+    """
     torch.set_num_threads(args.threads)
-    rows: List[Dict] = []
-    summary: List[Dict] = []
+    slots: List = []  # the summary rows' order: a not-trained row, or a (n_uavs, V, method) group
+    groups: Dict[tuple, List[EvaluationTask]] = {}
     for n_uavs in sizes:
         for V in args.intervals:
             specs = make_instances(args.instances, n_uavs=n_uavs, change_interval=V, base_seed=args.seed,
@@ -136,17 +192,49 @@ def run_cells(args, sizes: List[int]) -> tuple[list, list]:
             for name in args.methods:
                 method = build_method(name, args, n_uavs, V)
                 if method is None:
-                    summary.append(not_trained_row(name, n_uavs, V))
+                    slots.append(not_trained_row(name, n_uavs, V))
                     print(f"U{n_uavs} V{V} {name}: not trained yet", flush=True)
                     continue
-                t0 = time.perf_counter()
-                got = evaluate(method, specs, name=name, progress=not args.no_progress)
-                rows.extend(got)
-                summary.extend(summarize(got))
-                s = summary[-1]
-                print(f"U{n_uavs} V{V} {name}: Ti {s['time']:.2f}s Re {s['return_total']:.1f} "
-                      f"Co {s['collisions']:.2f} success {s['success_rate']:.2f} "
-                      f"errors {s['errors']} ({time.perf_counter() - t0:.0f}s)", flush=True)
+                slots.append((n_uavs, V, name))
+                groups[(n_uavs, V, name)] = [EvaluationTask(method, spec, name) for spec in specs]
+    tasks = [t for ts in groups.values() for t in ts]
+    log = _open_rows(args, rows_path) if rows_path is not None else None
+    got: Dict[tuple, Dict] = {row_key(r): r for r in log.rows} if log is not None else {}
+    todo = [t for t in tasks if t.key() not in got]
+    if len(todo) < len(tasks):
+        print(f"resume: {len(tasks) - len(todo)} of {len(tasks)} rows kept from {rows_path}", flush=True)
+    group_of = {t.key(): g for g, ts in groups.items() for t in ts}
+    left = {g: sum(t.key() not in got for t in ts) for g, ts in groups.items()}
+    clock = [time.perf_counter()]
+
+    def report(g) -> None:
+        s = summarize([got[t.key()] for t in groups[g]])[0]
+        now = time.perf_counter()
+        print(f"U{g[0]} V{g[1]} {g[2]}: Ti {s['time']:.2f}s Re {s['return_total']:.1f} "
+              f"Co {s['collisions']:.2f} success {s['success_rate']:.2f} "
+              f"errors {s['errors']} ({now - clock[0]:.0f}s)", flush=True)
+        clock[0] = now
+
+    for g, n in left.items():
+        if n == 0:
+            report(g)
+
+    def on_row(i: int, row: Dict) -> None:
+        key = todo[i].key()
+        got[key] = row
+        if log is not None:
+            log.append(row)
+        g = group_of[key]
+        left[g] -= 1
+        if left[g] == 0:
+            report(g)
+
+    evaluate_tasks(todo, backend=args.backend, on_row=on_row, progress=not args.no_progress, threads=args.threads,
+                   ray_address=args.ray_address, ray_num_cpus=args.ray_num_cpus)
+    if log is not None:
+        log.finish([t.key() for t in tasks])
+    rows = [got[t.key()] for t in tasks]
+    summary = [summarize([got[t.key()] for t in groups[slot]])[0] if isinstance(slot, tuple) else slot for slot in slots]
     return rows, summary
 
 
@@ -155,8 +243,7 @@ def main(argv=None) -> int:
     add_common_args(p, instances=30, learned=list(LEARNED))
     args = p.parse_args(argv)
     check_args(args)
-    rows, summary = run_cells(args, sizes=[6])
-    write_csv(rows, args.out / "table1_instances.csv", ROW_FIELDS)
+    rows, summary = run_cells(args, sizes=[6], rows_path=args.out / "table1_instances.csv")
     write_csv(summary, args.out / "table1.csv", SUMMARY_FIELDS)
     cmd = "python benchmarks/table1.py " + " ".join(argv if argv is not None else sys.argv[1:])
     md = f"# Table I (U6)\n\nCommand: `{cmd.strip()}` at commit `{source_commit()}`\n\n" + markdown_table(summary, PAPER_TABLE1) + "\n"

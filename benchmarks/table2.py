@@ -7,6 +7,11 @@ actor has no notion of the number of UAVs). Baselines as in Table I. Writes
     python benchmarks/table2.py                      # 1 instance per cell: about 17 min, the sum of the measured cells (U48: 10 min)
     python benchmarks/table2.py --instances 1 --sizes 8 10 12
     python benchmarks/table2.py --instances 1 --sizes 24 48 --name table2_large
+    python benchmarks/table2.py --backend ray        # every (method, instance) a Ray task, rows streamed as they finish
+    python benchmarks/table2.py --resume             # after an interruption: only the rows <name>_instances.csv lacks
+
+The instance rows stream into ``<name>_instances.csv`` as they finish; ``--backend``,
+``--ray-address``, ``--ray-num-cpus`` and ``--resume`` are those of ``table1.py``.
 """
 from __future__ import annotations
 
@@ -19,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from provenance import source_commit  # noqa: E402
 from table1 import add_common_args, check_args, run_cells  # noqa: E402
 
-from torchrl_ctfde.evaluation import PAPER_TABLE2, ROW_FIELDS, SUMMARY_FIELDS, markdown_table, write_csv  # noqa: E402
+from torchrl_ctfde.evaluation import PAPER_TABLE2, SUMMARY_FIELDS, markdown_table, write_csv  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -32,8 +37,7 @@ def main(argv=None) -> int:
     check_args(args)
     if any(n < 1 for n in args.sizes):
         raise SystemExit(f"--sizes must be >= 1, got {args.sizes}")
-    rows, summary = run_cells(args, sizes=args.sizes)
-    write_csv(rows, args.out / f"{args.name}_instances.csv", ROW_FIELDS)
+    rows, summary = run_cells(args, sizes=args.sizes, rows_path=args.out / f"{args.name}_instances.csv")
     write_csv(summary, args.out / f"{args.name}.csv", SUMMARY_FIELDS)
     cmd = "python benchmarks/table2.py " + " ".join(argv if argv is not None else sys.argv[1:])
     md = (

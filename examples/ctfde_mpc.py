@@ -6,6 +6,7 @@
     python examples/ctfde_mpc.py experiment=smoke                  # seconds
     python examples/ctfde_mpc.py experiment=paper                  # the paper's budget
     python examples/ctfde_mpc.py collector=multi                   # multi-process collection
+    python examples/ctfde_mpc.py collector=ray                     # Ray actors (a local Ray, or collector.ray_address=host:port)
     python examples/ctfde_mpc.py resume=outputs/2026-12-13/10-00-00   # continue an interrupted run
 
 Each seed's directory (``<run>/seed_<s>/``) gets the CSVLogger files (``scalars/**.csv``),
@@ -30,6 +31,7 @@ from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 from torchrl_ctfde.config import register_configs  # noqa: E402
 from torchrl_ctfde.training import train_seeds  # noqa: E402
+from torchrl_ctfde.training.ray_collection import CollectorWorkerLost  # noqa: E402
 
 register_configs()
 
@@ -45,6 +47,9 @@ def main(cfg: DictConfig) -> None:
     except stopping.TrainingStopped as stop:
         print(stop.message(), file=sys.stderr, flush=True)
         sys.exit(stop.exit_status)
+    except CollectorWorkerLost as lost:  # collector=ray: a worker died; the checkpoint is written
+        print(lost, file=sys.stderr, flush=True)
+        sys.exit(1)
     for seed, res in zip(train_cfg.seeds or [train_cfg.seed], results):
         print(
             f"{train_cfg.algo.name} seed {seed}: {res['frames']} frames in {res['wall_time']:.0f} s, "

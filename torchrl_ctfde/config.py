@@ -208,18 +208,35 @@ class ExplorationConfig:
 
 @dataclass
 class CollectorConfig:
-    """Data collection: ``kind`` ``single`` (:class:`torchrl.collectors.Collector`) or ``multi``
-    (:class:`torchrl.collectors.MultiSyncCollector` over ``num_workers`` processes)."""
+    """Data collection: ``kind`` ``single`` (:class:`torchrl.collectors.Collector`), ``multi``
+    (:class:`torchrl.collectors.MultiSyncCollector` over ``num_workers`` processes) or ``ray``
+    (:class:`torchrl.collectors.distributed.RayCollector` over ``num_workers`` Ray actors, see
+    :mod:`torchrl_ctfde.training.ray_collection`): ``ray_address`` joins a running Ray cluster
+    (``host:port``, ``ray://host:port`` or ``auto``), unset a local loopback-only Ray with
+    ``ray_num_cpus`` CPUs (unset: all) is started for the run."""
 
     kind: str = "single"
     num_workers: int = 2
     frames_per_batch: int = 1600
     total_frames: int = 400_000
     init_random_frames: int = 3200
+    ray_address: Optional[str] = None
+    ray_num_cpus: Optional[int] = None
 
     def __post_init__(self):
-        _require(self.kind in ("single", "multi"), "collector.kind", "'single' or 'multi'", self.kind)
+        _require(self.kind in ("single", "multi", "ray"), "collector.kind", "'single', 'multi' or 'ray'", self.kind)
         _require(self.num_workers >= 1, "collector.num_workers", ">= 1", self.num_workers)
+        if self.ray_address is not None:
+            from torchrl_ctfde.ray_runtime import parse_ray_address
+
+            parse_ray_address(self.ray_address, key="collector.ray_address")
+        _require(self.ray_num_cpus is None or (isinstance(self.ray_num_cpus, int) and self.ray_num_cpus >= 1),
+                 "collector.ray_num_cpus", "null (all CPUs) or an integer >= 1", self.ray_num_cpus)
+        _require(self.ray_num_cpus is None or self.ray_address is None, "collector.ray_num_cpus",
+                 "null with collector.ray_address (it bounds a local Ray only)", self.ray_num_cpus)
+        for key in ("ray_address", "ray_num_cpus"):
+            _require(self.kind == "ray" or getattr(self, key) is None, f"collector.{key}",
+                     "null unless collector.kind is 'ray' (collector=ray)", getattr(self, key))
         _require(self.frames_per_batch >= 1, "collector.frames_per_batch", ">= 1", self.frames_per_batch)
         _require(self.total_frames >= self.frames_per_batch, "collector.total_frames",
                  f">= collector.frames_per_batch ({self.frames_per_batch})", self.total_frames)
@@ -285,6 +302,8 @@ class TrainConfig:
     threads: int = 1
 
     def __post_init__(self):
+        require(isinstance(self.algo, AlgoConfig), "algo", "a variant (algo=<name>, or variant_defaults(name))",
+                self.algo)
         if self.env.mode is not None and self.env.mode != self.algo.env_mode:
             raise ValueError(
                 f"env.mode={self.env.mode!r} conflicts with algo.env_mode={self.algo.env_mode!r} (the variant "
@@ -299,8 +318,6 @@ class TrainConfig:
 def make_env(cfg: EnvConfig | DictConfig, **overrides) -> UAVPathfindingEnv:
     """Builds :class:`UAVPathfindingEnv` from an :class:`EnvConfig` (or its hydra node).
 
-        require(isinstance(self.algo, AlgoConfig), "algo", "a variant (algo=<name>, or variant_defaults(name))",
-                self.algo)
     Examples:
         >>> from torchrl_ctfde.config import EnvConfig, make_env
         >>> env = make_env(EnvConfig(num_envs=2, n_uavs=4, n_targets=2))

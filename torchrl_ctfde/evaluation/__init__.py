@@ -1,4 +1,5 @@
 """Evaluation: the paper's metrics (Re., Co., success, path length), the table runner and plots."""
+from torchrl_ctfde.evaluation.backends import BACKENDS, EvaluationTask, RowLog, evaluate_tasks
 from torchrl_ctfde.evaluation.instances import (
     ROW_FIELDS,
     InstanceSpec,
@@ -24,6 +25,8 @@ from torchrl_ctfde.evaluation.tables import (
 )
 
 __all__ = [
+    "BACKENDS",
+    "EvaluationTask",
     "InstanceSpec",
     "METRIC_NAMES",
     "PAPER_TABLE1",
@@ -35,6 +38,7 @@ __all__ = [
     "episode_summary",
     "evaluate",
     "evaluate_instance",
+    "evaluate_tasks",
     "load_actor_checkpoint",
     "make_instances",
     "CO_NOTE",
@@ -42,6 +46,7 @@ __all__ = [
     "not_trained_row",
     "plot_trajectories_3d",
     "read_csv",
+    "RowLog",
     "reset_instances",
     "reset_scene",
     "rollout_episodes",

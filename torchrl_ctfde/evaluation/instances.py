@@ -276,8 +276,16 @@ def evaluate(
     name: str | None = None,
     progress: bool = True,
     planner_kwargs=None,
+    backend: str = "serial",
+    ray_address: Optional[str] = None,
+    ray_num_cpus: Optional[int] = None,
 ) -> List[Dict[str, Any]]:
     """:func:`evaluate_instance` on every instance of ``specs`` (with a tqdm bar).
+
+    ``backend="ray"`` flies each instance as a Ray task, on a local loopback-only Ray with
+    ``ray_num_cpus`` CPUs or on the cluster at ``ray_address``
+    (:func:`~torchrl_ctfde.evaluation.backends.evaluate_tasks`): the same rows, in the same order,
+    wall-clock ``time`` apart.
 
     Examples:
         >>> from torchrl_ctfde.planners import ORCAPlanner
@@ -285,8 +293,14 @@ def evaluate(
         >>> [r["seed"] for r in rows], rows[0]["n_plans"]
         ([0, 1], 20)
     """
-    rows = []
     label = name or _method_name(_as_method(method))
+    if backend != "serial" or ray_address is not None or ray_num_cpus is not None:
+        from torchrl_ctfde.evaluation.backends import EvaluationTask, evaluate_tasks
+
+        return evaluate_tasks([EvaluationTask(method, s, label) for s in specs], backend=backend,
+                              planner_kwargs=planner_kwargs, progress=progress, ray_address=ray_address,
+                              ray_num_cpus=ray_num_cpus)
+    rows = []
     it: Iterable[InstanceSpec] = specs
     if progress:
         from tqdm.auto import tqdm

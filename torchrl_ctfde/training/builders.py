@@ -341,11 +341,13 @@ def _env_factory(env_cfg: EnvConfig, algo: AlgoConfig, seed: int):
 
 
 def build_collector(cfg: TrainConfig, env, policy, total_frames: int, seed: int):
-    """:class:`~torchrl.collectors.Collector` over ``env``, or a :class:`MultiSyncCollector`.
+    """:class:`~torchrl.collectors.Collector` over ``env``, a :class:`MultiSyncCollector` or a ``RayCollector``.
 
     The multi-process collector runs ``collector.num_workers`` copies of the env, each with
     ``env.num_envs / num_workers`` instances and its own seed, and gathers
-    ``collector.frames_per_batch`` frames per iteration across them.
+    ``collector.frames_per_batch`` frames per iteration across them; ``collector.kind="ray"`` runs
+    the same worker envs in Ray actors
+    (:func:`~torchrl_ctfde.training.ray_collection.build_ray_collector`).
     """
     col: CollectorConfig = cfg.collector
     if col.kind == "single":
@@ -364,6 +366,10 @@ def build_collector(cfg: TrainConfig, env, policy, total_frames: int, seed: int)
         )
     worker_env = EnvConfig(**{**vars(cfg.env), "num_envs": per_worker})
     factories = [functools.partial(_env_factory, worker_env, cfg.algo, seed + 1000 * w) for w in range(col.num_workers)]
+    if col.kind == "ray":
+        from torchrl_ctfde.training.ray_collection import build_ray_collector
+
+        return build_ray_collector(cfg, factories, policy, total_frames)
     return MultiSyncCollector(
         factories,
         policy,

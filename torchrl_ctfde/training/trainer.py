@@ -37,6 +37,7 @@ from torchrl_ctfde.planners import FixedIFDSPolicy
 from torchrl_ctfde.planners.tuned_ifds import COLLISION_PENALTY
 from torchrl_ctfde.modules.actor_critic import start_actor_at
 from torchrl_ctfde.training.builders import build_collector, build_components, build_env, policy_spec
+from torchrl_ctfde.training.ray_collection import CollectorWorkerLost
 from torchrl_ctfde.training.plots import plot_run, plot_seeds
 
 __all__ = ["train", "train_seeds", "evaluate_policy", "CHECKPOINT", "ACTOR_FILE"]
@@ -231,7 +232,7 @@ def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
                     stats.update(_update(cfg, parts, train_actor=frames > cfg.optim.actor_delay_frames,
                                          should_stop=stopping.requested))
                     parts.exploration.step(batch.numel())
-                    if col.kind == "multi":
+                    if col.kind in ("multi", "ray"):
                         collector.update_policy_weights_()
                 stats["train/sigma"] = float(parts.exploration.sigma)
                 stats["time/wall"] = wall_before + time.perf_counter() - t_start
@@ -250,6 +251,10 @@ def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
                     checkpoint()
                 if stopping.requested() is not None:
                     break
+        except CollectorWorkerLost as lost:  # collector=ray: keep every finished iteration, then say how to resume
+            if saved["frames"] != frames:
+                checkpoint()
+            raise CollectorWorkerLost(lost.worker, lost.num_workers, lost.reason, frames, run_dir) from lost
         finally:
             collector.shutdown()
             if bar is not None:
