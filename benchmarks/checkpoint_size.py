@@ -27,11 +27,10 @@ from provenance import source_commit
 from torchrl.collectors import Collector
 
 from torchrl_ctfde.config import register_configs
-from torchrl_ctfde.training import build_components, build_env
+from torchrl_ctfde.training import CONF_DIR, build_components, build_env
 from torchrl_ctfde.training.builders import state_nbytes
 from torchrl_ctfde.training.trainer import CHECKPOINT, _write_checkpoint
 
-ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results"
 MB = 1e6
 
@@ -45,7 +44,7 @@ def main(argv=None) -> int:
         p.error("--frames must be >= 16 (one step of the 16 envs)")
     torch.set_num_threads(1)
     register_configs()
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         cfg = OmegaConf.to_object(compose("ctfde_mpc"))
     if max(args.frames) > cfg.optim.buffer_size:
         p.error(f"--frames must be <= optim.buffer_size ({cfg.optim.buffer_size})")

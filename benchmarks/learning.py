@@ -50,10 +50,9 @@ from torchrl_ctfde.evaluation import (
     reset_instances,
 )
 from torchrl_ctfde.planners import FixedIFDSPolicy, LookaheadIFDSPolicy, ORCAPlanner, TunedIFDSPolicy
-from torchrl_ctfde.training import train
+from torchrl_ctfde.training import CONF_DIR, train
 from torchrl_ctfde.training.plots import read_scalars
 
-ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results"
 # two-sided 95% Student-t quantiles by degrees of freedom (a handful of seeds)
 _T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
@@ -69,7 +68,7 @@ def ci95(values) -> dict:
 
 
 def _config(variant: str, frames: int, eval_every: int, overrides):
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         cfg = compose("ctfde_mpc", overrides=[
             f"algo={variant}", f"collector.total_frames={frames}", f"logger.eval_every={eval_every}",
             "logger.progress=true", *overrides,

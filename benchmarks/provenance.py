@@ -21,7 +21,7 @@ def source_commit() -> str:
 
     try:
         head = git("rev-parse", "--short", "HEAD")
-        dirty = git("status", "--porcelain", "--", "torchrl_ctfde", "conf", "benchmarks/*.py", "checkpoints")
+        dirty = git("status", "--porcelain", "--", "torchrl_ctfde", "benchmarks/*.py", "checkpoints")
     except OSError:
         return "unknown"
     return (head or "unknown") + ("+dirty" if dirty else "")

@@ -22,7 +22,7 @@ from torchrl_ctfde.planners import FixedIFDSPolicy
 register_configs()
 
 
-@hydra.main(config_path="../conf", config_name="rollout", version_base="1.3")
+@hydra.main(config_path="../torchrl_ctfde/conf", config_name="rollout", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     env = make_env(cfg.env)
     policy = FixedIFDSPolicy(action=list(cfg.action))

@@ -28,7 +28,7 @@ from torchrl_ctfde.config import register_configs  # noqa: E402
 from torchrl_ctfde.evaluation import EvaluationTask, RowLog, ROW_FIELDS, evaluate_tasks, make_instances  # noqa: E402
 from torchrl_ctfde.planners import FixedIFDSPolicy, ORCAPlanner  # noqa: E402
 from torchrl_ctfde.ray_runtime import init_local_ray, ray_listeners  # noqa: E402
-from torchrl_ctfde.training import CHECKPOINT, train  # noqa: E402
+from torchrl_ctfde.training import CHECKPOINT, CONF_DIR, train  # noqa: E402
 from torchrl_ctfde.training import trainer as trainer_module  # noqa: E402
 from torchrl_ctfde.training.ray_collection import CollectorWorkerLost  # noqa: E402
 
@@ -59,7 +59,7 @@ def _steps(path: Path):
 
 def _smoke_cfg(run_overrides=()):
     register_configs()
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return OmegaConf.to_object(compose("ctfde_mpc", overrides=["experiment=smoke", "collector=ray", *run_overrides]))
 
 

@@ -1,5 +1,4 @@
 """One policy description (PolicySpec) for every consumer, and the config's single source of truth."""
-from pathlib import Path
 
 import pytest
 import torch
@@ -16,15 +15,14 @@ from torchrl_ctfde.policy_spec import (
     make_policy_env,
     observation_dim,
 )
-from torchrl_ctfde.training import build_env, policy_spec, variant_defaults
+from torchrl_ctfde.training import CONF_DIR, build_env, policy_spec, variant_defaults
 from torchrl_ctfde.training.trainer import actor_config
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _compose(*overrides):
     register_configs()
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return compose("ctfde_mpc", overrides=list(overrides))
 
 

@@ -33,7 +33,6 @@ __all__ = [
     "register_configs",
 ]
 
-_require = require
 
 
 @dataclass
@@ -224,23 +223,23 @@ class CollectorConfig:
     ray_num_cpus: Optional[int] = None
 
     def __post_init__(self):
-        _require(self.kind in ("single", "multi", "ray"), "collector.kind", "'single', 'multi' or 'ray'", self.kind)
-        _require(self.num_workers >= 1, "collector.num_workers", ">= 1", self.num_workers)
+        require(self.kind in ("single", "multi", "ray"), "collector.kind", "'single', 'multi' or 'ray'", self.kind)
+        require(self.num_workers >= 1, "collector.num_workers", ">= 1", self.num_workers)
         if self.ray_address is not None:
             from torchrl_ctfde.ray_runtime import parse_ray_address
 
             parse_ray_address(self.ray_address, key="collector.ray_address")
-        _require(self.ray_num_cpus is None or (isinstance(self.ray_num_cpus, int) and self.ray_num_cpus >= 1),
+        require(self.ray_num_cpus is None or (isinstance(self.ray_num_cpus, int) and self.ray_num_cpus >= 1),
                  "collector.ray_num_cpus", "null (all CPUs) or an integer >= 1", self.ray_num_cpus)
-        _require(self.ray_num_cpus is None or self.ray_address is None, "collector.ray_num_cpus",
+        require(self.ray_num_cpus is None or self.ray_address is None, "collector.ray_num_cpus",
                  "null with collector.ray_address (it bounds a local Ray only)", self.ray_num_cpus)
         for key in ("ray_address", "ray_num_cpus"):
-            _require(self.kind == "ray" or getattr(self, key) is None, f"collector.{key}",
+            require(self.kind == "ray" or getattr(self, key) is None, f"collector.{key}",
                      "null unless collector.kind is 'ray' (collector=ray)", getattr(self, key))
-        _require(self.frames_per_batch >= 1, "collector.frames_per_batch", ">= 1", self.frames_per_batch)
-        _require(self.total_frames >= self.frames_per_batch, "collector.total_frames",
+        require(self.frames_per_batch >= 1, "collector.frames_per_batch", ">= 1", self.frames_per_batch)
+        require(self.total_frames >= self.frames_per_batch, "collector.total_frames",
                  f">= collector.frames_per_batch ({self.frames_per_batch})", self.total_frames)
-        _require(self.init_random_frames >= 0, "collector.init_random_frames", ">= 0", self.init_random_frames)
+        require(self.init_random_frames >= 0, "collector.init_random_frames", ">= 0", self.init_random_frames)
 
 
 @dataclass
@@ -259,7 +258,7 @@ class LoggerConfig:
 
     def __post_init__(self):
         for key in ("eval_every", "eval_instances"):
-            _require(getattr(self, key) >= 1, f"logger.{key}", ">= 1", getattr(self, key))
+            require(getattr(self, key) >= 1, f"logger.{key}", ">= 1", getattr(self, key))
 
 
 @dataclass
@@ -277,8 +276,8 @@ class CheckpointConfig:
     keep: int = 1
 
     def __post_init__(self):
-        _require(self.interval_frames >= 1, "checkpoint.interval_frames", ">= 1", self.interval_frames)
-        _require(self.keep >= 1, "checkpoint.keep", ">= 1", self.keep)
+        require(self.interval_frames >= 1, "checkpoint.interval_frames", ">= 1", self.interval_frames)
+        require(self.keep >= 1, "checkpoint.keep", ">= 1", self.keep)
 
 
 @dataclass
@@ -309,10 +308,10 @@ class TrainConfig:
                 f"env.mode={self.env.mode!r} conflicts with algo.env_mode={self.algo.env_mode!r} (the variant "
                 f"{self.algo.name!r} sets the planning mode): drop env.mode or choose a variant in that mode."
             )
-        _require(self.collector.frames_per_batch % self.env.num_envs == 0, "collector.frames_per_batch",
+        require(self.collector.frames_per_batch % self.env.num_envs == 0, "collector.frames_per_batch",
                  f"a multiple of env.num_envs ({self.env.num_envs})", self.collector.frames_per_batch)
-        _require(self.seeds is None or len(self.seeds) >= 1, "seeds", "a non-empty list or null", self.seeds)
-        _require(self.threads >= 1, "threads", ">= 1", self.threads)
+        require(self.seeds is None or len(self.seeds) >= 1, "seeds", "a non-empty list or null", self.seeds)
+        require(self.threads >= 1, "threads", ">= 1", self.threads)
 
 
 def make_env(cfg: EnvConfig | DictConfig, **overrides) -> UAVPathfindingEnv:

@@ -58,8 +58,8 @@ __all__ = [
     "variant_defaults",
 ]
 
-#: Where the hydra configs live: ``algo/<variant>.yaml`` defines each variant.
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+#: The hydra configs, shipped in the package (``torchrl_ctfde/conf``): ``algo/<variant>.yaml`` defines each variant.
+CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 
 _AGENT_KEYS = dict(
     state_action_value=("agents", "state_action_value"),
@@ -350,15 +350,10 @@ def build_collector(cfg: TrainConfig, env, policy, total_frames: int, seed: int)
     (:func:`~torchrl_ctfde.training.ray_collection.build_ray_collector`).
     """
     col: CollectorConfig = cfg.collector
+    common = dict(frames_per_batch=col.frames_per_batch, total_frames=total_frames,
+                  init_random_frames=col.init_random_frames, auto_register_policy_transforms=False)
     if col.kind == "single":
-        return Collector(
-            env,
-            policy,
-            frames_per_batch=col.frames_per_batch,
-            total_frames=total_frames,
-            init_random_frames=col.init_random_frames,
-            auto_register_policy_transforms=False,
-        )
+        return Collector(env, policy, **common)
     per_worker = cfg.env.num_envs // col.num_workers
     if per_worker < 1 or cfg.env.num_envs % col.num_workers:
         raise ValueError(
@@ -370,12 +365,4 @@ def build_collector(cfg: TrainConfig, env, policy, total_frames: int, seed: int)
         from torchrl_ctfde.training.ray_collection import build_ray_collector
 
         return build_ray_collector(cfg, factories, policy, total_frames)
-    return MultiSyncCollector(
-        factories,
-        policy,
-        frames_per_batch=col.frames_per_batch,
-        total_frames=total_frames,
-        init_random_frames=col.init_random_frames,
-        cat_results="stack",
-        auto_register_policy_transforms=False,
-    )
+    return MultiSyncCollector(factories, policy, cat_results="stack", **common)
