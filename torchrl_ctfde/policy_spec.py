@@ -21,6 +21,8 @@ import json
 from dataclasses import dataclass
 from typing import Any, Mapping, Optional, Tuple
 
+from torchrl_ctfde.validation import MODES, WEIGHTINGS, check_choice, require
+
 __all__ = [
     "LEGACY_SCENARIO",
     "MeanFieldSpec",
@@ -32,8 +34,6 @@ __all__ = [
     "saved_scenario",
 ]
 
-_MODES = ("ctfde", "ctpde")
-_WEIGHTINGS = ("inverse_distance", "uniform")
 #: What a saved scenario without ``tangent_frame`` / ``observation`` (an actor saved before they
 #: existed) was trained with.
 LEGACY_SCENARIO = {"tangent_frame": "world", "observation": "absolute"}
@@ -82,10 +82,9 @@ class MeanFieldSpec:
     count_feature: bool = True
 
     def __post_init__(self):
-        if self.weighting not in _WEIGHTINGS:
-            raise ValueError(f"mean_field.weighting must be one of {_WEIGHTINGS}, got {self.weighting!r}.")
-        if self.radius is not None and not (isinstance(self.radius, (int, float)) and self.radius > 0):
-            raise ValueError(f"mean_field.radius must be > 0 or None (every other UAV), got {self.radius!r}.")
+        check_choice("mean_field.weighting", self.weighting, WEIGHTINGS)
+        require(self.radius is None or (isinstance(self.radius, (int, float)) and self.radius > 0),
+                "mean_field.radius", "> 0 or None (every other UAV)", self.radius)
 
     def transform(self, **overrides):
         """The extended observation of these settings: the one place it is built.
@@ -172,29 +171,24 @@ class PolicySpec:
                 raise ValueError(f"policy scenario does not fit ScenarioConfig: {err}") from err
         if isinstance(self.mean_field, Mapping):
             self.mean_field = MeanFieldSpec(**self.mean_field)
-        obs = self.observation_dim
-        if isinstance(obs, bool) or not isinstance(obs, int) or obs < 12:
-            raise ValueError(f"observation_dim must be an int >= 12, got {obs!r}.")
-        cells = self.num_cells
-        if not isinstance(cells, (list, tuple)) or not all(isinstance(c, int) and c > 0 for c in cells):
-            raise ValueError(f"num_cells must be a list of positive ints, got {cells!r}.")
+        obs, cells, mf = self.observation_dim, self.num_cells, self.mean_field
+        require(isinstance(obs, int) and not isinstance(obs, bool) and obs >= 12, "observation_dim", "an int >= 12", obs)
+        require(isinstance(cells, (list, tuple)) and all(isinstance(c, int) and c > 0 for c in cells), "num_cells",
+                "a list of positive ints", cells)
         self.num_cells = tuple(cells)
-        if self.mode not in _MODES:
-            raise ValueError(f"mode must be one of {_MODES}, got {self.mode!r}.")
+        check_choice("mode", self.mode, MODES)
         if self.n_observed_hazards is None:
-            factor = 2 if self.mean_field is not None else 1
-            extra = int(bool(self.mean_field.count_feature)) if self.mean_field is not None else 0
-            slots = ((obs - extra) / factor - 12) / 4
+            extra = 0 if mf is None else int(bool(mf.count_feature))
+            slots = ((obs - extra) / (1 if mf is None else 2) - 12) / 4
             if not (slots >= 0 and float(slots).is_integer()):
                 raise ValueError(
                     f"observation_dim={obs} is not 12 + 4 k"
-                    + (f" extended by the mean field (2 (12 + 4 k) + {extra})" if self.mean_field is not None else "")
+                    + (f" extended by the mean field (2 (12 + 4 k) + {extra})" if mf is not None else "")
                     + "; give n_observed_hazards or fix the dimension."
                 )
             self.n_observed_hazards = int(slots)
         k = self.n_observed_hazards
-        if isinstance(k, bool) or not isinstance(k, int) or k < 0:
-            raise ValueError(f"n_observed_hazards must be an int >= 0, got {k!r}.")
+        require(isinstance(k, int) and not isinstance(k, bool) and k >= 0, "n_observed_hazards", "an int >= 0", k)
         expected = observation_dim(k, self.mean_field)
         if expected != obs:
             raise ValueError(
@@ -205,17 +199,8 @@ class PolicySpec:
     # ------------------------------------------------------------------ file form
     def to_config(self) -> dict:
         """The JSON-safe dict written into actor files and exported policies."""
-        mf = dataclasses.asdict(self.mean_field) if self.mean_field is not None else None
-        out = {
-            "name": self.name,
-            "observation_dim": self.observation_dim,
-            "num_cells": list(self.num_cells),
-            "mode": self.mode,
-            "mean_field": mf,
-            "scenario": dataclasses.asdict(self.scenario),
-            "n_observed_hazards": self.n_observed_hazards,
-        }
-        return json.loads(json.dumps(out))
+        # "name" first, then the fields in their order (the nested dataclasses as dicts)
+        return json.loads(json.dumps({"name": self.name, **dataclasses.asdict(self)}))
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any], *, name: Optional[str] = None) -> "PolicySpec":

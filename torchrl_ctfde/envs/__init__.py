@@ -1,6 +1,6 @@
 """Environments: the batched stochastic multi-UAV pathfinding env and its parts."""
 from torchrl_ctfde.envs.dynamics import PointMassConfig, PointMassDynamics
-from torchrl_ctfde.envs.ifds import TANGENT_FRAMES, ifds_flow, ifds_next_position, ifds_velocity
+from torchrl_ctfde.envs.ifds import TANGENT_FRAMES, ifds_flow, ifds_velocity
 from torchrl_ctfde.envs.observation import build_observation, observation_dim, scenario_observation
 from torchrl_ctfde.envs.planning import swarm_ifds_command
 from torchrl_ctfde.envs.scenario import OBSERVATION_LAYOUTS, ScenarioConfig
@@ -20,7 +20,6 @@ __all__ = [
     "UAVPathfindingEnv",
     "build_observation",
     "ifds_flow",
-    "ifds_next_position",
     "ifds_velocity",
     "make_uav_env",
     "observation_dim",

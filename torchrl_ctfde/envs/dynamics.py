@@ -8,10 +8,11 @@ act on the airframe (the controller does not know the drag, so it shows up as tr
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
+
+from torchrl_ctfde.validation import check_number, require
 
 __all__ = ["PointMassConfig", "PointMassDynamics"]
 
@@ -40,16 +41,10 @@ class PointMassConfig:
 
     def __post_init__(self):
         for name in ("gravity", "drag_linear", "drag_quadratic", "kp", "kd", "max_acceleration"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"point_mass.{name} must be finite and >= 0, got {v!r}.")
-        if self.max_acceleration <= self.gravity:
-            raise ValueError(
-                f"point_mass.max_acceleration must be > gravity ({self.gravity}) so the UAV can hover, "
-                f"got {self.max_acceleration!r}."
-            )
-        if int(self.substeps) < 1:
-            raise ValueError(f"point_mass.substeps must be >= 1, got {self.substeps!r}.")
+            check_number(f"point_mass.{name}", getattr(self, name), 0)
+        require(self.max_acceleration > self.gravity, "point_mass.max_acceleration",
+                f"> gravity ({self.gravity}) so the UAV can hover", self.max_acceleration)
+        require(int(self.substeps) >= 1, "point_mass.substeps", ">= 1", self.substeps)
 
 
 class PointMassDynamics:
@@ -84,10 +79,10 @@ class PointMassDynamics:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Advances ``dt`` seconds towards ``command`` with feed-forward ``command_velocity``."""
         cfg = self.config
-        h = self.dt / int(cfg.substeps)
+        n_sub = int(cfg.substeps)
+        h = self.dt / n_sub
         g = torch.zeros_like(position)
         g[..., 2] = cfg.gravity
-        n_sub = int(cfg.substeps)
         for k in range(n_sub):
             # reference moving along the commanded segment, reaching `command` at the end of the step
             reference = command - command_velocity * (self.dt - (k + 1) * h)

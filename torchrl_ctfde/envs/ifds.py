@@ -41,17 +41,12 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["TANGENT_FRAMES", "check_tangent_frame", "ifds_velocity", "ifds_flow", "ifds_next_position"]
+from torchrl_ctfde.validation import check_choice
+
+__all__ = ["TANGENT_FRAMES", "ifds_velocity", "ifds_flow"]
 
 #: Frames in which the tangent direction ``kappa`` of eq. (9.1) can be read.
 TANGENT_FRAMES = ("obstacle", "world")
-
-
-def check_tangent_frame(tangent_frame: str) -> str:
-    """Returns ``tangent_frame`` if it is one of :data:`TANGENT_FRAMES`, else raises ``ValueError``."""
-    if tangent_frame not in TANGENT_FRAMES:
-        raise ValueError(f"tangent_frame must be one of {TANGENT_FRAMES}, got {tangent_frame!r}.")
-    return tangent_frame
 
 
 def ifds_velocity(
@@ -149,7 +144,8 @@ def ifds_flow(
     weighted sum of the normals and one multiple of ``kappa``. Nothing of size ``C x 3`` but the
     normals is materialised.
     """
-    check_tangent_frame(tangent_frame)
+    if tangent_frame not in TANGENT_FRAMES:  # the message only off the hot path
+        check_choice("tangent_frame", tangent_frame, TANGENT_FRAMES)
     psi, theta, phi = action.unbind(-1)
     inv_d = 1.0 / dist.clamp(min=eps)
     nh = rel * inv_d.unsqueeze(-1)  # unit normal (shorter than 1 only for coincident centres)
@@ -204,8 +200,3 @@ def ifds_flow(
         ubar = u + (alpha.unsqueeze(-2) @ nh).squeeze(-2) - beta * kappa
     speed = ubar.norm(dim=-1, keepdim=True)
     return ubar * (u_max / speed.clamp(min=u_max))
-
-
-def ifds_next_position(position: torch.Tensor, ubar: torch.Tensor, dt: float) -> torch.Tensor:
-    """Next planned position ``p + ubar dt`` of eq. (9.2)."""
-    return position + ubar * dt

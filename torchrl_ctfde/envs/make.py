@@ -6,6 +6,8 @@ from typing import Any
 
 from torchrl.envs import TransformedEnv
 
+from torchrl_ctfde.validation import require
+
 __all__ = ["MEAN_FIELD_COUNT_SCALE", "make_uav_env"]
 
 #: The mean field's neighbour count is divided by this fixed number (not by ``n_uavs - 1``), so
@@ -24,18 +26,11 @@ def make_uav_env(
 ) -> TransformedEnv:
     """Builds a :class:`~torchrl_ctfde.envs.UAVPathfindingEnv`, with the CTFDE mean field if asked.
 
-    With ``mean_field=True`` the env is wrapped in a
-    :class:`~torchrl.envs.TransformedEnv` carrying the extended observation of
-    :meth:`~torchrl_ctfde.policy_spec.MeanFieldSpec.transform`: a
-    :class:`~torchrl_ctfde.transforms.MeanFieldTransform` that reads
-    ``("agents", "observation")`` and ``("agents", "position")`` and writes
-    ``("agents", "mean_field_observation")`` (:math:`\\tilde z^i` plus the
-    neighbour count over :data:`MEAN_FIELD_COUNT_SCALE`), then a ``CatTensors`` that
-    makes the observation the extended observation :math:`z^i_{ext} = (z^i, \\tilde z^i)`
-    of eq. (7.1), so an actor reading ``("agents", "observation")`` gets the
-    CTFDE input. With ``mean_field=False`` the env is wrapped in a
-    ``TransformedEnv`` without transforms (same return type, so more transforms
-    can be appended either way).
+    With ``mean_field=True`` the :class:`~torchrl.envs.TransformedEnv` carries the
+    extended observation of :meth:`~torchrl_ctfde.policy_spec.MeanFieldSpec.transform`
+    (neighbour count over :data:`MEAN_FIELD_COUNT_SCALE`) in place of
+    ``("agents", "observation")``, the CTFDE actor input of eq. (7.1); with
+    ``mean_field=False`` it has no transform (same return type either way).
 
     Args:
         mode (str, optional): ``"ctfde"`` (default) or ``"ctpde"``, passed to the env.
@@ -75,10 +70,8 @@ def make_uav_env(
     from torchrl_ctfde.envs import UAVPathfindingEnv
     from torchrl_ctfde.policy_spec import MeanFieldSpec
 
-    if isinstance(radius, str) and radius != "d_nei":
-        raise ValueError(
-            f"make_uav_env: radius must be a positive float, None or 'd_nei', got {radius!r}."
-        )
+    require(not isinstance(radius, str) or radius == "d_nei", "make_uav_env: radius",
+            "a positive float, None or 'd_nei'", radius)
     if mean_field_kwargs and not mean_field:
         raise ValueError("make_uav_env: mean_field_kwargs were given but mean_field=False.")
     base = UAVPathfindingEnv(mode=mode, **env_kwargs)

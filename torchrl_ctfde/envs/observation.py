@@ -6,6 +6,9 @@ from typing import Sequence
 
 import torch
 
+from torchrl_ctfde.envs.scenario import OBSERVATION_LAYOUTS
+from torchrl_ctfde.validation import check_choice
+
 __all__ = ["build_observation", "observation_dim", "scenario_observation"]
 
 
@@ -74,6 +77,8 @@ def build_observation(
         >>> z[0, 0, 6:9].tolist(), z[0, 0, 12:15].tolist()  # goal over L = 5 m, hazard over d_nei
         ([1.0, 1.0, 1.0], [0.5, 0.0, 0.0])
     """
+    if layout not in OBSERVATION_LAYOUTS:  # the message only off the hot path
+        check_choice("layout", layout, OBSERVATION_LAYOUTS)
     if layout == "relative":
         low = torch.as_tensor(world_low, dtype=position.dtype, device=position.device)
         high = torch.as_tensor(world_high, dtype=position.dtype, device=position.device)
@@ -81,11 +86,9 @@ def build_observation(
         inv_l = 1.0 / max(0.5 * (h - lo) for lo, h in zip(world_low, world_high))
         parts = [(position - centre) / half, (start - position) * inv_l, (goal - position) * inv_l, velocity / v0]
         hazard_scale = 1.0 / d_nei
-    elif layout == "absolute":
+    else:
         parts = [position, start, goal, velocity]
         hazard_scale = 1.0
-    else:
-        raise ValueError(f"layout must be 'relative' or 'absolute', got {layout!r}.")
     if n_slots:
         rel = hazard_position.unsqueeze(-3) - position.unsqueeze(-2)  # [*B, n, K, 3]
         dist = rel.norm(dim=-1) if hazard_distance is None else hazard_distance

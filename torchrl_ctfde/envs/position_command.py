@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Composite, Unbounded
+from torchrl.data import Unbounded
 
 from torchrl_ctfde.envs.uav_env import UAVPathfindingEnv
+from torchrl_ctfde.validation import check_number, require
 
 __all__ = ["PositionCommandEnv"]
 
@@ -51,27 +52,16 @@ class PositionCommandEnv(UAVPathfindingEnv):
     """
 
     def __init__(self, *args, max_speed: float | None = None, **kwargs):
-        if kwargs.get("planner_dropout", 0.0):
-            raise ValueError(
-                f"planner_dropout must be 0 for PositionCommandEnv, got {kwargs['planner_dropout']!r}."
-            )
+        dropout = kwargs.get("planner_dropout", 0.0)
+        require(not dropout, "planner_dropout", "0 for PositionCommandEnv", dropout)
         super().__init__(*args, **kwargs)
-        speed = self.scenario.v0 if max_speed is None else max_speed
-        if isinstance(speed, bool) or not isinstance(speed, (int, float)) or not speed > 0:
-            raise ValueError(f"max_speed must be a number > 0, got {max_speed!r}.")
-        self.max_speed = float(speed)
+        self.max_speed = check_number("max_speed", self.scenario.v0 if max_speed is None else max_speed, 0,
+                                      low_open=True)
 
     def _make_specs(self) -> None:
         super()._make_specs()
-        B, n = self.num_envs, self.n_uavs
-        self.action_spec = Composite(
-            agents=Composite(
-                position_command=Unbounded(shape=(B, n, 3), dtype=torch.float32, device=self.device),
-                shape=(B, n),
-                device=self.device,
-            ),
-            shape=(B,),
-            device=self.device,
+        self.action_spec = self._agents_spec(
+            position_command=Unbounded(shape=(self.num_envs, self.n_uavs, 3), dtype=torch.float32, device=self.device)
         )
 
     def _step_inputs(self, tensordict: TensorDictBase):

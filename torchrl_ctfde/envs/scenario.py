@@ -16,7 +16,7 @@ from typing import Tuple
 import torch
 
 from torchrl_ctfde.envs.ifds import TANGENT_FRAMES
-from torchrl_ctfde.validation import require
+from torchrl_ctfde.validation import check_choice, require
 
 __all__ = [
     "OBSERVATION_LAYOUTS",
@@ -137,9 +137,8 @@ class ScenarioConfig:
     observation: str = "relative"
 
     def __post_init__(self):
-        require(self.tangent_frame in TANGENT_FRAMES, "tangent_frame", f"one of {TANGENT_FRAMES}", self.tangent_frame)
-        require(self.observation in OBSERVATION_LAYOUTS, "observation", f"one of {OBSERVATION_LAYOUTS}",
-               self.observation)
+        check_choice("tangent_frame", self.tangent_frame, TANGENT_FRAMES)
+        check_choice("observation", self.observation, OBSERVATION_LAYOUTS)
         for f in fields(self):
             v = getattr(self, f.name)
             if isinstance(v, str):
@@ -157,13 +156,12 @@ class ScenarioConfig:
         require(int(self.hazard_candidates) >= 1, "hazard_candidates", ">= 1", self.hazard_candidates)
         for name in ("world_low", "world_high"):
             require(len(getattr(self, name)) == 3, name, "a 3-tuple (x, y, z)", getattr(self, name))
-        for a in range(3):
-            require(
-                self.world_low[a] < self.world_high[a],
-                "world_low",
-                f"< world_high on every axis (world_high={self.world_high})",
-                self.world_low,
-            )
+        require(
+            all(lo < hi for lo, hi in zip(self.world_low, self.world_high)),
+            "world_low",
+            f"< world_high on every axis (world_high={self.world_high})",
+            self.world_low,
+        )
         for name in ("start_x", "target_x", "hazard_x"):
             v = getattr(self, name)
             require(len(v) == 2 and v[0] <= v[1], name, "a (low, high) pair with low <= high", v)
@@ -359,11 +357,9 @@ def sample_hazards(
 ) -> Tuple[torch.Tensor, torch.Tensor]:
     """Draws a new hazard set: ``K ~ U{k_min..k_max}`` spheres at random places.
 
-    Each slot tries ``cfg.hazard_candidates`` uniformly drawn centres and keeps the first one
-    that is at least ``rho_u + rho_o + spawn_margin`` from every UAV and every goal, so a new
-    hazard never encloses (or touches) a UAV and never covers a target. A slot with no valid
-    candidate stays empty until the next redraw. :func:`draw_hazard_randoms` then
-    :func:`place_hazards`.
+    :func:`draw_hazard_randoms` then :func:`place_hazards`: a new hazard never encloses (or
+    touches) a UAV and never covers a target; a slot with no clear candidate stays empty until
+    the next redraw.
 
     Returns:
         ``(centres [B, K_max, 3], mask [B, K_max] bool)``; empty slots have centre ``0`` and

@@ -31,11 +31,6 @@ _COMPILE_OPTIONS = {"cpu": {"cpp_wrapper": True}}
 _DYNAMICS = ("kinematic", "point_mass")
 
 
-def _upper(n: int, device) -> torch.Tensor:
-    """``[n, n]`` bool, ``j > i``: each unordered UAV pair once."""
-    return torch.ones(n, n, dtype=torch.bool, device=device).triu(1)
-
-
 class Transition(NamedTuple):
     """What :func:`transition` returns: the state after a step and the step's outputs."""
 
@@ -111,9 +106,9 @@ def transition(
     hz_onsets = (new_contact_h & ~contact_h).sum(-1)
     uav_onsets = new_contact_u & ~contact_u
     events = hz_onsets + uav_onsets.sum(-1)  # every UAV's own contact onsets
-    # the running count charges a UAV-UAV contact to the lower-index UAV of the pair only, so its
-    # sum over the UAVs counts each pair contact once (the tables' Co.)
-    counted = hz_onsets + (uav_onsets & _upper(n, pos.device)).sum(-1)
+    # the running count charges a UAV-UAV contact to the lower-index UAV of the pair only (triu:
+    # j > i), so its sum over the UAVs counts each pair contact once (the tables' Co.)
+    counted = hz_onsets + uav_onsets.triu(1).sum(-1)
     obs = scenario_observation(cfg, new_pos, start, goal, new_vel, hz_pos, hz_mask, n_slots, hazard_distance=hz_dist)
     return Transition(
         new_pos, new_vel, path_len, reached, new_contact_h, new_contact_u, collisions + counted,
@@ -309,11 +304,14 @@ class UAVPathfindingEnv(EnvBase):
         def vec(*shape, dtype=f):
             return Unbounded(shape=(B, *shape), dtype=dtype, device=dev)
 
+        def flag(*shape):
+            return Categorical(2, shape=(B, *shape), dtype=torch.bool, device=dev)
+
         info = Composite(
             collision=vec(n, 1, dtype=torch.int64),
             collisions=vec(n, 1, dtype=torch.int64),
-            reached=Categorical(2, shape=(B, n, 1), dtype=torch.bool, device=dev),
-            violation=Categorical(2, shape=(B, n, 1), dtype=torch.bool, device=dev),
+            reached=flag(n, 1),
+            violation=flag(n, 1),
             path_length=vec(n, 1),
             distance_to_goal=vec(n, 1),
             shape=(B, n),
@@ -332,7 +330,7 @@ class UAVPathfindingEnv(EnvBase):
         hazards = Composite(
             position=vec(K, 3),
             radius=vec(K, 1),
-            mask=Categorical(2, shape=(B, K, 1), dtype=torch.bool, device=dev),
+            mask=flag(K, 1),
             shape=(B, K),
             device=dev,
         )
@@ -343,22 +341,10 @@ class UAVPathfindingEnv(EnvBase):
         self.observation_spec = Composite(
             agents=agents, hazards=hazards, targets=targets, instance_seed=seed_spec, shape=(B,), device=dev
         )
-        self.action_spec = Composite(
-            agents=Composite(
-                action=Bounded(ACTION_LOW, ACTION_HIGH, shape=(B, n, 3), dtype=f, device=dev),
-                shape=(B, n),
-                device=dev,
-            ),
-            shape=(B,),
-            device=dev,
+        self.action_spec = self._agents_spec(
+            action=Bounded(ACTION_LOW, ACTION_HIGH, shape=(B, n, 3), dtype=f, device=dev)
         )
-        self.reward_spec = Composite(
-            agents=Composite(reward=vec(n, 1), shape=(B, n), device=dev), shape=(B,), device=dev
-        )
-
-        def flag(*shape):
-            return Categorical(2, shape=(B, *shape), dtype=torch.bool, device=dev)
-
+        self.reward_spec = self._agents_spec(reward=vec(n, 1))
         self.done_spec = Composite(
             done=flag(1),
             terminated=flag(1),
@@ -377,6 +363,11 @@ class UAVPathfindingEnv(EnvBase):
             state[key] = obs[key].clone()
         self.state_spec = state
         self._not_self = ~torch.eye(n, dtype=torch.bool, device=dev)
+
+    def _agents_spec(self, **specs) -> Composite:
+        """``Composite(agents=Composite(**specs))`` in the env's layout (``[num_envs]``, ``[num_envs, n_uavs]``)."""
+        B, n, dev = self.num_envs, self.n_uavs, self.device
+        return Composite(agents=Composite(**specs, shape=(B, n), device=dev), shape=(B,), device=dev)
 
     def _init_state(self) -> None:
         B, n, K, D = self.num_envs, self.n_uavs, self.n_hazards[1], self.n_targets
@@ -442,11 +433,9 @@ class UAVPathfindingEnv(EnvBase):
                 self._draw_instances(idx, m)
             if scene is not None:
                 self._script_instances(idx, scene, keep_seeds=seeds is not None)
-        hz_dist = self._hazard_distance(self._pos)
         zeros_b = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
-        reached = self._arrived
-        return self._output(self._observe(hz_dist), reached, torch.zeros_like(self._collisions),
-                            torch.zeros_like(reached), None, zeros_b, zeros_b)
+        return self._output(self._observe(), self._arrived, torch.zeros_like(self._collisions),
+                            torch.zeros_like(self._arrived), None, zeros_b, zeros_b)
 
     def _check_seeds(self, seeds) -> torch.Tensor:
         seeds = torch.as_tensor(seeds)
@@ -548,26 +537,24 @@ class UAVPathfindingEnv(EnvBase):
     def _script_instances(self, idx: torch.Tensor | None, scene: TensorDictBase, keep_seeds: bool) -> None:
         """Puts the envs ``idx`` (all when ``None``) into the scripted scene held by ``scene``.
 
-        ``scene`` holds ``("agents", "start")`` and ``("agents", "goal")`` (``[num_envs, n_uavs, 3]``)
-        and optionally ``("hazards", "position")`` (``[num_envs, k, 3]``, ``k <= k_max``),
-        ``("hazards", "mask")`` (``[num_envs, k]``, default all given slots),
-        ``("agents", "position")`` (default the start), ``("agents", "velocity")`` (default zero)
-        and ``("targets", "position")`` (default kept): :data:`SCENE_KEYS`. Counters restart from
-        zero; the hazard redraws come from the seed replayed with it (``keep_seeds``) or from the
-        env's generator.
+        The entries of :data:`SCENE_KEYS` (class docstring); a hazard mask defaults to all given
+        slots, the position to the start, the velocity to zero, the targets to those kept. Counters
+        restart from zero; the hazard redraws come from the seed replayed with it (``keep_seeds``)
+        or from the env's generator.
         """
         B, n, K, dev = self.num_envs, self.n_uavs, self.n_hazards[1], self.device
 
         def get(name, tail, required=False):
+            """The entry, of shape ``(B, *tail)`` (a ``"k"`` in ``tail``: any size up to ``K``), or ``None``."""
             x = scene.get(self.SCENE_KEYS[name], None)
+            shape = ", ".join(map(str, tail)) + (f") with k <= n_hazards max ({K}" if "k" in tail else "")
             if x is None:
                 if required:
                     raise ValueError(f"reset: the scripted scene needs {name!r} {self.SCENE_KEYS[name]} of shape "
-                                     f"({B}, {', '.join(map(str, tail))}).")
+                                     f"({B}, {shape}).")
                 return None
             x = torch.as_tensor(x, dtype=torch.float32, device=dev).clone()  # the env's own copy
-            if tuple(x.shape) != (B, *tail):
-                shape = ", ".join(map(str, tail))
+            if x.dim() != len(tail) + 1 or any(s != t and (t != "k" or s > K) for s, t in zip(x.shape, (B, *tail))):
                 raise ValueError(f"reset: scene {name!r} must have shape ({B}, {shape}), got {tuple(x.shape)}.")
             if not bool(torch.isfinite(x).all()):
                 raise ValueError(f"reset: scene {name!r} must be finite.")
@@ -578,16 +565,8 @@ class UAVPathfindingEnv(EnvBase):
         targets = get("targets", (self.n_targets, 3))
         hz_pos = torch.zeros(B, K, 3, device=dev)
         hz_mask = torch.zeros(B, K, dtype=torch.bool, device=dev)
-        hp = scene.get(self.SCENE_KEYS["hazard_position"], None)
+        hp = get("hazard_position", ("k", 3))
         if hp is not None:
-            hp = torch.as_tensor(hp, dtype=torch.float32, device=dev)
-            if hp.dim() != 3 or hp.shape[0] != B or hp.shape[-1] != 3 or hp.shape[1] > K:
-                raise ValueError(
-                    f"reset: scene 'hazard_position' must have shape ({B}, k, 3) with k <= n_hazards max ({K}), "
-                    f"got {tuple(hp.shape)}."
-                )
-            if not bool(torch.isfinite(hp).all()):
-                raise ValueError("reset: scene 'hazard_position' must be finite.")
             k = hp.shape[1]
             hm = scene.get(self.SCENE_KEYS["hazard_mask"], None)
             hm = torch.ones(B, k, dtype=torch.bool, device=dev) if hm is None else hm.to(dev, torch.bool).reshape(B, k)
@@ -666,7 +645,7 @@ class UAVPathfindingEnv(EnvBase):
         redraw = (self._steps % self.change_interval) == 0
         if bool(redraw.any()):
             self._redraw_hazards(redraw)
-            obs = self._observe(self._hazard_distance(self._pos))
+            obs = self._observe()
         terminated = self._arrived.all(-1, keepdim=True)
         truncated = (self._steps >= self.max_steps).unsqueeze(-1)
         return self._output(obs, self._arrived, out.events, out.violation, out.reward, terminated, truncated)
@@ -694,10 +673,10 @@ class UAVPathfindingEnv(EnvBase):
         self._contact_h = self._contact_h.index_put((idx,), torch.zeros_like(self._contact_h[idx]))
 
     # ------------------------------------------------------------------ output
-    def _observe(self, hz_dist: torch.Tensor) -> torch.Tensor:
+    def _observe(self) -> torch.Tensor:
         return scenario_observation(
             self.scenario, self._pos, self._start, self._goal, self._vel, self._hz_pos, self._hz_mask,
-            self.n_observed_hazards, hazard_distance=hz_dist,
+            self.n_observed_hazards, hazard_distance=self._hazard_distance(self._pos),
         )
 
     def _output(self, obs, reached, events, violation, reward, terminated, truncated) -> TensorDictBase:

@@ -8,6 +8,7 @@ to the per-agent layout of TorchRL's multi-agent envs (``[*B, n_agents, obs_dim]
 """
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import torch
@@ -16,7 +17,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 from torchrl.modules import MLP, WorldModelWrapper
 
-from torchrl_ctfde.validation import check_int
+from torchrl_ctfde.validation import check_int, require
 
 __all__ = ["JointMLP", "ObservationRewardModel", "world_model_keys"]
 
@@ -70,10 +71,8 @@ class JointMLP(nn.Module):
         num_cells = tuple(num_cells)
         for width in num_cells:
             check_int("num_cells", width)
-        if residual and out_dim != observation_dim:
-            raise ValueError(
-                f"residual=True needs out_dim == observation_dim, got {out_dim} != {observation_dim}."
-            )
+        require(not residual or out_dim == observation_dim, "out_dim",
+                f"observation_dim ({observation_dim}) with residual=True", out_dim)
         self.residual = residual
         self.net = MLP(
             in_features=n_agents * (observation_dim + action_dim),
@@ -102,9 +101,7 @@ class JointMLP(nn.Module):
             -1,
         )
         out = self.net(joint).reshape(*batch, self.n_agents, self.out_dim)
-        if self.residual:
-            out = observation + out
-        return out
+        return observation + out if self.residual else out
 
 
 class ObservationRewardModel(WorldModelWrapper):
@@ -177,53 +174,24 @@ class ObservationRewardModel(WorldModelWrapper):
         next_observation_key = unravel_key(next_observation_key)
         reward_key = unravel_key(reward_key)
         # TensorDictSequential runs O_lambda first: R_mu must still see the current observation.
-        if next_observation_key in (observation_key, action_key):
-            raise ValueError(
-                "next_observation_key must differ from observation_key and action_key, got "
-                f"{next_observation_key!r}."
-            )
-        if reward_key in (observation_key, action_key, next_observation_key):
-            raise ValueError(
-                "reward_key must differ from observation_key, action_key and "
-                f"next_observation_key, got {reward_key!r}."
-            )
-        transition = TensorDictModule(
-            JointMLP(
-                n_agents,
-                observation_dim,
-                action_dim,
-                observation_dim,
-                num_cells=num_cells,
-                activation_class=activation_class,
-                residual=residual,
-                device=device,
-            ),
-            in_keys=[observation_key, action_key],
-            out_keys=[next_observation_key],
+        require(next_observation_key not in (observation_key, action_key), "next_observation_key",
+                "different from observation_key and action_key", next_observation_key)
+        require(reward_key not in (observation_key, action_key, next_observation_key), "reward_key",
+                "different from observation_key, action_key and next_observation_key", reward_key)
+        net = functools.partial(JointMLP, n_agents, observation_dim, action_dim,
+                                activation_class=activation_class, device=device)
+        in_keys = [observation_key, action_key]
+        super().__init__(
+            TensorDictModule(net(observation_dim, num_cells=num_cells, residual=residual),
+                             in_keys=in_keys, out_keys=[next_observation_key]),
+            TensorDictModule(net(reward_dim, num_cells=num_cells if reward_num_cells is None else reward_num_cells),
+                             in_keys=in_keys, out_keys=[reward_key]),
         )
-        reward = TensorDictModule(
-            JointMLP(
-                n_agents,
-                observation_dim,
-                action_dim,
-                reward_dim,
-                num_cells=num_cells if reward_num_cells is None else reward_num_cells,
-                activation_class=activation_class,
-                device=device,
-            ),
-            in_keys=[observation_key, action_key],
-            out_keys=[reward_key],
-        )
-        super().__init__(transition, reward)
         self.n_agents = n_agents
         self.observation_dim = observation_dim
         self.action_dim = action_dim
         self.reward_dim = reward_dim
         self.residual = residual
-        self.observation_key = observation_key
-        self.action_key = action_key
-        self.next_observation_key = next_observation_key
-        self.reward_key = reward_key
 
     @property
     def transition_network(self) -> JointMLP:
@@ -241,21 +209,14 @@ def world_model_keys(
 ) -> tuple[NestedKey, NestedKey, NestedKey, NestedKey]:
     """Returns ``(observation, action, next_observation, reward)`` keys of a world model.
 
-    A :class:`ObservationRewardModel` reports its own keys; any other TensorDict module must have
-    ``in_keys == [observation, action]`` and ``out_keys == [next_observation, reward]``.
+    The world model must have ``in_keys == [observation, action]`` and
+    ``out_keys == [next_observation, reward]``, as :class:`ObservationRewardModel` has.
 
     Examples:
         >>> wm = ObservationRewardModel(2, 3, 1, num_cells=(4,))
         >>> world_model_keys(wm)[2]
         ('next', 'agents', 'observation')
     """
-    if isinstance(world_model, ObservationRewardModel):
-        return (
-            world_model.observation_key,
-            world_model.action_key,
-            world_model.next_observation_key,
-            world_model.reward_key,
-        )
     in_keys = getattr(world_model, "in_keys", None)
     out_keys = getattr(world_model, "out_keys", None)
     if in_keys is None or out_keys is None or len(in_keys) != 2 or len(out_keys) != 2:

@@ -138,10 +138,8 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
     * **Policy in imagination.** Imagined actions and the bootstrap use the actor and critic of
       ``value_network`` with the parameters the loss passes (``target_params``: DDPG's target
       actor, which is the detached current actor when ``delay_actor=False``, and target critic).
-    * **Model error.** For an adaptive horizon, ``F`` is computed per sample from the world
-      model's prediction of the real step ``(z_c, a_c) -> (z_{c+1}, r_c)`` (eq. (22): the
-      squared norms of the joint observation and reward errors of eq. (21), see
-      :func:`~torchrl_ctfde.objectives.per_sample_model_error`).
+    * **Model error.** For an adaptive horizon, ``F`` is the world model's per-sample error on the
+      real step ``(z_c, a_c) -> (z_{c+1}, r_c)`` (:func:`~torchrl_ctfde.objectives.per_sample_model_error`).
     * **A diverging model.** An imagined step whose state, action or reward is not finite ends
       that sample's rollout: its horizon is cut to the last finite step (never below 1, the real
       step), and the masked entries of the imagined steps are zeros, so targets and critic
@@ -151,14 +149,11 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
       per-sample horizon is applied by masking; the only Python loop is over the imagined steps.
       The critic is called once, on each sample's ``z_{c+N}``.
 
-    The per-sample horizon is written into the input tensordict under the ``horizon`` key
-    (``torch.long``, shape ``batch_size``; the mean is the paper's Fig. 6) and, for an adaptive
-    horizon, the per-sample model error ``F`` under ``model_error``, much like
-    :class:`~torchrl.objectives.DDPGLoss` writes ``td_error``; no other entry is modified.
-
-    The world model is held by reference, not registered as a sub-module: it is trained by
-    :class:`~torchrl_ctfde.objectives.ObservationRewardModelLoss` and does not appear in the parameters or the
-    ``state_dict`` of a loss that owns this estimator.
+    The per-sample ``horizon`` (``torch.long``; its mean is the paper's Fig. 6) and ``model_error``
+    are written into the input tensordict, as :class:`~torchrl.objectives.DDPGLoss` writes
+    ``td_error``. The world model is held by reference, not registered as a sub-module: it is
+    trained by :class:`~torchrl_ctfde.objectives.ObservationRewardModelLoss` and is not in the
+    parameters or the ``state_dict`` of a loss that owns this estimator.
 
     Keyword Args:
         gamma (float): discount factor in ``[0, 1]``.
@@ -173,11 +168,9 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
             eq. (23). Defaults to ``AdaptiveHorizon()`` (the paper's constants).
         device (torch.device, optional): device of the ``gamma`` buffer.
 
-    The default keys are the TorchRL multi-agent ones of the group ``"agents"`` (those TorchRL's
-    MADDPG example sets on :class:`~torchrl.objectives.DDPGLoss`), so the estimator works whether
-    :meth:`DDPGLoss.set_keys` is called before or after ``make_value_estimator``; a
-    ``set_keys`` on the loss after ``make_value_estimator`` forwards ``value``, ``reward``,
-    ``done`` and ``terminated`` here.
+    The default keys are TorchRL's multi-agent ones of the group ``"agents"`` (as in TorchRL's
+    MADDPG example), so the loss's ``set_keys`` may come before or after ``make_value_estimator``
+    (after it, it forwards ``value``, ``reward``, ``done`` and ``terminated`` here).
 
     Examples:
         >>> import torch
@@ -281,35 +274,19 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
                 f"world_model must be a TensorDict module, got {type(world_model).__name__}."
             )
         world_model_keys(world_model)
-        gamma_value = float(gamma)
-        if not 0.0 <= gamma_value <= 1.0:
-            raise ValueError(f"gamma must be in [0, 1], got {gamma_value}.")
+        gamma_value = check_number("gamma", float(gamma), 0, 1)
         if horizon is None:
             horizon = AdaptiveHorizon()
         if isinstance(horizon, bool) or not isinstance(horizon, (int, AdaptiveHorizon)):
             raise TypeError(
                 f"horizon must be an int or an AdaptiveHorizon, got {type(horizon).__name__}."
             )
-        if isinstance(horizon, int) and horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {horizon}.")
+        if isinstance(horizon, int):
+            check_int("horizon", horizon)
         super().__init__(value_network=value_network, differentiable=False, device=device)
         self.__dict__["world_model"] = world_model
         self.horizon = horizon
         self.register_buffer("gamma", torch.tensor(gamma_value, device=self._device))
-
-    @classmethod
-    def for_loss(cls, loss_module, **hyperparams):
-        """Builds the estimator on ``loss_module.actor_critic`` (DDPG-style losses)."""
-        if "value_network" not in hyperparams:
-            hyperparams["value_network"] = loss_module.actor_critic
-        return cls(**hyperparams)
-
-    @property
-    def max_horizon(self) -> int:
-        """The largest horizon that can be rolled out (``N`` or ``N_max``)."""
-        if isinstance(self.horizon, AdaptiveHorizon):
-            return self.horizon.max_horizon
-        return self.horizon
 
     @property
     def actor(self) -> TensorDictModuleBase:
@@ -331,33 +308,21 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
 
     def _check_value_network(self) -> None:
         keys = self.tensor_keys
-        obs, action, value = (
-            unravel_key(keys.observation),
-            unravel_key(keys.action),
-            unravel_key(keys.value),
+        obs, action, value = (unravel_key(k) for k in (keys.observation, keys.action, keys.value))
+        actor_in, actor_out, critic_in, critic_out = (
+            {unravel_key(k) for k in keys_} for keys_ in
+            (self.actor.in_keys, self.actor.out_keys, self.critic.in_keys, self.critic.out_keys)
         )
-        actor_in = {unravel_key(k) for k in self.actor.in_keys}
-        if obs not in actor_in or actor_in - {obs}:
-            raise KeyError(
-                f"value_network's actor must read exactly the observation key {obs!r} (the only "
-                f"input the world model predicts), got in_keys {sorted(actor_in, key=str)}."
-            )
-        if action not in {unravel_key(k) for k in self.actor.out_keys}:
-            raise KeyError(
-                f"value_network's actor must write the action key {action!r}, got out_keys "
-                f"{self.actor.out_keys}."
-            )
-        critic_in = {unravel_key(k) for k in self.critic.in_keys}
-        if critic_in - {obs, action}:
-            raise KeyError(
-                f"value_network's critic may read only {obs!r} and {action!r}, got in_keys "
-                f"{sorted(critic_in, key=str)}."
-            )
-        if value not in {unravel_key(k) for k in self.critic.out_keys}:
-            raise KeyError(
-                f"value_network's critic must write the value key {value!r}, got out_keys "
-                f"{self.critic.out_keys}."
-            )
+        for ok, rule in (
+            (actor_in == {obs}, f"actor must read exactly the observation key {obs!r} (the only input the world "
+                                f"model predicts), got in_keys {sorted(actor_in, key=str)}"),
+            (action in actor_out, f"actor must write the action key {action!r}, got out_keys {self.actor.out_keys}"),
+            (critic_in <= {obs, action}, f"critic may read only {obs!r} and {action!r}, got in_keys "
+                                         f"{sorted(critic_in, key=str)}"),
+            (value in critic_out, f"critic must write the value key {value!r}, got out_keys {self.critic.out_keys}"),
+        ):
+            if not ok:
+                raise KeyError(f"value_network's {rule}.")
 
     def _loaded(self, params: TensorDictBase | None):
         """``params`` in ``value_network`` within a ``with`` block (its own ones if ``None``)."""
@@ -477,16 +442,11 @@ class MultiStepModelValueEstimator(ValueEstimatorBase):
             # V_{n+1} = y_{n+1} below the horizon; entries at n >= N are masked out
             value_next = bootstrap
             targets = [None] * n_steps
-            for n in reversed(range(n_steps)):
-                if n == 0:
-                    # where, not a product: a terminated sample's target is r_c even if V is not finite
-                    targets[0] = torch.where(
-                        not_terminated.bool(), rewards[0] + gamma_first * value_next, rewards[0]
-                    )
-                else:
-                    target = rewards[n] + gamma * value_next
-                    targets[n] = target
-                    value_next = torch.where(horizon_b == n, bootstrap, target)
+            for n in range(n_steps - 1, 0, -1):
+                targets[n] = rewards[n] + gamma * value_next
+                value_next = torch.where(horizon_b == n, bootstrap, targets[n])
+            # where, not a product: a terminated sample's target is r_c even if V is not finite
+            targets[0] = torch.where(not_terminated.bool(), rewards[0] + gamma_first * value_next, rewards[0])
 
             steps_range = _lift(torch.arange(n_steps, device=horizon.device), ndim - bdims + 1)
             # step n of sample b counts if n < N_b; imagined steps n >= 1 only for the agents

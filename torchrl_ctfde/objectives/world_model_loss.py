@@ -139,12 +139,9 @@ def per_sample_model_error(
             f"next observation has shape {tuple(next_observation.shape)}, expected "
             f"{tuple(pred_obs.shape)}."
         )
-    batch_dims = len(batch_size)
-    l_obs = _per_sample(
-        distance_loss(pred_obs, next_observation.to(pred_obs.dtype), loss_function), batch_dims
-    )
-    l_rew = _per_sample(
-        distance_loss(pred_reward, reward.to(pred_reward.dtype), loss_function), batch_dims
+    l_obs, l_rew = (
+        _per_sample(distance_loss(pred, target.to(pred.dtype), loss_function), len(batch_size))
+        for pred, target in ((pred_obs, next_observation), (pred_reward, reward))
     )
     return eps1 * l_obs + (1.0 - eps1) * l_rew, l_obs, l_rew
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 
 import torch
@@ -12,9 +13,10 @@ from torchrl.data.tensor_specs import Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 from torchrl.envs.transforms.utils import _set_missing_tolerance
 
+from torchrl_ctfde.validation import WEIGHTINGS, check_choice, require
+
 __all__ = ["MeanFieldTransform"]
 
-_WEIGHTINGS = ("inverse_distance", "uniform")
 _DEFAULT_OBS_KEY = ("agents", "observation")
 _DEFAULT_POS_KEY = ("agents", "position")
 _DEFAULT_OUT_KEY = ("agents", "mean_field_observation")
@@ -24,18 +26,9 @@ def _missing(key: NestedKey, keys) -> KeyError:
     return KeyError(f"MeanFieldTransform: {key!r} not found (keys: {sorted(map(str, keys))}).")
 
 
-def _as_key_list(keys, name: str) -> list[NestedKey]:
-    if isinstance(keys, (str, tuple)):
-        keys = [keys]
-    try:
-        keys = [unravel_key(key) for key in keys]
-    except Exception as err:
-        raise ValueError(
-            f"MeanFieldTransform: {name} must be a nested key or a sequence of nested keys, got {keys!r}."
-        ) from err
-    if not keys:
-        raise ValueError(f"MeanFieldTransform: {name} must not be empty.")
-    return keys
+def _require(cond: bool, key: str, allowed: str, value) -> None:
+    """:func:`~torchrl_ctfde.validation.require` with the message prefixed by the class name."""
+    require(cond, f"MeanFieldTransform: {key}", allowed, value)
 
 
 class MeanFieldTransform(Transform):
@@ -56,43 +49,23 @@ class MeanFieldTransform(Transform):
 
     The result has the observation's shape with **one extra feature** along
     the last dimension: ``out[..., :-1]`` is :math:`\tilde z^i` and
-    ``out[..., -1]`` is the number of neighbours :math:`|\mathcal{N}^i|`,
-    divided by ``n_agents - 1`` when ``normalize_count=True`` (the default, so
-    it lies in ``[0, 1]``). An agent without neighbours gets
-    :math:`\tilde z^i = 0` and a count of 0, so a policy can tell "nobody
-    around" from "neighbours whose mean observation is zero". The count is not
-    part of eq. (7.1): ``count_feature=False`` drops it and gives the
-    paper's :math:`z^i_{ext} = (z^i, \tilde z^i)` exactly. The count divided by
-    ``n_agents - 1`` is the fraction of teammates in the neighbourhood, which
-    means something else in a team of 12 than in a team of 6; a policy that
-    must carry over across team sizes should see the raw count
-    (``normalize_count=False``) or the count over a fixed number
-    (``normalize_count=4.0``: four neighbours read 1.0 in any team), which is
-    what this library's envs use.
+    ``out[..., -1]`` the neighbour count :math:`|\mathcal{N}^i|` (scaled as
+    ``normalize_count`` says; ``count_feature=False`` drops it and gives the
+    paper's :math:`z^i_{ext} = (z^i, \tilde z^i)` exactly). An agent without
+    neighbours gets :math:`\tilde z^i = 0` and a count of 0, so a policy can
+    tell "nobody around" from "neighbours whose mean observation is zero".
+    Distances are floored at ``eps`` (never below the square root of the
+    dtype's smallest normal number), so coincident agents get a finite weight.
 
-    Coincident agents: distances are floored at ``eps`` before inversion, so two
-    agents at the same position (or closer than ``eps``) give each other the
-    finite weight ``1 / eps`` (in practice the coincident neighbour dominates
-    the mean). The floor is never lower than the square root of the smallest
-    normal number of the computation dtype, so the weights stay finite.
-
-    Only the out-keys are written (they must differ from the in-keys and the
-    position key): the observations and positions are read, never changed, so
-    applying the transform again, or to data that already carries its output,
-    writes the mean field of what it reads and nothing else. The *extended
-    observation* :math:`z^i_{ext} = (z^i, \tilde z^i, |\mathcal{N}^i|)` of
-    CTFDE is the concatenation of an in-key and its out-key: compose with
-    :class:`~torchrl.envs.transforms.CatTensors` (``sort=False`` keeps
-    :math:`z^i` first, ``del_keys=False`` keeps the mean field), as in the
-    example below and in
-    :meth:`~torchrl_ctfde.policy_spec.MeanFieldSpec.transform`, which is how this
-    library's envs and runtimes build it.
-
-    All agents are processed at once: pairwise distances by ``torch.cdist`` (in
-    its difference-based mode, exact for coincident agents) and the weighted
-    mean by a batched matrix product, with any number of leading batch
-    dimensions, on any device. The transform is stateless; its inverse is the
-    identity.
+    Only the out-keys are written: observations and positions are read, never
+    changed. The CTFDE extended observation
+    :math:`(z^i, \tilde z^i, |\mathcal{N}^i|)` is an in-key concatenated with
+    its out-key: compose with :class:`~torchrl.envs.transforms.CatTensors`
+    (``sort=False`` keeps :math:`z^i` first, ``del_keys=False``), as below and
+    in :meth:`~torchrl_ctfde.policy_spec.MeanFieldSpec.transform`. All agents
+    are processed at once (``torch.cdist`` in its difference-based mode, exact
+    for coincident agents, then a batched matrix product), over any leading
+    batch dimensions; the transform is stateless.
 
     Args:
         in_keys (NestedKey or sequence of NestedKey, optional): the per-agent
@@ -126,9 +99,10 @@ class MeanFieldTransform(Transform):
         count_feature (bool, optional): append the neighbour count. Defaults to
             ``True``.
         normalize_count (bool or float, optional): ``True`` divides the count
-            by ``n_agents - 1``; a positive number divides it by that fixed
-            number (the same meaning at every team size); ``False`` keeps the
-            raw count. Defaults to ``True``.
+            by ``n_agents - 1`` (the fraction of teammates around, which depends
+            on the team size); a positive number divides it by that fixed number
+            (``4.0`` in this library's envs: four neighbours read 1.0 in any
+            team); ``False`` keeps the raw count. Defaults to ``True``.
 
     Raises:
         ValueError: bad parameters (unknown weighting, non-positive radius or
@@ -204,45 +178,30 @@ class MeanFieldTransform(Transform):
         count_feature: bool = True,
         normalize_count: bool | float = True,
     ):
-        in_keys = _as_key_list(
-            _DEFAULT_OBS_KEY if in_keys is None else in_keys, "in_keys"
-        )
-        if out_keys is None:
-            if len(in_keys) == 1:
-                out_keys = [_DEFAULT_OUT_KEY]
-            else:
-                out_keys = [
-                    (*key[:-1], f"{key[-1]}_mean_field")
-                    if isinstance(key, tuple)
-                    else f"{key}_mean_field"
-                    for key in in_keys
-                ]
-        out_keys = _as_key_list(out_keys, "out_keys")
-        if len(out_keys) != len(in_keys):
-            raise ValueError(
-                f"MeanFieldTransform: out_keys ({out_keys}) must have one key per in_key ({in_keys})."
-            )
+        super().__init__()
+        self._set_keys("in_keys", _DEFAULT_OBS_KEY if in_keys is None else in_keys)
+        in_keys = self.in_keys
+        if out_keys is None and len(in_keys) > 1:
+            out_keys = [
+                (*key[:-1], f"{key[-1]}_mean_field") if isinstance(key, tuple) else f"{key}_mean_field"
+                for key in in_keys
+            ]
+        self._set_keys("out_keys", _DEFAULT_OUT_KEY if out_keys is None else out_keys)
+        out_keys = self.out_keys
+        _require(len(out_keys) == len(in_keys), "out_keys", f"one key per in_key ({in_keys})", out_keys)
 
-        if weighting not in _WEIGHTINGS:
-            raise ValueError(
-                f"MeanFieldTransform: weighting must be one of {_WEIGHTINGS}, got {weighting!r}."
-            )
+        check_choice("MeanFieldTransform: weighting", weighting, WEIGHTINGS)
         if radius is not None:
             radius = float(radius)
-            if not radius > 0:
-                raise ValueError(
-                    f"MeanFieldTransform: radius must be a positive number or None, got {radius}."
-                )
+            _require(radius > 0, "radius", "a positive number or None", radius)
         eps = float(eps)
-        if not (eps > 0 and math.isfinite(eps)):
-            raise ValueError(
-                f"MeanFieldTransform: eps must be a positive finite number, got {eps}."
-            )
-        if not isinstance(agent_dim, int) or agent_dim >= 0:
-            raise ValueError(
-                f"MeanFieldTransform: agent_dim must be a negative int (counted from the "
-                f"last dimension, so leading batch dimensions are free), got {agent_dim!r}."
-            )
+        _require(eps > 0 and math.isfinite(eps), "eps", "a positive finite number", eps)
+        _require(isinstance(agent_dim, int) and agent_dim < 0, "agent_dim",
+                 "a negative int (counted from the last dimension, so leading batch dimensions are free)", agent_dim)
+        if not isinstance(normalize_count, bool):
+            ok = isinstance(normalize_count, numbers.Real) and math.isfinite(normalize_count) and normalize_count > 0
+            _require(ok, "normalize_count", "a bool or a positive finite number", normalize_count)
+            normalize_count = float(normalize_count)
 
         if position_dims is not None:
             if position_key is not None:
@@ -255,21 +214,13 @@ class MeanFieldTransform(Transform):
                 raise ValueError(
                     f"MeanFieldTransform: position_dims must be a (start, stop) pair, got {position_dims!r}."
                 ) from err
-            if start < 0 or stop - start not in (2, 3):
-                raise ValueError(
-                    f"MeanFieldTransform: position_dims={position_dims!r} must be a non-negative "
-                    f"(start, stop) slice of 2 or 3 features (2-D or 3-D positions)."
-                )
-            if agent_dim != -2:
-                raise ValueError(
-                    "MeanFieldTransform: position_dims requires agent_dim=-2 "
-                    f"(observations [*batch, n_agents, features]), got agent_dim={agent_dim}."
-                )
+            _require(start >= 0 and stop - start in (2, 3), "position_dims",
+                     "a non-negative (start, stop) slice of 2 or 3 features (2-D or 3-D positions)", position_dims)
+            _require(agent_dim == -2, "agent_dim",
+                     "-2 with position_dims (observations [*batch, n_agents, features])", agent_dim)
             position_dims = (start, stop)
         else:
-            position_key = unravel_key(
-                _DEFAULT_POS_KEY if position_key is None else position_key
-            )
+            position_key = unravel_key(_DEFAULT_POS_KEY if position_key is None else position_key)
 
         written = set(out_keys)
         if len(written) != len(out_keys) or written & {*in_keys, position_key}:
@@ -277,8 +228,6 @@ class MeanFieldTransform(Transform):
                 f"MeanFieldTransform: out_keys {out_keys} must differ from each other, from the "
                 f"in_keys {in_keys} and from the position key {position_key!r} (only out_keys are written)."
             )
-
-        super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.position_key = position_key
         self.position_dims = position_dims
         self.weighting = weighting
@@ -286,18 +235,18 @@ class MeanFieldTransform(Transform):
         self.eps = eps
         self.agent_dim = agent_dim
         self.count_feature = bool(count_feature)
-        if not isinstance(normalize_count, bool):
-            try:
-                normalize_count = float(normalize_count)
-            except (TypeError, ValueError) as err:
-                raise ValueError(
-                    f"MeanFieldTransform: normalize_count must be a bool or a positive number, got {normalize_count!r}."
-                ) from err
-            if not (math.isfinite(normalize_count) and normalize_count > 0):
-                raise ValueError(
-                    f"MeanFieldTransform: normalize_count must be a bool or a positive finite number, got {normalize_count!r}."
-                )
         self.normalize_count = normalize_count
+
+    def _set_keys(self, name: str, keys) -> None:
+        """Sets ``in_keys`` / ``out_keys`` through :class:`~torchrl.envs.transforms.Transform`'s setter
+        (a key or a sequence of keys, unravelled), with a message naming ``name`` if they are not keys."""
+        try:
+            setattr(self, name, keys)
+        except Exception as err:
+            raise ValueError(
+                f"MeanFieldTransform: {name} must be a nested key or a sequence of nested keys, got {keys!r}."
+            ) from err
+        _require(len(getattr(self, name)) > 0, name, "a non-empty key list", keys)
 
     # ------------------------------------------------------------------ maths
     def mean_field(self, observation: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
