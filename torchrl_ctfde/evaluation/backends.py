@@ -144,9 +144,7 @@ def evaluate_tasks(
     on_row: Optional[Callable[[int, Dict[str, Any]], None]] = None,
     planner_kwargs: Optional[dict] = None,
     progress: bool = False,
-    threads: Optional[int] = None,
-    ray_address: Optional[str] = None,
-    ray_num_cpus: Optional[int] = None,
+    **ray_options,
 ) -> List[Dict[str, Any]]:
     """Evaluates every task; returns the rows in the order of ``tasks``.
 
@@ -157,11 +155,11 @@ def evaluate_tasks(
             order serially, in order of completion on Ray), e.g. :meth:`RowLog.append`.
         planner_kwargs: extra :class:`~torchrl_ctfde.planners.PlannerController` arguments.
         progress: a tqdm bar over the tasks.
-        threads: torch threads of each Ray task (default: this process's count); serial tasks use
-            this process's setting.
-        ray_address: ``backend="ray"``: a running cluster (``host:port``); unset: a local
-            loopback-only Ray, started for the call and shut down after it.
-        ray_num_cpus: ``backend="ray"``: CPUs of that local Ray (the tasks run on that many at once).
+        **ray_options: ``backend="ray"`` only, the settings of
+            :func:`~torchrl_ctfde.evaluation.ray_backend.evaluate_tasks_ray`: ``ray_address`` (a
+            running cluster, ``host:port``; unset: a local loopback-only Ray, started for the call
+            and shut down after it), ``ray_num_cpus`` (CPUs of that local Ray) and ``threads``
+            (torch threads of each task; serial tasks use this process's setting).
 
     Returns:
         one row per task (:data:`~torchrl_ctfde.evaluation.ROW_FIELDS`).
@@ -183,8 +181,10 @@ def evaluate_tasks(
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}.")
     if backend == "serial":
-        if ray_address is not None or ray_num_cpus is not None:
-            raise ValueError(f"ray_address and ray_num_cpus need backend='ray', got backend={backend!r}.")
+        ray_options.pop("threads", None)  # serial tasks run on this process's threads
+        given = sorted(k for k, v in ray_options.items() if v is not None)
+        if given:
+            raise ValueError(f"{', '.join(given)} need backend='ray', got backend={backend!r}.")
         rows: List[Dict[str, Any]] = []
         it: Iterable = enumerate(tasks)
         bar = None
@@ -204,5 +204,4 @@ def evaluate_tasks(
         return rows
     from torchrl_ctfde.evaluation.ray_backend import evaluate_tasks_ray
 
-    return evaluate_tasks_ray(tasks, on_row=on_row, planner_kwargs=planner_kwargs, progress=progress, threads=threads,
-                              ray_address=ray_address, ray_num_cpus=ray_num_cpus)
+    return evaluate_tasks_ray(tasks, on_row=on_row, planner_kwargs=planner_kwargs, progress=progress, **ray_options)
