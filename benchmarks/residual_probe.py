@@ -1,0 +1,90 @@
+"""Probe of issue 12: a residual actor around the tuned constant, trained by the library's trainer.
+
+The actor is ``a = clamp(a0 + r tanh(h(z)), 0.1, 3.0)`` with ``a0`` the tuned constant
+``(0.825, 3, 3)`` and ``h`` the usual actor MLP (its small output layer makes the untrained actor
+fly ``a0`` exactly, the box bounds included, which a ``tanh`` over the whole box cannot);
+``optim.preactivation_penalty`` becomes an L2 anchor of the residual to ``a0``. The run trains with
+``examples/ctfde_mpc.py``'s config plus the overrides given, then flies the selected and the final
+actor on the 100 held-out instances (seeds 10000-10099), paired against the tuned constant, and
+writes ``<out>/heldout.json``. Not a library feature: a measurement (benchmarks/README, issue 12).
+
+    python benchmarks/residual_probe.py OUT_DIR R [hydra overrides...]
+    python benchmarks/residual_probe.py /tmp/res 0.75 collector.total_frames=48000 \\
+        optim.preactivation_penalty=0.01 optim.actor_lr=1e-4
+"""
+import json
+import sys
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+
+import torchrl_ctfde.training.builders as builders
+import torchrl_ctfde.training.trainer as trainer
+from torchrl_ctfde.config import register_configs
+from torchrl_ctfde.envs import UAVPathfindingEnv
+from torchrl_ctfde.evaluation import PolicyMethod
+from torchrl_ctfde.evaluation.instances import InstanceSpec
+from torchrl_ctfde.modules import make_actor
+from torchrl_ctfde.planners import FixedIFDSPolicy
+from torchrl_ctfde.policy_spec import read_actor_file
+from torchrl_ctfde.training import CONF_DIR, train
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from learning import _fly, ci95  # noqa: E402
+
+TUNED = (0.825, 3.0, 3.0)
+
+
+class ResidualBox(nn.Module):
+    """``clamp(a0 + r tanh(pre))`` into the action box."""
+
+    def __init__(self, center, scale: float):
+        super().__init__()
+        self.center, self.scale = tuple(center), float(scale)
+
+    def forward(self, pre: torch.Tensor) -> torch.Tensor:
+        return (pre.new_tensor(self.center) + self.scale * torch.tanh(pre)).clamp(0.1, 3.0)
+
+
+def residual_actor(actor: TensorDictSequential, scale: float) -> TensorDictSequential:
+    """``actor``'s MLP with :class:`ResidualBox` in place of its ``TanhModule`` (the same parameters)."""
+    box = TensorDictModule(ResidualBox(TUNED, scale), in_keys=actor[0].out_keys, out_keys=[("agents", "action")])
+    return TensorDictSequential(actor[0], box)
+
+
+def main(argv) -> None:
+    out, scale = Path(argv[0]), float(argv[1])
+    builders.make_actor = lambda *a, **k: residual_actor(make_actor(*a, **k), scale)
+    trainer._evaluate_file = lambda *a, **k: {}  # it reloads into a TanhModule actor; the flight below measures
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = OmegaConf.to_object(compose("ctfde_mpc", overrides=["logger.progress=false", *argv[2:]]))
+    torch.set_num_threads(1)
+    train(cfg, out / "seed_0", seed=cfg.seed)
+    seeds = list(range(10000, 10100))
+    spec = InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=cfg.env.max_steps)
+    ref = UAVPathfindingEnv(num_envs=len(seeds), n_uavs=6, change_interval=15, mode="ctfde",
+                            max_steps=cfg.env.max_steps, seed=0)
+    base = _fly(ref, FixedIFDSPolicy(action=TUNED), seeds)["return"]
+    report = {"residual_scale": scale, "overrides": argv[2:], "tuned": float(base.mean())}
+    for name in ("actor.pt", "actor_final.pt"):
+        state, pspec = read_actor_file(out / "seed_0" / name)
+        actor = residual_actor(make_actor(pspec.observation_dim, num_cells=pspec.num_cells), scale)
+        actor.load_state_dict(state)
+        got = _fly(PolicyMethod(actor, name, spec=pspec).make_env(spec, num_envs=len(seeds)), actor, seeds,
+                   record_actions=True)
+        diff = got["return"] - base
+        report[name] = {"return": float(got["return"].mean()), "paired_vs_tuned": ci95(diff),
+                        "success": float(got["success"].mean()), "collisions": float(got["collisions"].mean()),
+                        "action_std": got["action_std"], "action_mean": got["action_mean"],
+                        "near_bound": got["near_bound"]}
+        print(name, json.dumps(report[name]), flush=True)
+    (out / "heldout.json").write_text(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
