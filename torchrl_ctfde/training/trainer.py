@@ -402,14 +402,15 @@ def train_seeds(cfg: TrainConfig, output_dir: str | Path) -> List[Dict[str, floa
 
     A signal stops the seed that is running (:func:`train`); the
     :class:`~torchrl_ctfde.stopping.TrainingStopped` it raises names ``output_dir`` as the
-    directory to resume, which continues that seed and runs the ones after it.
+    directory to resume, which continues that seed and runs the ones after it (so does the
+    :class:`~torchrl_ctfde.training.ray_collection.CollectorWorkerLost` of a lost Ray worker).
     """
     output_dir = Path(output_dir)
     seeds = list(cfg.seeds) if cfg.seeds else [cfg.seed]
     owns_handlers = not stopping.installed() and stopping.install()
     try:
         results = [train(cfg, output_dir / f"seed_{s}", seed=s) for s in seeds]
-    except stopping.TrainingStopped as stop:
+    except (stopping.TrainingStopped, CollectorWorkerLost) as stop:  # resume= takes this directory, not the seed's
         stop.run_dir = output_dir
         stop.args = (stop.message(),)
         raise
