@@ -7,7 +7,6 @@ the selected and the final actor on the 100 held-out instances paired against th
 
     python benchmarks/model_actor_probe.py OUT_DIR [hydra overrides...]
 """
-import json
 import sys
 from pathlib import Path
 
@@ -19,16 +18,13 @@ from torch.func import functional_call
 
 import torchrl_ctfde.training.trainer as trainer
 from torchrl_ctfde.config import register_configs
-from torchrl_ctfde.envs import UAVPathfindingEnv
 from torchrl_ctfde.evaluation import load_actor_checkpoint
-from torchrl_ctfde.evaluation.instances import InstanceSpec
 from torchrl_ctfde.modules.world_model import world_model_keys
 from torchrl_ctfde.objectives import MultiStepDDPGLoss
-from torchrl_ctfde.planners import FixedIFDSPolicy
 from torchrl_ctfde.training import CONF_DIR, train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from learning import _fly, ci95  # noqa: E402
+from residual_probe import heldout_report, load_residual  # noqa: E402
 
 GAMMA = 0.99
 
@@ -63,7 +59,7 @@ def main(argv) -> None:
     residual = None
     if argv[1].startswith("residual="):  # the actor of residual_probe.py around the tuned constant
         import torchrl_ctfde.training.builders as builders
-        from residual_probe import make_actor, residual_actor
+        from residual_probe import make_actor, residual_actor  # noqa: F811
 
         residual = float(argv[1].split("=")[1])
         builders.make_actor = lambda *a, **k: residual_actor(make_actor(*a, **k), residual)
@@ -74,33 +70,13 @@ def main(argv) -> None:
         cfg = OmegaConf.to_object(compose("ctfde_mpc", overrides=["logger.progress=false", *argv[1:]]))
     torch.set_num_threads(1)
     train(cfg, out / "seed_0", seed=cfg.seed)
-    seeds = list(range(10000, 10100))
-    spec = InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=cfg.env.max_steps)
-    ref = UAVPathfindingEnv(num_envs=len(seeds), n_uavs=6, change_interval=15, mode="ctfde",
-                            max_steps=cfg.env.max_steps, seed=0)
-    base = _fly(ref, FixedIFDSPolicy(action=(0.825, 3.0, 3.0)), seeds)["return"]
-    report = {"residual_scale": residual, "overrides": argv[1:], "tuned": float(base.mean())}
-    for name in ("actor.pt", "actor_final.pt"):
+    def load(name):
         if residual is None:
-            m = load_actor_checkpoint(out / "seed_0" / name)
-            policy = m.policy
-        else:
-            from residual_probe import make_actor, read_actor_file, residual_actor
-            from torchrl_ctfde.evaluation import PolicyMethod
+            method = load_actor_checkpoint(out / "seed_0" / name)
+            return method.policy, method
+        return load_residual(out / "seed_0" / name, residual)
 
-            state, pspec = read_actor_file(out / "seed_0" / name)
-            policy = residual_actor(make_actor(pspec.observation_dim, num_cells=pspec.num_cells), residual)
-            policy.load_state_dict(state)
-            m = PolicyMethod(policy, name, spec=pspec)
-        got = _fly(m.make_env(spec, num_envs=len(seeds)), policy, seeds, record_actions=True)
-        diff = got["return"] - base
-        report[name] = {"return": float(got["return"].mean()), "paired_vs_tuned": ci95(diff),
-                        "success": float(got["success"].mean()), "collisions": float(got["collisions"].mean()),
-                        "action_std": got["action_std"], "action_mean": got["action_mean"],
-                        "near_bound": got["near_bound"]}
-        print(name, json.dumps(report[name]), flush=True)
-    (out / "heldout.json").write_text(json.dumps(report, indent=2))
-
+    heldout_report(out, cfg, load, {"residual_scale": residual, "overrides": argv[1:]})
 
 if __name__ == "__main__":
     main(sys.argv[1:])

@@ -65,18 +65,32 @@ def main(argv) -> None:
         cfg = OmegaConf.to_object(compose("ctfde_mpc", overrides=["logger.progress=false", *argv[2:]]))
     torch.set_num_threads(1)
     train(cfg, out / "seed_0", seed=cfg.seed)
+    heldout_report(out, cfg, lambda name: load_residual(out / "seed_0" / name, scale),
+                   {"residual_scale": scale, "overrides": argv[2:]})
+
+
+def load_residual(path: Path, scale: float):
+    """``(actor, PolicyMethod)`` of a residual actor file written by a probe run."""
+    state, pspec = read_actor_file(path)
+    actor = residual_actor(make_actor(pspec.observation_dim, num_cells=pspec.num_cells), scale)
+    actor.load_state_dict(state)
+    return actor, PolicyMethod(actor, path.name, spec=pspec)
+
+
+def heldout_report(out: Path, cfg, load, report: dict) -> dict:
+    """Flies ``load(name)``'s policy for ``actor.pt`` and ``actor_final.pt`` on the 100 held-out instances.
+
+    Paired per instance against the tuned constant; writes ``<out>/heldout.json``.
+    """
     seeds = list(range(10000, 10100))
     spec = InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=cfg.env.max_steps)
     ref = UAVPathfindingEnv(num_envs=len(seeds), n_uavs=6, change_interval=15, mode="ctfde",
                             max_steps=cfg.env.max_steps, seed=0)
     base = _fly(ref, FixedIFDSPolicy(action=TUNED), seeds)["return"]
-    report = {"residual_scale": scale, "overrides": argv[2:], "tuned": float(base.mean())}
+    report["tuned"] = float(base.mean())
     for name in ("actor.pt", "actor_final.pt"):
-        state, pspec = read_actor_file(out / "seed_0" / name)
-        actor = residual_actor(make_actor(pspec.observation_dim, num_cells=pspec.num_cells), scale)
-        actor.load_state_dict(state)
-        got = _fly(PolicyMethod(actor, name, spec=pspec).make_env(spec, num_envs=len(seeds)), actor, seeds,
-                   record_actions=True)
+        policy, method = load(name)
+        got = _fly(method.make_env(spec, num_envs=len(seeds)), policy, seeds, record_actions=True)
         diff = got["return"] - base
         report[name] = {"return": float(got["return"].mean()), "paired_vs_tuned": ci95(diff),
                         "success": float(got["success"].mean()), "collisions": float(got["collisions"].mean()),
@@ -84,7 +98,7 @@ def main(argv) -> None:
                         "near_bound": got["near_bound"]}
         print(name, json.dumps(report[name]), flush=True)
     (out / "heldout.json").write_text(json.dumps(report, indent=2))
-
+    return report
 
 if __name__ == "__main__":
     main(sys.argv[1:])

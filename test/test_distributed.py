@@ -5,7 +5,6 @@ the hydra run joins it through ``collector.ray_address``.
 """
 import csv
 import math
-import shutil
 import socket
 import subprocess
 import sys
@@ -18,7 +17,7 @@ import torch
 
 from torchrl_ctfde.config import CollectorConfig
 
-ray = pytest.importorskip("ray", reason='needs the distributed extra: pip install -e ".[distributed]"')
+import ray  # noqa: E402  the distributed extra (CI installs it: pip install -e ".[test,distributed]")
 
 from hydra import compose, initialize_config_dir  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
@@ -65,8 +64,6 @@ def _smoke_cfg(run_overrides=()):
 
 # ----------------------------------------------------------------------------- the local Ray
 def test_library_local_ray_listens_on_loopback_only(local_ray):
-    if shutil.which("ss") is None:
-        pytest.skip("needs ss (iproute2)")
     assert local_ray.split(":")[0] == "127.0.0.1"
     assert {n["NodeManagerAddress"] for n in ray.nodes()} == {"127.0.0.1"}
     listeners = ray_listeners()
