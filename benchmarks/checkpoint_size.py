@@ -20,14 +20,11 @@ import time
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 
 from provenance import source_commit
 from torchrl.collectors import Collector
 
-from torchrl_ctfde.config import register_configs
-from torchrl_ctfde.training import CONF_DIR, build_components, build_env
+from torchrl_ctfde.training import load_train_config, build_components, build_env
 from torchrl_ctfde.training.builders import state_nbytes
 from torchrl_ctfde.training.trainer import CHECKPOINT, _write_checkpoint
 
@@ -43,9 +40,7 @@ def main(argv=None) -> int:
     if min(args.frames) < 16:
         p.error("--frames must be >= 16 (one step of the 16 envs)")
     torch.set_num_threads(1)
-    register_configs()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = OmegaConf.to_object(compose("ctfde_mpc"))
+    cfg = load_train_config()
     if max(args.frames) > cfg.optim.buffer_size:
         p.error(f"--frames must be <= optim.buffer_size ({cfg.optim.buffer_size})")
     torch.manual_seed(0)

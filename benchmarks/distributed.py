@@ -33,15 +33,13 @@ import time
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 
 from provenance import source_commit
 from torchrl_ctfde.config import register_configs
 from torchrl_ctfde.evaluation import EvaluationTask, PolicyMethod, evaluate_tasks, make_instances
 from torchrl_ctfde.planners import ACOPlanner, FixedIFDSPolicy, ORCAPlanner
 from torchrl_ctfde.ray_runtime import init_local_ray, require_ray
-from torchrl_ctfde.training import CONF_DIR, build_collector, build_components, build_env
+from torchrl_ctfde.training import load_train_config, build_collector, build_components, build_env
 from torchrl_ctfde.training.trainer import _update
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,8 +55,7 @@ def _config(kind: str, args):
         overrides.append(f"collector.num_workers={args.workers}")
     if kind == "ray":
         overrides.append(f"collector.ray_num_cpus={args.workers}")
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return OmegaConf.to_object(compose("ctfde_mpc", overrides=overrides))
+    return load_train_config(*overrides)
 
 
 def measure_training(kind: str, args) -> dict:

@@ -34,8 +34,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from provenance import source_commit
@@ -50,7 +48,7 @@ from torchrl_ctfde.evaluation import (
     reset_instances,
 )
 from torchrl_ctfde.planners import FixedIFDSPolicy, LookaheadIFDSPolicy, ORCAPlanner, TunedIFDSPolicy
-from torchrl_ctfde.training import CONF_DIR, train
+from torchrl_ctfde.training import load_train_config, train
 from torchrl_ctfde.training.plots import read_scalars
 
 RESULTS = Path(__file__).parent / "results"
@@ -68,12 +66,8 @@ def ci95(values) -> dict:
 
 
 def _config(variant: str, frames: int, eval_every: int, overrides):
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose("ctfde_mpc", overrides=[
-            f"algo={variant}", f"collector.total_frames={frames}", f"logger.eval_every={eval_every}",
-            "logger.progress=true", *overrides,
-        ])
-    return OmegaConf.to_object(cfg)
+    return load_train_config(f"algo={variant}", f"collector.total_frames={frames}", f"logger.eval_every={eval_every}",
+                             "logger.progress=true", *overrides)
 
 
 def _fly(env, policy, seeds, record_actions=False):

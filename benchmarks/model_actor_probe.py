@@ -11,17 +11,14 @@ import sys
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torch.func import functional_call
 
 import torchrl_ctfde.training.trainer as trainer
-from torchrl_ctfde.config import register_configs
 from torchrl_ctfde.evaluation import load_actor_checkpoint
 from torchrl_ctfde.modules.world_model import world_model_keys
 from torchrl_ctfde.objectives import MultiStepDDPGLoss
-from torchrl_ctfde.training import CONF_DIR, train
+from torchrl_ctfde.training import load_train_config, train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from residual_probe import heldout_report, load_residual  # noqa: E402
@@ -65,9 +62,7 @@ def main(argv) -> None:
         builders.make_actor = lambda *a, **k: residual_actor(make_actor(*a, **k), residual)
         trainer._evaluate_file = lambda *a, **k: {}
         argv = [argv[0], *argv[2:]]
-    register_configs()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = OmegaConf.to_object(compose("ctfde_mpc", overrides=["logger.progress=false", *argv[1:]]))
+    cfg = load_train_config("logger.progress=false", *argv[1:])
     torch.set_num_threads(1)
     train(cfg, out / "seed_0", seed=cfg.seed)
     def load(name):

@@ -17,21 +17,18 @@ import sys
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
 import torchrl_ctfde.training.builders as builders
 import torchrl_ctfde.training.trainer as trainer
-from torchrl_ctfde.config import register_configs
 from torchrl_ctfde.envs import UAVPathfindingEnv
 from torchrl_ctfde.evaluation import PolicyMethod
 from torchrl_ctfde.evaluation.instances import InstanceSpec
 from torchrl_ctfde.modules import make_actor
 from torchrl_ctfde.planners import FixedIFDSPolicy
 from torchrl_ctfde.policy_spec import read_actor_file
-from torchrl_ctfde.training import CONF_DIR, train
+from torchrl_ctfde.training import load_train_config, train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from learning import _fly, ci95  # noqa: E402
@@ -60,9 +57,7 @@ def main(argv) -> None:
     out, scale = Path(argv[0]), float(argv[1])
     builders.make_actor = lambda *a, **k: residual_actor(make_actor(*a, **k), scale)
     trainer._evaluate_file = lambda *a, **k: {}  # it reloads into a TanhModule actor; the flight below measures
-    register_configs()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = OmegaConf.to_object(compose("ctfde_mpc", overrides=["logger.progress=false", *argv[2:]]))
+    cfg = load_train_config("logger.progress=false", *argv[2:])
     torch.set_num_threads(1)
     train(cfg, out / "seed_0", seed=cfg.seed)
     heldout_report(out, cfg, lambda name: load_residual(out / "seed_0" / name, scale),

@@ -19,15 +19,12 @@ from torchrl_ctfde.config import CollectorConfig
 
 import ray  # noqa: E402  the distributed extra (CI installs it: pip install -e ".[test,distributed]")
 
-from hydra import compose, initialize_config_dir  # noqa: E402
-from omegaconf import OmegaConf  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
-from torchrl_ctfde.config import register_configs  # noqa: E402
 from torchrl_ctfde.evaluation import EvaluationTask, RowLog, ROW_FIELDS, evaluate_tasks, make_instances  # noqa: E402
 from torchrl_ctfde.planners import FixedIFDSPolicy, ORCAPlanner  # noqa: E402
 from torchrl_ctfde.ray_runtime import init_local_ray, ray_listeners  # noqa: E402
-from torchrl_ctfde.training import CHECKPOINT, CONF_DIR, train  # noqa: E402
+from torchrl_ctfde.training import CHECKPOINT, load_train_config, train  # noqa: E402
 from torchrl_ctfde.training import trainer as trainer_module  # noqa: E402
 from torchrl_ctfde.training.ray_collection import CollectorWorkerLost  # noqa: E402
 
@@ -57,9 +54,7 @@ def _steps(path: Path):
 
 
 def _smoke_cfg(run_overrides=()):
-    register_configs()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return OmegaConf.to_object(compose("ctfde_mpc", overrides=["experiment=smoke", "collector=ray", *run_overrides]))
+    return load_train_config("experiment=smoke", "collector=ray", *run_overrides)
 
 
 # ----------------------------------------------------------------------------- the local Ray

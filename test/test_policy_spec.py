@@ -2,10 +2,9 @@
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from torchrl_ctfde.config import EnvConfig, TrainConfig, register_configs
+from torchrl_ctfde.config import EnvConfig, TrainConfig
 from torchrl_ctfde.evaluation import InstanceSpec, load_actor_checkpoint
 from torchrl_ctfde.policy_spec import (
     LEGACY_SCENARIO,
@@ -15,15 +14,12 @@ from torchrl_ctfde.policy_spec import (
     make_policy_env,
     observation_dim,
 )
-from torchrl_ctfde.training import CONF_DIR, build_env, policy_spec, variant_defaults
+from torchrl_ctfde.training import build_env, compose_config, policy_spec, variant_defaults
 from torchrl_ctfde.training.trainer import actor_config
 
 
 
-def _compose(*overrides):
-    register_configs()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose("ctfde_mpc", overrides=list(overrides))
+_compose = compose_config
 
 
 def _transform_settings(env):

@@ -5,6 +5,8 @@ from torchrl_ctfde.training.builders import (
     build_collector,
     build_components,
     build_env,
+    compose_config,
+    load_train_config,
     policy_spec,
     variant_defaults,
 )
@@ -18,6 +20,8 @@ __all__ = [
     "build_collector",
     "build_components",
     "build_env",
+    "compose_config",
+    "load_train_config",
     "evaluate_policy",
     "policy_spec",
     "train",

@@ -52,6 +52,8 @@ __all__ = [
     "build_components",
     "build_collector",
     "buffer_state_dict",
+    "compose_config",
+    "load_train_config",
     "load_buffer_state_dict",
     "policy_spec",
     "state_nbytes",
@@ -83,23 +85,45 @@ def variant_defaults(name: str) -> AlgoConfig:
         >>> variant_defaults("ctfde_uniform").name, variant_defaults("ctfde_uniform").weighting
         ('ctfde_uniform', 'uniform')
     """
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
     variants = sorted(p.stem for p in (CONF_DIR / "algo").glob("*.yaml"))
     if name not in variants:
         raise ValueError(f"algo must be one of {tuple(variants)}, got {name!r}.")
+    return OmegaConf.to_object(compose_config(f"algo={name}").algo)
+
+
+def compose_config(*overrides: str):
+    """The training config of ``examples/ctfde_mpc.py`` with hydra ``overrides``, composed outside its app.
+
+    What the benchmarks and tests build runs from; a hydra app's global state, if any, is left as
+    found. :func:`load_train_config` gives the validated :class:`TrainConfig`.
+
+    Examples:
+        >>> compose_config("algo=ctfde", "optim.actor_lr=1e-4").optim.actor_lr
+        0.0001
+    """
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
     register_configs()
     hydra_state = GlobalHydra.instance()
     outer = hydra_state.hydra if hydra_state.is_initialized() else None  # inside a hydra app: restored after
     hydra_state.clear()
     try:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-            cfg = compose(config_name="ctfde_mpc", overrides=[f"algo={name}"])
+            return compose(config_name="ctfde_mpc", overrides=list(overrides))
     finally:
         if outer is not None:
             hydra_state.initialize(outer)
-    return OmegaConf.to_object(cfg.algo)
+
+
+def load_train_config(*overrides: str) -> TrainConfig:
+    """:func:`compose_config` as a validated :class:`TrainConfig` (a bad key or value raises, naming it).
+
+    Examples:
+        >>> load_train_config("experiment=smoke").collector.total_frames
+        480
+    """
+    return OmegaConf.to_object(compose_config(*overrides))
 
 
 def policy_spec(env_cfg: EnvConfig, algo: AlgoConfig, model: Optional[ModelConfig] = None) -> PolicySpec:
