@@ -14,14 +14,12 @@ import torch
 from tensordict import TensorDict
 from torch.func import functional_call
 
-import torchrl_ctfde.training.trainer as trainer
-from torchrl_ctfde.evaluation import load_actor_checkpoint
 from torchrl_ctfde.modules.world_model import world_model_keys
 from torchrl_ctfde.objectives import MultiStepDDPGLoss
 from torchrl_ctfde.training import load_train_config, train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from residual_probe import heldout_report, load_residual  # noqa: E402
+from residual_probe import _load, heldout_report, residual_overrides  # noqa: E402
 
 GAMMA = 0.99
 
@@ -53,24 +51,15 @@ _stock = MultiStepDDPGLoss.loss_actor
 def main(argv) -> None:
     out = Path(argv[0])
     MultiStepDDPGLoss.loss_actor = model_loss_actor
-    residual = None
-    if argv[1].startswith("residual="):  # the actor of residual_probe.py around the tuned constant
-        import torchrl_ctfde.training.builders as builders
-        from residual_probe import make_actor, residual_actor  # noqa: F811
-
+    residual, extra = None, []
+    if argv[1].startswith("residual="):  # the residual actor of residual_probe.py around the tuned constant
         residual = float(argv[1].split("=")[1])
-        builders.make_actor = lambda *a, **k: residual_actor(make_actor(*a, **k), residual)
-        trainer._evaluate_file = lambda *a, **k: {}
+        extra = residual_overrides(residual)
         argv = [argv[0], *argv[2:]]
-    cfg = load_train_config("logger.progress=false", *argv[1:])
+    cfg = load_train_config("logger.progress=false", *extra, *argv[1:])
     torch.set_num_threads(1)
     train(cfg, out / "seed_0", seed=cfg.seed)
-    def load(name):
-        if residual is None:
-            method = load_actor_checkpoint(out / "seed_0" / name)
-            return method.policy, method
-        return load_residual(out / "seed_0" / name, residual)
-
+    load = lambda name: _load(out / "seed_0" / name)  # noqa: E731
     heldout_report(out, cfg, load, {"residual_scale": residual, "overrides": argv[1:]})
 
 if __name__ == "__main__":

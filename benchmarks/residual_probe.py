@@ -1,12 +1,13 @@
 """Probe of issue 12: a residual actor around the tuned constant, trained by the library's trainer.
 
 The actor is ``a = clamp(a0 + r tanh(h(z)), 0.1, 3.0)`` with ``a0`` the tuned constant
-``(0.825, 3, 3)`` and ``h`` the usual actor MLP (its small output layer makes the untrained actor
-fly ``a0`` exactly, the box bounds included, which a ``tanh`` over the whole box cannot);
+``(0.825, 3, 3)`` and ``h`` the usual actor MLP (the library's ``model.actor_head=residual``; its
+small output layer makes the untrained actor fly ``a0``, the box bounds included, which a
+``tanh`` over the whole box cannot);
 ``optim.preactivation_penalty`` becomes an L2 anchor of the residual to ``a0``. The run trains with
 ``examples/ctfde_mpc.py``'s config plus the overrides given, then flies the selected and the final
 actor on the 100 held-out instances (seeds 10000-10099), paired against the tuned constant, and
-writes ``<out>/heldout.json``. Not a library feature: a measurement (benchmarks/README, issue 12).
+writes ``<out>/heldout.json``. A measurement (benchmarks/README, issue 12).
 
     python benchmarks/residual_probe.py OUT_DIR R [hydra overrides...]
     python benchmarks/residual_probe.py /tmp/res 0.75 collector.total_frames=48000 \\
@@ -17,17 +18,11 @@ import sys
 from pathlib import Path
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
-from torch import nn
 
-import torchrl_ctfde.training.builders as builders
-import torchrl_ctfde.training.trainer as trainer
 from torchrl_ctfde.envs import UAVPathfindingEnv
-from torchrl_ctfde.evaluation import PolicyMethod
+from torchrl_ctfde.evaluation import load_actor_checkpoint
 from torchrl_ctfde.evaluation.instances import InstanceSpec
-from torchrl_ctfde.modules import make_actor
 from torchrl_ctfde.planners import FixedIFDSPolicy
-from torchrl_ctfde.policy_spec import read_actor_file
 from torchrl_ctfde.training import load_train_config, train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -36,40 +31,23 @@ from learning import _fly, ci95  # noqa: E402
 TUNED = (0.825, 3.0, 3.0)
 
 
-class ResidualBox(nn.Module):
-    """``clamp(a0 + r tanh(pre))`` into the action box."""
-
-    def __init__(self, center, scale: float):
-        super().__init__()
-        self.center, self.scale = tuple(center), float(scale)
-
-    def forward(self, pre: torch.Tensor) -> torch.Tensor:
-        return (pre.new_tensor(self.center) + self.scale * torch.tanh(pre)).clamp(0.1, 3.0)
-
-
-def residual_actor(actor: TensorDictSequential, scale: float) -> TensorDictSequential:
-    """``actor``'s MLP with :class:`ResidualBox` in place of its ``TanhModule`` (the same parameters)."""
-    box = TensorDictModule(ResidualBox(TUNED, scale), in_keys=actor[0].out_keys, out_keys=[("agents", "action")])
-    return TensorDictSequential(actor[0], box)
+def residual_overrides(scale: float) -> list:
+    """The library's residual actor around the tuned constant (``model.actor_head=residual``)."""
+    return ["model.actor_head=residual", f"model.actor_center=[{','.join(map(str, TUNED))}]",
+            f"model.actor_residual_scale={scale}"]
 
 
 def main(argv) -> None:
     out, scale = Path(argv[0]), float(argv[1])
-    builders.make_actor = lambda *a, **k: residual_actor(make_actor(*a, **k), scale)
-    trainer._evaluate_file = lambda *a, **k: {}  # it reloads into a TanhModule actor; the flight below measures
-    cfg = load_train_config("logger.progress=false", *argv[2:])
+    cfg = load_train_config("logger.progress=false", *residual_overrides(scale), *argv[2:])
     torch.set_num_threads(1)
     train(cfg, out / "seed_0", seed=cfg.seed)
-    heldout_report(out, cfg, lambda name: load_residual(out / "seed_0" / name, scale),
-                   {"residual_scale": scale, "overrides": argv[2:]})
+    heldout_report(out, cfg, lambda name: _load(out / "seed_0" / name), {"residual_scale": scale, "overrides": argv[2:]})
 
 
-def load_residual(path: Path, scale: float):
-    """``(actor, PolicyMethod)`` of a residual actor file written by a probe run."""
-    state, pspec = read_actor_file(path)
-    actor = residual_actor(make_actor(pspec.observation_dim, num_cells=pspec.num_cells), scale)
-    actor.load_state_dict(state)
-    return actor, PolicyMethod(actor, path.name, spec=pspec)
+def _load(path: Path):
+    method = load_actor_checkpoint(path)
+    return method.policy, method
 
 
 def heldout_report(out: Path, cfg, load, report: dict) -> dict:

@@ -27,6 +27,7 @@ __all__ = [
     "ModelConfig",
     "OptimConfig",
     "RolloutConfig",
+    "SearchConfig",
     "TrainConfig",
     "env_kwargs",
     "make_env",
@@ -168,6 +169,11 @@ class ModelConfig:
     constant of a ``tune_points``-per-component grid search on ``tune_instances`` training-side
     instances, :class:`~torchrl_ctfde.planners.TunedIFDSPolicy`, run at the start of training and
     counted in its wall time). ``critic_layer_norm``: a ``LayerNorm`` after each hidden layer.
+
+    ``actor_head``: ``"box"`` (a ``tanh`` over the action box) or ``"residual"``: the actor is
+    ``clamp(a0 + actor_residual_scale tanh(h(z)))`` around ``a0 = actor_center``, or, with
+    ``actor_center: null``, around the tuned constant found as for ``actor_init="tuned"``; it
+    starts at ``a0`` exactly (bounds included). ``actor_cells: []`` makes ``h`` linear.
     """
 
     actor_cells: List[int] = field(default_factory=lambda: [256, 256])
@@ -177,12 +183,29 @@ class ModelConfig:
     actor_init: str = "mid"
     tune_instances: int = 8
     tune_points: int = 5
+    actor_head: str = "box"
+    actor_center: Optional[List[float]] = None
+    actor_residual_scale: float = 0.75
 
     def __post_init__(self):
-        for key in ("actor_cells", "critic_cells", "world_model_cells"):
+        v = list(self.actor_cells)
+        require(all(c >= 1 for c in v), "model.actor_cells", "a list of widths >= 1 ([]: linear)", v)
+        for key in ("critic_cells", "world_model_cells"):
             v = list(getattr(self, key))
             require(len(v) >= 1 and all(c >= 1 for c in v), f"model.{key}", "a non-empty list of widths >= 1", v)
         check_choice("model.actor_init", self.actor_init, ("mid", "tuned"))
+        check_choice("model.actor_head", self.actor_head, ("box", "residual"))
+        require(self.actor_head == "residual" or self.actor_center is None, "model.actor_center",
+                "null unless model.actor_head=residual", self.actor_center)
+        require(not (self.actor_head == "residual" and self.actor_init == "tuned"), "model.actor_init",
+                "'mid' with model.actor_head=residual (the residual starts at its center)", self.actor_init)
+        if self.actor_center is not None:
+            from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
+
+            c = list(self.actor_center)
+            require(len(c) == 3 and all(ACTION_LOW <= x <= ACTION_HIGH for x in c), "model.actor_center",
+                    f"three values in [{ACTION_LOW}, {ACTION_HIGH}] or null", c)
+        check_number("model.actor_residual_scale", self.actor_residual_scale, 0, low_open=True)
         check_int("model.tune_instances", self.tune_instances)
         check_int("model.tune_points", self.tune_points, 2)
 
@@ -281,6 +304,51 @@ class CheckpointConfig:
 
 
 @dataclass
+class SearchConfig:
+    """The actor's improvement step: MADDPG's gradient (``method: null``) or CEM-RL (``method: cem``).
+
+    With ``method: cem`` (:mod:`torchrl_ctfde.training.actor_search`) the actor's parameters are
+    searched by the cross-entropy method, as in CEM-RL (Pourchot and Sigaud, 2019): each of
+    ``generations`` samples ``population`` actors from a diagonal Gaussian (mean ``mu``, std from
+    ``sigma_init``, floored at ``sigma_min``), moves ``gradient_fraction`` of them by
+    ``gradient_steps`` Adam steps (``gradient_lr``) of the variant's actor loss (the critic's action gradient; from
+    generation ``gradient_after`` on), flies all of them on ``instances`` fresh seeded
+    training-side instances each (one batched env; seeds ``seed_base + 100000 seed`` on), and
+    refits the Gaussian to the ``elite`` best (return per UAV minus 2 per collision). The critic
+    (and world model) train on ``store_fraction`` of the flown transitions,
+    ``optim.updates_per_iteration`` updates per generation with ``mu`` as the target policy.
+    Validation (every ``logger.eval_every`` generations) selects the saved ``mu``.
+    """
+
+    method: Optional[str] = None
+    generations: int = 60
+    population: int = 16
+    elite: int = 4
+    instances: int = 64
+    sigma_init: float = 0.5
+    sigma_min: float = 0.02
+    gradient_fraction: float = 0.5
+    gradient_steps: int = 8
+    gradient_lr: float = 1e-3
+    gradient_after: int = 2
+    store_fraction: float = 0.005
+    seed_base: int = 200_000
+
+    def __post_init__(self):
+        require(self.method in (None, "cem"), "search.method", "null (the gradient) or 'cem'", self.method)
+        for key in ("generations", "population", "elite", "instances", "gradient_steps"):
+            check_int(f"search.{key}", getattr(self, key))
+        require(self.elite <= self.population, "search.elite", f"<= search.population ({self.population})", self.elite)
+        check_int("search.gradient_after", self.gradient_after, 0)
+        check_int("search.seed_base", self.seed_base, 0)
+        check_number("search.sigma_init", self.sigma_init, 0, low_open=True)
+        check_number("search.gradient_lr", self.gradient_lr, 0, low_open=True)
+        check_number("search.sigma_min", self.sigma_min, 0)
+        check_number("search.gradient_fraction", self.gradient_fraction, 0, 1)
+        check_number("search.store_fraction", self.store_fraction, 0, 1, low_open=True)
+
+
+@dataclass
 class TrainConfig:
     """``examples/ctfde_mpc.py``: train (and evaluate) one variant, for one or several seeds."""
 
@@ -292,6 +360,7 @@ class TrainConfig:
     collector: CollectorConfig = field(default_factory=CollectorConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    search: SearchConfig = field(default_factory=SearchConfig)
     seed: int = 0
     seeds: Optional[List[int]] = None  # several seeds: one run each, then mean +- std plots
     resume: Optional[str] = None  # a previous run directory to continue

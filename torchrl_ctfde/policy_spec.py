@@ -21,7 +21,7 @@ import json
 from dataclasses import dataclass
 from typing import Any, Mapping, Optional, Tuple
 
-from torchrl_ctfde.validation import MODES, WEIGHTINGS, check_choice, require
+from torchrl_ctfde.validation import MODES, WEIGHTINGS, check_choice, check_number, require
 
 __all__ = [
     "LEGACY_SCENARIO",
@@ -140,6 +140,10 @@ class PolicySpec:
             (tangent frame and observation layout included).
         n_observed_hazards: hazard slots of the per-UAV observation.
         name: a label (the variant name in training files, the method name in tables).
+        action_center: ``None`` (the actor's ``tanh`` spans the action box) or the reference
+            action of a residual actor, ``clamp(a0 + residual_scale tanh(h(z)))``
+            (:class:`~torchrl_ctfde.modules.actor_critic.ResidualHead`).
+        residual_scale: the residual actor's largest move from ``action_center``.
 
     Examples:
         >>> from torchrl_ctfde.policy_spec import MeanFieldSpec, PolicySpec, make_policy_env
@@ -158,6 +162,8 @@ class PolicySpec:
     scenario: Any = None
     n_observed_hazards: Optional[int] = None
     name: str = "policy"
+    action_center: Optional[Tuple[float, ...]] = None
+    residual_scale: float = 0.75
 
     def __post_init__(self):
         from torchrl_ctfde.envs.scenario import ScenarioConfig
@@ -177,6 +183,14 @@ class PolicySpec:
                 "a list of positive ints", cells)
         self.num_cells = tuple(cells)
         check_choice("mode", self.mode, MODES)
+        if self.action_center is not None:
+            from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
+
+            center = tuple(float(c) for c in self.action_center)
+            require(len(center) == 3 and all(ACTION_LOW <= c <= ACTION_HIGH for c in center), "action_center",
+                    f"three values in [{ACTION_LOW}, {ACTION_HIGH}] or None", self.action_center)
+            self.action_center = center
+        self.residual_scale = check_number("residual_scale", self.residual_scale, 0, low_open=True)
         if self.n_observed_hazards is None:
             extra = 0 if mf is None else int(bool(mf.count_feature))
             slots = ((obs - extra) / (1 if mf is None else 2) - 12) / 4
@@ -215,7 +229,7 @@ class PolicySpec:
             if key not in config:
                 raise ValueError(f"checkpoint['config'] is missing {key!r} (has {sorted(config)}).")
         known = {"name", "observation_dim", "num_cells", "mode", "mean_field", "scenario", "n_observed_hazards",
-                 "env_kwargs", "frames"}
+                 "action_center", "residual_scale", "env_kwargs", "frames"}
         unknown = sorted(set(config) - known)
         if unknown:
             raise ValueError(f"checkpoint['config'] has unknown keys {unknown} (allowed: {sorted(known)}).")
@@ -258,6 +272,8 @@ class PolicySpec:
                 scenario=scenario,
                 n_observed_hazards=config.get("n_observed_hazards"),
                 name=name or config.get("name", "policy"),
+                action_center=config.get("action_center"),
+                residual_scale=config.get("residual_scale", 0.75),
             )
         except (TypeError, ValueError) as err:
             raise ValueError(f"checkpoint['config']: {err}") from err
@@ -271,7 +287,8 @@ class PolicySpec:
         """An untrained actor of this shape (:func:`~torchrl_ctfde.modules.make_actor`)."""
         from torchrl_ctfde.modules.actor_critic import make_actor
 
-        return make_actor(self.observation_dim, num_cells=self.num_cells)
+        return make_actor(self.observation_dim, num_cells=self.num_cells, action_center=self.action_center,
+                          residual_scale=self.residual_scale)
 
 
 def make_policy_env(spec: PolicySpec, *, scenario_overrides: Optional[Mapping[str, Any]] = None, **env_kwargs):

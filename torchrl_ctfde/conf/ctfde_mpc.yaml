@@ -5,4 +5,5 @@ defaults:
   - algo: ctfde_mpc
   - collector: single
   - experiment: default
+  - search: gradient
   - _self_

@@ -165,6 +165,7 @@ def episode_summary(
     tensordict: TensorDictBase | None = None,
     max_steps: int | None = None,
     progress: bool = False,
+    on_step=None,
 ) -> dict:
     """Flies every env of a batch through one episode and returns its metrics, without storing it.
 
@@ -174,6 +175,9 @@ def episode_summary(
 
     Args:
         env, policy, tensordict, max_steps, progress: as in :func:`rollout_episodes`.
+        on_step: ``None`` or a callable ``on_step(td, flying)`` called after every step with the
+            stepped tensordict (``"next"`` filled) and the ``[num_envs]`` bool mask of the envs
+            whose episode had not ended before that step (e.g. to keep some transitions).
 
     Returns:
         ``{"success", "steps", "return", "return_total", "collisions", "path_length",
@@ -206,6 +210,8 @@ def episode_summary(
         bar = tqdm(total=max_steps, desc="episodes", leave=False)
     for t in range(max_steps):
         td = env.step(policy(td))
+        if on_step is not None:
+            on_step(td, ~ever_done)
         nxt = td.get("next")
         reward = nxt.get(("agents", "reward"))[..., 0]
         if per_agent is None:

@@ -25,7 +25,37 @@ from torchrl.modules import MLP, MultiAgentMLP, TanhModule, ValueOperator
 
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 
-__all__ = ["AgentCentricMLP", "make_actor", "make_critic", "start_actor_at"]
+__all__ = ["AgentCentricMLP", "ResidualHead", "make_actor", "make_critic", "start_actor_at"]
+
+
+class ResidualHead(nn.Module):
+    """``clamp(a0 + r tanh(h), low, high)``: an action that starts at ``a0`` and moves at most ``r`` from it.
+
+    The actor head for a policy learned around a reference action, e.g. the tuned constant
+    ``(0.825, 3, 3)``: with ``h = 0`` it flies ``a0`` exactly, bounds included, which a ``tanh``
+    over the whole box cannot (its output never reaches a bound).
+
+    Args:
+        center: the reference action ``a0`` (inside the box, bounds included).
+        scale: the largest move ``r`` from it, in action units.
+        low, high: the action box.
+
+    Examples:
+        >>> import torch
+        >>> head = ResidualHead([0.825, 3.0, 3.0], 0.75, 0.1, 3.0)
+        >>> head(torch.zeros(2, 3))[0].tolist()
+        [0.824999988079071, 3.0, 3.0]
+        >>> head(torch.full((1, 3), 50.0)).tolist()
+        [[1.5750000476837158, 3.0, 3.0]]
+    """
+
+    def __init__(self, center: Sequence[float], scale: float, low: float, high: float):
+        super().__init__()
+        self.register_buffer("center", torch.as_tensor(center, dtype=torch.float32))
+        self.scale, self.low, self.high = float(scale), float(low), float(high)
+
+    def forward(self, pre: torch.Tensor) -> torch.Tensor:
+        return (self.center + self.scale * torch.tanh(pre)).clamp(self.low, self.high)
 
 
 class AgentCentricMLP(MultiAgentMLP):
@@ -75,6 +105,8 @@ def make_actor(
     num_cells: Sequence[int] = (256, 256),
     action_low: float = ACTION_LOW,
     action_high: float = ACTION_HIGH,
+    action_center: Sequence[float] | None = None,
+    residual_scale: float = 0.75,
     observation_key=("agents", "observation"),
     action_key=("agents", "action"),
     device: torch.device | str = "cpu",
@@ -84,8 +116,12 @@ def make_actor(
     Args:
         observation_dim: size of the per-agent observation's last dim.
         action_dim: size of the action (3: ``psi, theta, phi``).
-        num_cells: hidden widths (the authors: 256-256).
+        num_cells: hidden widths (the authors: 256-256; ``[]``: a linear map).
         action_low, action_high: the action box the ``tanh`` output is scaled to.
+        action_center: ``None`` (a ``tanh`` over the box, starting at its mid-point) or a
+            reference action ``a0``: the actor is then the residual
+            ``clamp(a0 + residual_scale tanh(h(z)))`` (:class:`ResidualHead`), starting at ``a0``.
+        residual_scale: the residual's largest move from ``action_center``.
         observation_key, action_key: where to read and write.
         device: parameters' device.
 
@@ -115,11 +151,13 @@ def make_actor(
     with torch.no_grad():
         mlp[-1].weight.mul_(1e-2)
         mlp[-1].bias.zero_()
-    spec = Bounded(action_low, action_high, shape=(action_dim,), device=device)
-    return TensorDictSequential(
-        TensorDictModule(mlp, in_keys=[observation_key], out_keys=[head_key]),
-        TanhModule(in_keys=[head_key], out_keys=[action_key], spec=spec),
-    )
+    if action_center is not None:
+        head = TensorDictModule(ResidualHead(action_center, residual_scale, action_low, action_high).to(device),
+                                in_keys=[head_key], out_keys=[action_key])
+    else:
+        spec = Bounded(action_low, action_high, shape=(action_dim,), device=device)
+        head = TanhModule(in_keys=[head_key], out_keys=[action_key], spec=spec)
+    return TensorDictSequential(TensorDictModule(mlp, in_keys=[observation_key], out_keys=[head_key]), head)
 
 
 def make_critic(
@@ -193,6 +231,9 @@ def start_actor_at(actor: TensorDictSequential, action, margin: float = 0.05) ->
         >>> start_actor_at(actor, [0.825, 3.0, 3.0]).tolist()
         [0.824999988079071, 2.8550000190734863, 2.8550000190734863]
     """
+    if not isinstance(actor[1], TanhModule):
+        raise ValueError("start_actor_at needs an actor with a tanh over the box; a residual actor (action_center) "
+                         "already starts at its center.")
     mlp = actor[0].module
     spec = actor[1].spec[actor.out_keys[-1]]
     low, high = spec.space.low.to(mlp[-1].bias), spec.space.high.to(mlp[-1].bias)

@@ -144,9 +144,15 @@ def policy_spec(env_cfg: EnvConfig, algo: AlgoConfig, model: Optional[ModelConfi
     if algo.mean_field:
         radius = algo.mean_field_radius if algo.mean_field_radius is not None else env_cfg.scenario.d_nei
         mean_field = MeanFieldSpec(radius=float(radius), weighting=algo.weighting, normalize_count=MEAN_FIELD_COUNT_SCALE)
+    model = model or ModelConfig()
+    if model.actor_head == "residual" and model.actor_center is None:
+        raise ValueError("model.actor_center is null: the trainer sets it (the tuned constant) before building the "
+                         "policy spec of a residual actor.")
     return PolicySpec(
-        observation_dim=observation_dim(k, mean_field), num_cells=tuple((model or ModelConfig()).actor_cells), mode=algo.env_mode,
+        observation_dim=observation_dim(k, mean_field), num_cells=tuple(model.actor_cells), mode=algo.env_mode,
         mean_field=mean_field, scenario=env_cfg.scenario, n_observed_hazards=k, name=algo.name,
+        action_center=None if model.actor_head == "box" else tuple(model.actor_center),
+        residual_scale=model.actor_residual_scale,
     )
 
 
@@ -298,7 +304,12 @@ def build_components(cfg: TrainConfig, env) -> Components:
     obs_dim = env.observation_spec["agents", "observation"].shape[-1]
     n_agents = env.base_env.n_uavs
     action_spec = env.full_action_spec["agents", "action"]
-    actor = make_actor(obs_dim, num_cells=model.actor_cells)
+    residual = model.actor_head == "residual"
+    if residual and model.actor_center is None:
+        raise ValueError("model.actor_center is null: a residual actor needs its center (the trainer sets the tuned "
+                         "constant there at the start of a run).")
+    actor = make_actor(obs_dim, num_cells=model.actor_cells, action_center=model.actor_center if residual else None,
+                       residual_scale=model.actor_residual_scale)
     # the unbatched spec, so the same exploring policy serves envs of any batch size (workers)
     exploration = AdditiveGaussianModule(
         spec=env.full_action_spec_unbatched["agents", "action"],

@@ -124,6 +124,10 @@ def train(cfg: TrainConfig, run_dir: str | Path, seed: Optional[int] = None) -> 
     seed = cfg.seed if seed is None else seed
     owns_handlers = not stopping.installed() and stopping.install()
     try:
+        if cfg.search.method is not None:
+            from torchrl_ctfde.training.actor_search import train_search
+
+            return train_search(cfg, Path(run_dir), seed)
         return _train(cfg, Path(run_dir), seed)
     finally:
         if owns_handlers:
@@ -136,6 +140,7 @@ def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
     torch.manual_seed(seed)
     random.seed(seed)
     np.random.seed(seed)
+    cfg = with_actor_center(cfg, seed, run_dir)
     env = build_env(cfg.env, cfg.algo, seed=seed)
     eval_env = build_env(cfg.env, cfg.algo, num_envs=cfg.logger.eval_instances, seed=cfg.logger.eval_seed)
     parts = build_components(cfg, env)
@@ -313,6 +318,21 @@ SELECTION_COLLISION_PENALTY = COLLISION_PENALTY
 def _evaluate_file(path: Path, eval_env, seed: int) -> Dict[str, float]:
     """Validation metrics of a saved actor file (rebuilt as the tables and benchmarks load it)."""
     return evaluate_policy(eval_env, load_actor_checkpoint(path).policy, seed)
+
+
+def with_actor_center(cfg: TrainConfig, seed: int, run_dir: Path) -> TrainConfig:
+    """``cfg`` with ``model.actor_center`` set to the tuned constant for a residual actor without one.
+
+    The constant is :func:`tune_start`'s (deterministic in ``seed``, so a resumed run finds the
+    same one), saved as ``run_dir/tuned_ifds.json``. Other configs are returned unchanged.
+    """
+    if cfg.model.actor_head != "residual" or cfg.model.actor_center is not None:
+        return cfg
+    tuned = tune_start(cfg, seed)
+    tuned.save(run_dir / TUNED_FILE)
+    cfg = OmegaConf.to_object(OmegaConf.structured(cfg))
+    cfg.model.actor_center = [float(a) for a in tuned.action.tolist()]
+    return cfg
 
 
 def tune_start(cfg: TrainConfig, seed: int):

@@ -1,0 +1,287 @@
+"""CEM-RL: the actor's parameters searched by the cross-entropy method, the critic's gradient for part of them.
+
+``search.method=cem`` (:class:`~torchrl_ctfde.config.SearchConfig`) replaces the collector loop of
+:func:`~torchrl_ctfde.training.train` with the loop of CEM-RL (Pourchot and Sigaud, 2019, "CEM-RL:
+Combining evolutionary and gradient-based methods for policy search"). Each generation:
+
+1. ``population`` actors are drawn from a diagonal Gaussian over the actor's parameters (the
+   first is its mean ``mu``);
+2. from generation ``gradient_after`` on, ``gradient_fraction`` of the others take
+   ``gradient_steps`` Adam steps of the variant's actor loss (``-Q^i(z, pi(z^i))``, MADDPG's
+   action gradient, on replayed states);
+3. every actor flies ``instances`` fresh seeded training-side instances, all of them in one
+   batched env (:class:`PopulationActor`), scored by return per UAV minus 2 per collision;
+4. the Gaussian is refitted to the ``elite`` best, its std floored at ``sigma_min``;
+5. a share ``store_fraction`` of the flown transitions goes to the replay buffer, and the critic
+   (and, for CTFDE-MPC, the world model with its multi-step targets) take
+   ``optim.updates_per_iteration`` updates with ``mu`` as the target policy.
+
+Validation every ``logger.eval_every`` generations selects the saved ``mu`` (``actor.pt``), as in
+gradient training; checkpoints, CSV scalars, plots and the clean stop on SIGTERM / Ctrl-C are the
+trainer's. The search counts every env step it flies: a generation flies ``population x
+instances`` episodes, far more env steps than a gradient run's budget, cheap on this env (one
+batched env) but not comparable in sample efficiency.
+"""
+from __future__ import annotations
+
+import random
+import time
+from pathlib import Path
+from typing import Dict
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from tensordict.nn import TensorDictModuleBase
+from torch.func import functional_call, vmap
+from torchrl.record.loggers.csv import CSVLogger
+
+from torchrl_ctfde import stopping
+from torchrl_ctfde.config import TrainConfig
+from torchrl_ctfde.evaluation import episode_summary, reset_instances
+from torchrl_ctfde.planners import FixedIFDSPolicy
+from torchrl_ctfde.planners.tuned_ifds import COLLISION_PENALTY
+from torchrl_ctfde.training import trainer
+from torchrl_ctfde.training.builders import build_components, build_env
+from torchrl_ctfde.training.plots import plot_run
+
+__all__ = ["PopulationActor", "cem_refit", "train_search"]
+
+
+def _layout(module: torch.nn.Module):
+    return [(name, p.shape, p.numel()) for name, p in module.named_parameters()]
+
+
+class PopulationActor(TensorDictModuleBase):
+    """Flies ``P`` parameter vectors of one actor at once: env ``e`` of a batch of ``P x K`` flies vector ``e // K``.
+
+    The actor's network (``actor[0]``, an MLP) runs under :func:`torch.func.vmap` over the
+    population with each vector's parameters, then its parameter-free head (``actor[1]``: the
+    ``tanh`` box or the residual head) maps every output into the action box.
+
+    Args:
+        actor: an actor of :func:`~torchrl_ctfde.modules.make_actor`.
+        flat: ``[P, D]`` parameter vectors, in the order of ``actor[0].parameters()``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_ctfde.envs import UAVPathfindingEnv
+        >>> from torchrl_ctfde.modules import make_actor
+        >>> from torchrl_ctfde.training.actor_search import PopulationActor
+        >>> env = UAVPathfindingEnv(num_envs=4, n_uavs=6, seed=0)
+        >>> actor = make_actor(env.observation_dim, num_cells=[], action_center=[0.825, 3.0, 3.0])
+        >>> flat = torch.nn.utils.parameters_to_vector(actor[0].parameters()).detach().expand(2, -1)
+        >>> td = env.reset()
+        >>> a = PopulationActor(actor, flat)(td.clone())["agents", "action"]
+        >>> a.shape, bool(torch.allclose(a, actor(td.clone())["agents", "action"]))
+        (torch.Size([4, 6, 3]), True)
+    """
+
+    def __init__(self, actor, flat: torch.Tensor):
+        super().__init__()
+        self.actor, self.flat = actor, flat
+        self.in_keys, self.out_keys = list(actor.in_keys), list(actor.out_keys)
+
+    def forward(self, td):
+        net, head = self.actor[0], self.actor[1]
+        P = self.flat.shape[0]
+        z = td.get(net.in_keys[0])
+        batch = z.shape[:-2]
+        z = z.reshape(P, -1, *z.shape[-2:])
+        params, offset = {}, 0
+        for name, shape, n in _layout(net.module):
+            params[name] = self.flat[:, offset: offset + n].reshape(P, *shape)
+            offset += n
+        pre = vmap(lambda p, x: functional_call(net.module, p, (x,)))(params, z)
+        td.set(net.out_keys[0], pre.reshape(*batch, *pre.shape[-2:]))
+        return head(td)
+
+
+def cem_refit(candidates: torch.Tensor, scores: torch.Tensor, elite: int, sigma_min: float):
+    """The cross-entropy method's refit: mean and std (floored at ``sigma_min``) of the ``elite`` best candidates.
+
+    Args:
+        candidates: ``[P, D]`` parameter vectors.
+        scores: ``[P]``, higher is better.
+        elite: how many of the best are kept (with one, the std is ``sigma_min``).
+        sigma_min: the floor of every component's std, which keeps the search searching.
+
+    Returns:
+        ``(mu, std, order)``: ``[D]``, ``[D]`` and the candidates' indices, best first.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_ctfde.training.actor_search import cem_refit
+        >>> mu, std, order = cem_refit(torch.tensor([[0.0], [1.0], [3.0]]), torch.tensor([1.0, 3.0, 2.0]), 2, 0.1)
+        >>> mu.tolist(), std.tolist(), order.tolist()
+        ([2.0], [1.4142135381698608], [1, 2, 0])
+    """
+    order = scores.argsort(descending=True)
+    best = candidates[order[:elite]]
+    std = best.std(0) if elite > 1 else torch.zeros_like(best[0])
+    return best.mean(0), std.clamp(min=sigma_min), order
+
+
+def _set_flat(params, flat: torch.Tensor) -> None:
+    """Copies ``flat`` into ``params`` in place (``vector_to_parameters`` would make them views of ``flat``)."""
+    with torch.no_grad():
+        offset = 0
+        for p in params:
+            p.copy_(flat[offset: offset + p.numel()].view_as(p))
+            offset += p.numel()
+
+
+def _gradient_steps(cfg: TrainConfig, parts, params, flat: torch.Tensor) -> torch.Tensor:
+    """``flat`` moved by ``search.gradient_steps`` Adam steps of the actor loss on replayed batches."""
+    _set_flat(params, flat)
+    optim = torch.optim.Adam(params, lr=cfg.search.gradient_lr)
+    for _ in range(cfg.search.gradient_steps):
+        loss, _ = parts.loss.loss_actor(parts.buffer.sample())
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, cfg.optim.max_grad_norm)
+        optim.step()
+        optim.zero_grad(set_to_none=True)
+    parts.critic_optim.zero_grad(set_to_none=True)  # the actor loss reaches no critic parameter; be sure
+    return torch.nn.utils.parameters_to_vector(params).detach().clone()
+
+
+def train_search(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
+    """One CEM-RL run of ``cfg``'s variant in ``run_dir`` (module docstring); resumes from its checkpoint.
+
+    Called by :func:`~torchrl_ctfde.training.train` when ``search.method="cem"``; writes what a
+    gradient run writes (``actor.pt``, ``actor_final.pt``, ``checkpoint.pt``, ``scalars/``, plots).
+
+    Returns:
+        the final validation metrics of ``actor.pt``, plus ``frames``, ``iterations``
+        (generations) and ``wall_time``.
+    """
+    torch.set_num_threads(cfg.threads)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    random.seed(seed)
+    np.random.seed(seed)
+    sc = cfg.search
+    P, K = sc.population, sc.instances
+    cfg = trainer.with_actor_center(cfg, seed, run_dir)
+    env = build_env(cfg.env, cfg.algo, num_envs=P * K, seed=seed)
+    eval_env = build_env(cfg.env, cfg.algo, num_envs=cfg.logger.eval_instances, seed=cfg.logger.eval_seed)
+    parts = build_components(cfg, env)
+    params = list(parts.actor[0].module.parameters())
+    mu = torch.nn.utils.parameters_to_vector(params).detach().clone()
+    std = torch.full_like(mu, sc.sigma_init)
+    logger = CSVLogger(exp_name=".", log_dir=str(run_dir))
+    log = logger.log_scalar
+    generation, frames, wall_before = 0, 0, 0.0
+    best = {"score": -float("inf"), "frames": 0, "actor": None}
+    saved = {"frames": None, "complete": False}
+    ckpt_path = run_dir / trainer.CHECKPOINT
+    if ckpt_path.exists():
+        state = torch.load(ckpt_path, weights_only=False)
+        parts.load_state_dict(state["components"])
+        generation, frames, wall_before = state["iteration"], state["frames"], state["wall_time"]
+        mu, std, best = state["search"]["mu"], state["search"]["std"], state.get("best", best)
+        saved["frames"], saved["complete"] = frames, state.get("complete", False)
+        torch.set_rng_state(state["rng"]["torch"])
+        trainer._truncate_scalars(run_dir, frames)
+    else:
+        OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
+        baseline = trainer.evaluate_policy(eval_env, FixedIFDSPolicy(), cfg.logger.eval_seed)
+        for k in ("return", "success", "collisions"):
+            log(f"eval/fixed_ifds_{k}", baseline[k], step=0)
+    _set_flat(params, mu)
+    t_start = time.perf_counter()
+
+    def checkpoint(complete: bool = False):
+        state = {"complete": complete, "iteration": generation, "frames": frames,
+                 "wall_time": wall_before + time.perf_counter() - t_start, "components": parts.state_dict(),
+                 "rng": {"torch": torch.get_rng_state()}, "config": OmegaConf.to_container(OmegaConf.structured(cfg)),
+                 "best": best, "search": {"mu": mu, "std": std}}
+        trainer._write_checkpoint(state, run_dir, keep=cfg.checkpoint.keep, previous_frames=saved["frames"])
+        saved["frames"] = frames
+        last = parts.actor.state_dict()
+        chosen = best["actor"] if cfg.logger.select_best and best["actor"] is not None else last
+        spec = trainer.actor_config(cfg, env)
+        trainer._save_atomic({"actor": chosen, "config": {**spec, "frames": best["frames"] if chosen is not last
+                                                          else frames}}, run_dir / trainer.ACTOR_FILE)
+        trainer._save_atomic({"actor": last, "config": {**spec, "frames": frames}}, run_dir / trainer.FINAL_ACTOR_FILE)
+
+    def evaluate_and_select():
+        metrics = trainer.evaluate_policy(eval_env, parts.actor, cfg.logger.eval_seed)
+        for k in ("return", "success", "collisions", "path_length", "steps"):
+            log(f"eval/{k}", metrics[k], step=frames)
+        score = metrics["return"] - trainer.SELECTION_COLLISION_PENALTY * metrics["collisions"]
+        if score > best["score"]:
+            best.update(score=score, frames=frames,
+                        actor={k: v.detach().clone() for k, v in parts.actor.state_dict().items()})
+
+    def keep(td, flying):
+        """Stores a random ``store_fraction`` of this step's transitions of the envs still flying."""
+        nonlocal flown
+        flown += int(flying.sum())
+        pick = flying & (torch.rand(flying.shape, device=flying.device) < sc.store_fraction)
+        if bool(pick.any()):
+            parts.buffer.extend(td[pick].exclude(*[k for k in td.keys() if k == "collector"]))
+
+    bar = None
+    if cfg.logger.progress and generation < sc.generations:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=sc.generations, initial=generation, desc=f"{cfg.algo.name} CEM-RL seed {seed}",
+                   unit="gen")
+    n_grad = int(round(sc.gradient_fraction * (P - 1)))
+    try:
+        while generation < sc.generations and stopping.requested() is None:
+            cand = mu + std * torch.randn(P, mu.numel())
+            cand[0] = mu
+            stats = {}
+            if generation >= sc.gradient_after and len(parts.buffer) >= cfg.optim.batch_size and n_grad:
+                moved = [_gradient_steps(cfg, parts, params, cand[i]) for i in range(1, 1 + n_grad)]
+                stats["search/gradient_move"] = float(torch.stack([m - c for m, c in zip(moved, cand[1:1 + n_grad])])
+                                                      .norm(dim=-1).mean())
+                cand[1:1 + n_grad] = torch.stack(moved)
+            first = sc.seed_base + 100_000 * seed + generation * K
+            seeds = [first + k for k in range(K)] * P  # candidate-major: env p K + k flies instance k
+            flown = 0
+            with torch.no_grad():
+                out = episode_summary(env, PopulationActor(parts.actor, cand), tensordict=reset_instances(env, seeds),
+                                      on_step=keep)
+            frames += flown
+            score = (out["return"] - COLLISION_PENALTY * out["collisions"]).reshape(P, K).mean(1)
+            mu, std, order = cem_refit(cand, score, sc.elite, sc.sigma_min)
+            if n_grad:
+                stats["search/gradient_in_elite"] = float(((order[: sc.elite] >= 1) & (order[: sc.elite] <= n_grad))
+                                                          .float().mean())
+            _set_flat(params, mu)
+            generation += 1
+            if frames >= cfg.algo.model_warmup_frames:
+                parts.use_model_targets()
+            stats.update(trainer._update(cfg, parts, train_actor=False, should_stop=stopping.requested))
+            stats.update({"train/episode_return": float(out["return"][:K].mean()),
+                          "search/mean_score": float(score[0]), "search/best_score": float(score.max()),
+                          "search/median_score": float(score.median()), "search/sigma": float(std.mean()),
+                          "time/wall": wall_before + time.perf_counter() - t_start})
+            for k, v in stats.items():
+                log(k, v, step=frames)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix({"mean": f"{score[0]:.3g}", "best": f"{score.max():.3g}"})
+            if generation % cfg.logger.eval_every == 0 or generation == sc.generations:
+                evaluate_and_select()
+            checkpoint()
+    finally:
+        if bar is not None:
+            bar.close()
+    if stopping.requested() is not None:
+        if saved["frames"] != frames:
+            checkpoint()
+        raise stopping.TrainingStopped(stopping.requested(), frames, run_dir)
+    if not saved["complete"]:
+        if best["actor"] is None:
+            evaluate_and_select()
+        checkpoint(complete=True)
+    final = trainer._evaluate_file(run_dir / trainer.ACTOR_FILE, eval_env, seed=cfg.logger.eval_seed)
+    final["selected_frames"] = float(best["frames"] if cfg.logger.select_best else frames)
+    if cfg.logger.plots:
+        plot_run(run_dir, title=f"{cfg.algo.name} (CEM-RL), seed {seed}")
+    final.update(frames=frames, iterations=generation, wall_time=wall_before + time.perf_counter() - t_start)
+    return final
