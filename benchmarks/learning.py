@@ -2,6 +2,8 @@
 
     python benchmarks/learning.py                                  # 4 variants x 5 seeds, 48,000 steps each
     python benchmarks/learning.py --variants ctfde_mpc --seeds 0 1 --frames 24000   # quicker
+    python benchmarks/learning.py --variants ctfde_mpc --out results/learning_cem_rl \
+        --results results/cem_rl --label " (CEM-RL)" search=cem     # the actor searched by CEM-RL
 
 Every run is ``torchrl_ctfde.training.train`` with ``experiment=default`` settings (U6, V15) and
 ``--frames`` env steps, evaluated during training on ``logger.eval_instances`` validation
@@ -126,7 +128,8 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default=str(RESULTS / "learning"), help="where the runs live")
     parser.add_argument("--results", default=str(RESULTS), help="where learning.json and the figures go")
-    parser.add_argument("overrides", nargs="*", help="extra hydra overrides, e.g. optim.batch_size=256")
+    parser.add_argument("--label", default="", help="appended to the variants' names in the figure, e.g. ' (CEM-RL)'")
+    parser.add_argument("overrides", nargs="*", help="extra hydra overrides, e.g. optim.batch_size=256 or search=cem")
     args = parser.parse_args(argv)
     if args.frames < 1 or args.instances < 1:
         parser.error("--frames and --instances must be >= 1")
@@ -219,7 +222,7 @@ def main(argv=None):
     for variant in args.variants:
         curves = [read_scalars(out / variant / f"seed_{s}")["eval/return"] for s in args.seeds]
         steps, mean, half = _band(curves)
-        ax.plot(steps, mean, label=f"{variant} ({len(args.seeds)} seeds)")
+        ax.plot(steps, mean, label=f"{variant}{args.label} ({len(args.seeds)} seeds)")
         ax.fill_between(steps, mean - half, mean + half, alpha=0.2)
     # the references on the curves' own instances: the validation instances of the training runs
     val = list(range(cfg.logger.eval_seed, cfg.logger.eval_seed + cfg.logger.eval_instances))

@@ -26,7 +26,7 @@ from torchrl_ctfde.planners import FixedIFDSPolicy
 from torchrl_ctfde.planners.tuned_ifds import COLLISION_PENALTY
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from learning import ci95  # noqa: E402
+from learning import _fly, ci95  # noqa: E402
 from provenance import source_commit  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -67,6 +67,8 @@ def main(argv=None) -> int:
     p.add_argument("--sigma", type=float, default=0.5, help="initial search std of W and b")
     p.add_argument("--max-steps", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resample", action="store_true",
+                   help="fresh training-side instances every generation (else the same ones throughout)")
     p.add_argument("--out", type=Path, default=RESULTS / "policy_search_probe.json")
     args = p.parse_args(argv)
     torch.manual_seed(args.seed)
@@ -81,6 +83,8 @@ def main(argv=None) -> int:
     for g in range(args.generations):
         cand = mean + std * torch.randn(P, mean.numel())
         cand[0] = mean  # the current mean is always scored
+        if args.resample:
+            train_seeds = [50_000 + g * K + k for k in range(K)] * P
         params = cand.repeat_interleave(K, 0)
         policy = LinearResidual(params[:, : 3 * d].reshape(-1, 3, d), params[:, 3 * d:], args.scale)
         ret, col = fly(env, policy, train_seeds)
@@ -93,19 +97,28 @@ def main(argv=None) -> int:
               f"({time.perf_counter() - t0:.0f} s)", flush=True)
     held = list(range(10_000, 10_100))
     ref = UAVPathfindingEnv(num_envs=len(held), **kw)
-    base, base_col = fly(ref, FixedIFDSPolicy(action=TUNED), held)
+    base = _fly(ref, FixedIFDSPolicy(action=TUNED), held)
     final = mean.expand(len(held), -1)
-    got, got_col = fly(ref, LinearResidual(final[:, : 3 * d].reshape(-1, 3, d), final[:, 3 * d:], args.scale), held)
+    got = _fly(ref, LinearResidual(final[:, : 3 * d].reshape(-1, 3, d), final[:, 3 * d:], args.scale), held,
+               record_actions=True)
     train_base, _ = fly(UAVPathfindingEnv(num_envs=K, **kw), FixedIFDSPolicy(action=TUNED), train_seeds[:K])
-    diff = (got - base).numpy()
+    diff = got["return"] - base["return"]
     out = {"commit": source_commit(), "args": {k: str(v) for k, v in vars(args).items()}, "history": history,
            "tuned_train_return": float(train_base.mean()),
-           "heldout": {"tuned": ci95(base.numpy()), "policy": ci95(got.numpy()), "paired": ci95(diff),
-                       "tuned_collisions": float(base_col.mean()), "policy_collisions": float(got_col.mean())},
+           "heldout": {"tuned": ci95(base["return"]), "policy": ci95(got["return"]), "paired": ci95(diff),
+                       "paired_relative": float(diff.mean() / abs(base["return"].mean())),
+                       "tuned_collisions": float(base["collisions"].mean()),
+                       "policy_collisions": float(got["collisions"].mean()),
+                       "policy_success": float(got["success"].mean()),
+                       "action_std": got["action_std"], "action_mean": got["action_mean"],
+                       "near_bound": got["near_bound"]},
+           "params": {"weight": mean[: 3 * d].reshape(3, d).tolist(), "bias": mean[3 * d:].tolist(),
+                      "scale": args.scale, "center": list(TUNED)},
            "wall_s": time.perf_counter() - t0}
-    print(f"held-out: tuned {base.mean():.2f}, searched {got.mean():.2f} (paired {diff.mean():+.2f} ± "
-          f"{out['heldout']['paired']['ci95']:.2f}), Co {got_col.mean():.2f}; tuned on the training "
-          f"instances {train_base.mean():.2f}", flush=True)
+    print(f"held-out: tuned {base['return'].mean():.2f}, searched {got['return'].mean():.2f} (paired "
+          f"{diff.mean():+.2f} ± {out['heldout']['paired']['ci95']:.2f}), Co {got['collisions'].mean():.2f}, "
+          f"success {got['success'].mean():.2f}, action std / box {got['action_std']}, near a bound "
+          f"{got['near_bound']:.2f}; tuned on the training instances {train_base.mean():.2f}", flush=True)
     args.out.write_text(json.dumps(out, indent=2))
     return 0
 
