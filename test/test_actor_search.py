@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TUNED = (0.825, 3.0, 3.0)
 # seconds: the smoke experiment, four candidates of two instances each, a short horizon
 SEARCH = ["experiment=smoke", "search=cem", "search.population=4", "search.elite=2", "search.instances=2",
-          "search.generations=3", "search.gradient_after=1", "search.store_fraction=0.5",
+          "search.generations=3", "search.gradient_after=1", "search.gradient_fraction=0.5", "search.store_fraction=0.5",
           "model.actor_center=[0.825,3.0,3.0]", "logger.eval_every=1"]
 
 
@@ -183,3 +183,12 @@ def test_search_stops_cleanly_on_sigterm_and_resumes(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     steps = _steps(tmp_path / "seed_0/scalars/search/mean_score.csv")
     assert len(steps) == k + 1 and steps == sorted(set(steps))
+
+
+def test_plain_cem_trains_no_critic_and_stores_nothing(tmp_path):
+    cfg = load_train_config(*SEARCH, "search.gradient_fraction=0")
+    final = train(cfg, tmp_path / "run", seed=0)
+    state = torch.load(tmp_path / "run" / CHECKPOINT, weights_only=False)
+    assert final["iterations"] == 3 and state["components"]["buffer"]["filled"] is None  # an empty buffer
+    assert not (tmp_path / "run" / "scalars" / "loss").exists()
+    assert len(_steps(tmp_path / "run/scalars/search/mean_score.csv")) == 3

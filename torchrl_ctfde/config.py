@@ -305,7 +305,7 @@ class CheckpointConfig:
 
 @dataclass
 class SearchConfig:
-    """The actor's improvement step: MADDPG's gradient (``method: null``) or CEM-RL (``method: cem``).
+    """The actor's improvement step: MADDPG's gradient (``method: null``) or a search (``method: cem``).
 
     With ``method: cem`` (:mod:`torchrl_ctfde.training.actor_search`) the actor's parameters are
     searched by the cross-entropy method, as in CEM-RL (Pourchot and Sigaud, 2019): each of
@@ -318,6 +318,8 @@ class SearchConfig:
     (and world model) train on ``store_fraction`` of the flown transitions,
     ``optim.updates_per_iteration`` updates per generation with ``mu`` as the target policy.
     Validation (every ``logger.eval_every`` generations) selects the saved ``mu``.
+    ``gradient_fraction: 0`` (the default) is the plain cross-entropy method (no critic is
+    trained); CEM-RL's ``0.5`` measured worse on held-out instances (benchmarks/README).
     """
 
     method: Optional[str] = None
@@ -327,7 +329,7 @@ class SearchConfig:
     instances: int = 64
     sigma_init: float = 0.5
     sigma_min: float = 0.02
-    gradient_fraction: float = 0.5
+    gradient_fraction: float = 0.0
     gradient_steps: int = 8
     gradient_lr: float = 1e-3
     gradient_after: int = 2

@@ -1,8 +1,9 @@
-"""CEM-RL: the actor's parameters searched by the cross-entropy method, the critic's gradient for part of them.
+"""The actor's parameters searched by the cross-entropy method, optionally with the critic's gradient (CEM-RL).
 
-``search.method=cem`` (:class:`~torchrl_ctfde.config.SearchConfig`) replaces the collector loop of
+``search=cem`` (:class:`~torchrl_ctfde.config.SearchConfig`) replaces the collector loop of
 :func:`~torchrl_ctfde.training.train` with the loop of CEM-RL (Pourchot and Sigaud, 2019, "CEM-RL:
-Combining evolutionary and gradient-based methods for policy search"). Each generation:
+Combining evolutionary and gradient-based methods for policy search"); with the default
+``search.gradient_fraction=0`` it is the plain cross-entropy method. Each generation:
 
 1. ``population`` actors are drawn from a diagonal Gaussian over the actor's parameters (the
    first is its mean ``mu``);
@@ -15,6 +16,9 @@ Combining evolutionary and gradient-based methods for policy search"). Each gene
 5. a share ``store_fraction`` of the flown transitions goes to the replay buffer, and the critic
    (and, for CTFDE-MPC, the world model with its multi-step targets) take
    ``optim.updates_per_iteration`` updates with ``mu`` as the target policy.
+
+With ``gradient_fraction=0`` this is the plain cross-entropy method: no critic reads the
+transitions, so none is trained and nothing is stored.
 
 Validation every ``logger.eval_every`` generations selects the saved ``mu`` (``actor.pt``), as in
 gradient training; checkpoints, CSV scalars, plots and the clean stop on SIGTERM / Ctrl-C are the
@@ -198,26 +202,17 @@ def train_search(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]
                  "best": best, "search": {"mu": mu, "std": std}}
         trainer._write_checkpoint(state, run_dir, keep=cfg.checkpoint.keep, previous_frames=saved["frames"])
         saved["frames"] = frames
-        last = parts.actor.state_dict()
-        chosen = best["actor"] if cfg.logger.select_best and best["actor"] is not None else last
-        spec = trainer.actor_config(cfg, env)
-        trainer._save_atomic({"actor": chosen, "config": {**spec, "frames": best["frames"] if chosen is not last
-                                                          else frames}}, run_dir / trainer.ACTOR_FILE)
-        trainer._save_atomic({"actor": last, "config": {**spec, "frames": frames}}, run_dir / trainer.FINAL_ACTOR_FILE)
+        trainer.save_actor_files(cfg, env, run_dir, parts.actor, best, frames)
 
     def evaluate_and_select():
-        metrics = trainer.evaluate_policy(eval_env, parts.actor, cfg.logger.eval_seed)
-        for k in ("return", "success", "collisions", "path_length", "steps"):
-            log(f"eval/{k}", metrics[k], step=frames)
-        score = metrics["return"] - trainer.SELECTION_COLLISION_PENALTY * metrics["collisions"]
-        if score > best["score"]:
-            best.update(score=score, frames=frames,
-                        actor={k: v.detach().clone() for k, v in parts.actor.state_dict().items()})
+        trainer.validate_and_select(cfg, eval_env, parts.actor, best, frames, log)
 
     def keep(td, flying):
         """Stores a random ``store_fraction`` of this step's transitions of the envs still flying."""
         nonlocal flown
         flown += int(flying.sum())
+        if not n_grad:  # pure CEM: no critic reads the transitions
+            return
         pick = flying & (torch.rand(flying.shape, device=flying.device) < sc.store_fraction)
         if bool(pick.any()):
             parts.buffer.extend(td[pick].exclude(*[k for k in td.keys() if k == "collector"]))
@@ -253,9 +248,10 @@ def train_search(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]
                                                           .float().mean())
             _set_flat(params, mu)
             generation += 1
-            if frames >= cfg.algo.model_warmup_frames:
-                parts.use_model_targets()
-            stats.update(trainer._update(cfg, parts, train_actor=False, should_stop=stopping.requested))
+            if n_grad:
+                if frames >= cfg.algo.model_warmup_frames:
+                    parts.use_model_targets()
+                stats.update(trainer._update(cfg, parts, train_actor=False, should_stop=stopping.requested))
             stats.update({"train/episode_return": float(out["return"][:K].mean()),
                           "search/mean_score": float(score[0]), "search/best_score": float(score.max()),
                           "search/median_score": float(score.median()), "search/sigma": float(std.mean()),

@@ -189,11 +189,7 @@ def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
         }
         _write_checkpoint(state, run_dir, keep=cfg.checkpoint.keep, previous_frames=saved["frames"])
         saved["frames"] = frames
-        last = parts.actor.state_dict()
-        chosen = best["actor"] if cfg.logger.select_best and best["actor"] is not None else last
-        _save_atomic({"actor": chosen, "config": {**actor_config(cfg, env), "frames": best["frames"] if chosen is not last
-                                                 else frames}}, run_dir / ACTOR_FILE)
-        _save_atomic({"actor": last, "config": {**actor_config(cfg, env), "frames": frames}}, run_dir / FINAL_ACTOR_FILE)
+        save_actor_files(cfg, env, run_dir, parts.actor, best, frames)
 
     def stop_here():
         """Writes the checkpoint (unless it is current) and raises TrainingStopped."""
@@ -202,13 +198,7 @@ def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
         raise stopping.TrainingStopped(stopping.requested(), frames, run_dir)
 
     def evaluate_and_select() -> Dict[str, float]:
-        metrics = evaluate_policy(eval_env, parts.actor, cfg.logger.eval_seed)
-        for k in ("return", "success", "collisions", "path_length", "steps"):
-            log(f"eval/{k}", metrics[k], step=frames)
-        score = metrics["return"] - SELECTION_COLLISION_PENALTY * metrics["collisions"]
-        if score > best["score"]:
-            best.update(score=score, frames=frames, actor={k: v.detach().clone() for k, v in parts.actor.state_dict().items()})
-        return metrics
+        return validate_and_select(cfg, eval_env, parts.actor, best, frames, log)
 
     if stopping.requested() is not None:  # stopped while starting: the run exists from frame 0 on
         stop_here()
@@ -280,6 +270,31 @@ def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
     if stopping.requested() is not None:  # a signal during the final evaluation: the run is complete
         raise stopping.TrainingStopped(stopping.requested(), frames, run_dir)
     return final
+
+
+def validate_and_select(cfg: TrainConfig, eval_env, actor, best: dict, frames: int, log) -> Dict[str, float]:
+    """Flies ``actor`` on the validation instances, logs ``eval/*`` at ``frames`` and keeps it in ``best`` if it scores best.
+
+    The score is return per UAV minus ``SELECTION_COLLISION_PENALTY`` per collision; ``best``
+    holds ``score``, ``frames`` and a copy of the actor's state.
+    """
+    metrics = evaluate_policy(eval_env, actor, cfg.logger.eval_seed)
+    for k in ("return", "success", "collisions", "path_length", "steps"):
+        log(f"eval/{k}", metrics[k], step=frames)
+    score = metrics["return"] - SELECTION_COLLISION_PENALTY * metrics["collisions"]
+    if score > best["score"]:
+        best.update(score=score, frames=frames, actor={k: v.detach().clone() for k, v in actor.state_dict().items()})
+    return metrics
+
+
+def save_actor_files(cfg: TrainConfig, env, run_dir: Path, actor, best: dict, frames: int) -> None:
+    """Writes ``actor.pt`` (the selected actor with ``logger.select_best``, else the last) and ``actor_final.pt``."""
+    last = actor.state_dict()
+    spec = actor_config(cfg, env)
+    chosen = best["actor"] if cfg.logger.select_best and best["actor"] is not None else last
+    _save_atomic({"actor": chosen, "config": {**spec, "frames": best["frames"] if chosen is not last else frames}},
+                 run_dir / ACTOR_FILE)
+    _save_atomic({"actor": last, "config": {**spec, "frames": frames}}, run_dir / FINAL_ACTOR_FILE)
 
 
 def _write_checkpoint(state: dict, run_dir: Path, keep: int, previous_frames: Optional[int]) -> None:

@@ -1,6 +1,7 @@
 # @package _global_
-# CEM-RL (torchrl_ctfde.training.actor_search): a linear residual actor around the tuned constant,
-# searched by the cross-entropy method, half of each population moved by the critic's gradient
+# A linear residual actor around the tuned constant searched by the cross-entropy method
+# (torchrl_ctfde.training.actor_search); search.gradient_fraction=0.5 moves half of each
+# population by the critic's gradient (CEM-RL)
 search:
   method: cem
 model:
