@@ -7,3 +7,6 @@ search:
 model:
   actor_head: residual
   actor_cells: []
+  # the center, when model.actor_center is not given: 8 tuning instances gave five different
+  # constants for seeds 0-4 (benchmarks/README); 32 is what the benchmarks' tuned constant uses
+  tune_instances: 32
