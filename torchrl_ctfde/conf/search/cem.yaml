@@ -7,6 +7,7 @@ search:
 model:
   actor_head: residual
   actor_cells: []
-  # the center, when model.actor_center is not given: 8 tuning instances gave five different
-  # constants for seeds 0-4 (benchmarks/README); 32 is what the benchmarks' tuned constant uses
+  # the center when model.actor_center is not given (the grid search of actor_init=tuned): with 8
+  # instances seeds 0-4 found five different constants, with 32 (about 30 s) seeds 0 and 4 still
+  # differ; give model.actor_center=[...] for a fixed one (the benchmarks: [0.825,3.0,3.0])
   tune_instances: 32
