@@ -239,7 +239,9 @@ def main(argv=None):
     fig.savefig(results / "learning_curves.png", dpi=110)
     plt.close(fig)
 
-    if "ctfde_mpc" in args.variants:
+    has_model = all("loss/world_model_observation" in read_scalars(out / "ctfde_mpc" / f"seed_{s}")
+                    for s in args.seeds) if "ctfde_mpc" in args.variants else False
+    if has_model:  # not with search=cem: the plain search trains no world model
         fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
         for ax, (key, label) in zip(axes, (("loss/world_model_observation", r"$L_\lambda$"),
                                            ("loss/world_model_reward", r"$L_\mu$"),
