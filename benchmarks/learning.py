@@ -108,10 +108,16 @@ def _tuned(path: Path, n_uavs: int, V: int, max_steps: int) -> TunedIFDSPolicy:
 
 
 def _band(curves):
-    """Mean and 95% band of several ``(steps, values)`` curves on their common steps."""
+    """Mean and 95% band of several ``(steps, values)`` curves on their common steps.
+
+    Curves logged at different steps (a search's generations fly different numbers of env
+    steps) are interpolated onto 50 points of the span they share.
+    """
     steps = curves[0][0]
     for c in curves[1:]:
         steps = np.intersect1d(steps, c[0])
+    if steps.size < 2 and len(curves) > 1:
+        steps = np.linspace(max(c[0].min() for c in curves), min(c[0].max() for c in curves), 50)
     vals = np.stack([np.interp(steps, c[0], c[1]) for c in curves])
     half = np.array([ci95(col)["ci95"] for col in vals.T]) if len(curves) > 1 else np.zeros(len(steps))
     return steps, vals.mean(0), np.nan_to_num(half)
