@@ -215,7 +215,7 @@ def train_search(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]
             return
         pick = flying & (torch.rand(flying.shape, device=flying.device) < sc.store_fraction)
         if bool(pick.any()):
-            parts.buffer.extend(td[pick].exclude(*[k for k in td.keys() if k == "collector"]))
+            parts.buffer.extend(td[pick])
 
     bar = None
     if cfg.logger.progress and generation < sc.generations:
