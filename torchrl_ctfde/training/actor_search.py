@@ -43,17 +43,11 @@ from torchrl.record.loggers.csv import CSVLogger
 from torchrl_ctfde import stopping
 from torchrl_ctfde.config import TrainConfig
 from torchrl_ctfde.evaluation import episode_summary, reset_instances
-from torchrl_ctfde.planners import FixedIFDSPolicy
 from torchrl_ctfde.planners.tuned_ifds import COLLISION_PENALTY
 from torchrl_ctfde.training import trainer
 from torchrl_ctfde.training.builders import build_components, build_env
-from torchrl_ctfde.training.plots import plot_run
 
 __all__ = ["PopulationActor", "cem_refit", "train_search"]
-
-
-def _layout(module: torch.nn.Module):
-    return [(name, p.shape, p.numel()) for name, p in module.named_parameters()]
 
 
 class PopulationActor(TensorDictModuleBase):
@@ -83,20 +77,21 @@ class PopulationActor(TensorDictModuleBase):
 
     def __init__(self, actor, flat: torch.Tensor):
         super().__init__()
-        self.actor, self.flat = actor, flat
+        self.actor, self.population = actor, flat.shape[0]
         self.in_keys, self.out_keys = list(actor.in_keys), list(actor.out_keys)
+        # the population's parameters as [P, *shape] views of flat, split once
+        self.params, offset = {}, 0
+        for name, p in actor[0].module.named_parameters():
+            self.params[name] = flat[:, offset: offset + p.numel()].reshape(self.population, *p.shape)
+            offset += p.numel()
+        self._net = vmap(lambda p, x: functional_call(actor[0].module, p, (x,)))
 
     def forward(self, td):
         net, head = self.actor[0], self.actor[1]
-        P = self.flat.shape[0]
         z = td.get(net.in_keys[0])
         batch = z.shape[:-2]
-        z = z.reshape(P, -1, *z.shape[-2:])
-        params, offset = {}, 0
-        for name, shape, n in _layout(net.module):
-            params[name] = self.flat[:, offset: offset + n].reshape(P, *shape)
-            offset += n
-        pre = vmap(lambda p, x: functional_call(net.module, p, (x,)))(params, z)
+        z = z.reshape(self.population, -1, *z.shape[-2:])
+        pre = self._net(self.params, z)
         td.set(net.out_keys[0], pre.reshape(*batch, *pre.shape[-2:]))
         return head(td)
 
@@ -188,10 +183,7 @@ def train_search(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]
         torch.set_rng_state(state["rng"]["torch"])
         trainer._truncate_scalars(run_dir, frames)
     else:
-        OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
-        baseline = trainer.evaluate_policy(eval_env, FixedIFDSPolicy(), cfg.logger.eval_seed)
-        for k in ("return", "success", "collisions"):
-            log(f"eval/fixed_ifds_{k}", baseline[k], step=0)
+        trainer.start_run_files(cfg, run_dir, eval_env, log)
     _set_flat(params, mu)
     t_start = time.perf_counter()
 
@@ -217,13 +209,13 @@ def train_search(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]
         if bool(pick.any()):
             parts.buffer.extend(td[pick])
 
+    n_grad = int(round(sc.gradient_fraction * (P - 1)))
+    name = "CEM-RL" if n_grad else "CEM"
     bar = None
     if cfg.logger.progress and generation < sc.generations:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=sc.generations, initial=generation, desc=f"{cfg.algo.name} CEM-RL seed {seed}",
-                   unit="gen")
-    n_grad = int(round(sc.gradient_fraction * (P - 1)))
+        bar = tqdm(total=sc.generations, initial=generation, desc=f"{cfg.algo.name} {name} seed {seed}", unit="gen")
     try:
         while generation < sc.generations and stopping.requested() is None:
             cand = mu + std * torch.randn(P, mu.numel())
@@ -275,9 +267,5 @@ def train_search(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]
         if best["actor"] is None:
             evaluate_and_select()
         checkpoint(complete=True)
-    final = trainer._evaluate_file(run_dir / trainer.ACTOR_FILE, eval_env, seed=cfg.logger.eval_seed)
-    final["selected_frames"] = float(best["frames"] if cfg.logger.select_best else frames)
-    if cfg.logger.plots:
-        plot_run(run_dir, title=f"{cfg.algo.name} (CEM-RL), seed {seed}")
-    final.update(frames=frames, iterations=generation, wall_time=wall_before + time.perf_counter() - t_start)
-    return final
+    return trainer.finish_run(cfg, run_dir, eval_env, best, frames, generation,
+                              wall_before + time.perf_counter() - t_start, title=f"{cfg.algo.name} ({name}), seed {seed}")

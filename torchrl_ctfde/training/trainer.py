@@ -161,10 +161,7 @@ def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
         _set_rng_state(state["rng"], env)
         _truncate_scalars(run_dir, frames)
     else:
-        OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
-        baseline = evaluate_policy(eval_env, FixedIFDSPolicy(), cfg.logger.eval_seed)
-        for k in ("return", "success", "collisions"):
-            log(f"eval/fixed_ifds_{k}", baseline[k], step=0)
+        start_run_files(cfg, run_dir, eval_env, log)
         if cfg.model.actor_init == "tuned":
             tuned = tune_start(cfg, seed)
             start_actor_at(parts.actor, tuned.action.tolist())
@@ -262,13 +259,29 @@ def _train(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]:
         if iteration % cfg.logger.eval_every or best["actor"] is None:  # else the loop has just evaluated it
             evaluate_and_select()
         checkpoint(complete=True)
+    final = finish_run(cfg, run_dir, eval_env, best, frames, iteration, wall_before + time.perf_counter() - t_start,
+                       title=f"{cfg.algo.name}, seed {seed}")
+    if stopping.requested() is not None:  # a signal during the final evaluation: the run is complete
+        raise stopping.TrainingStopped(stopping.requested(), frames, run_dir)
+    return final
+
+
+def start_run_files(cfg: TrainConfig, run_dir: Path, eval_env, log) -> None:
+    """A new run's ``config.yaml`` and the fixed IFDS's validation metrics at step 0 (``eval/fixed_ifds_*``)."""
+    OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
+    baseline = evaluate_policy(eval_env, FixedIFDSPolicy(), cfg.logger.eval_seed)
+    for k in ("return", "success", "collisions"):
+        log(f"eval/fixed_ifds_{k}", baseline[k], step=0)
+
+
+def finish_run(cfg: TrainConfig, run_dir: Path, eval_env, best: dict, frames: int, iterations: int, wall: float,
+               title: str) -> Dict[str, float]:
+    """The validation metrics of the saved ``actor.pt`` (rebuilt from its file), the run's plots and its counters."""
     final = _evaluate_file(run_dir / ACTOR_FILE, eval_env, seed=cfg.logger.eval_seed)
     final["selected_frames"] = float(best["frames"] if cfg.logger.select_best else frames)
     if cfg.logger.plots:
-        plot_run(run_dir, title=f"{cfg.algo.name}, seed {seed}")
-    final.update(frames=frames, iterations=iteration, wall_time=wall_before + time.perf_counter() - t_start)
-    if stopping.requested() is not None:  # a signal during the final evaluation: the run is complete
-        raise stopping.TrainingStopped(stopping.requested(), frames, run_dir)
+        plot_run(run_dir, title=title)
+    final.update(frames=frames, iterations=iterations, wall_time=wall)
     return final
 
 
