@@ -2,6 +2,7 @@
 
     python benchmarks/main_job.py                       # runs examples/ctfde_mpc.py (defaults), then evaluates
     python benchmarks/main_job.py --run outputs/<date>/<time>   # evaluate a finished run only
+    python benchmarks/main_job.py search.generations=20         # hydra overrides go to the main job
 
 Flies the run's ``seed_0/actor.pt`` (the best-validation actor) and ``actor_final.pt`` on
 ``--instances`` held-out instances (seeds ``--eval-seed`` on) beside the tuned constant
@@ -19,10 +20,12 @@ from pathlib import Path
 
 import torch
 
-from learning import RESULTS, ROOT, _fly, _tuned, ci95
+from learning import RESULTS, _fly, _tuned, ci95
 from provenance import source_commit
 from torchrl_ctfde.envs import UAVPathfindingEnv
 from torchrl_ctfde.evaluation import InstanceSpec, load_actor_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def main(argv=None) -> int:
@@ -32,7 +35,10 @@ def main(argv=None) -> int:
     p.add_argument("--eval-seed", type=int, default=10_000)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=RESULTS / "main_job.json")
+    p.add_argument("overrides", nargs="*", help="hydra overrides of the main job (not with --run)")
     args = p.parse_args(argv)
+    if args.run is not None and args.overrides:
+        p.error("overrides shape a new main job: leave them out with --run")
     if args.instances < 1:
         p.error("--instances must be >= 1")
     torch.set_num_threads(args.threads)
@@ -41,7 +47,7 @@ def main(argv=None) -> int:
         args.run = Path("/tmp") / f"torchrl_ctfde_main_job_{int(time.time())}"
         t0 = time.perf_counter()
         subprocess.run([sys.executable, str(ROOT / "examples" / "ctfde_mpc.py"), f"hydra.run.dir={args.run}",
-                        "logger.progress=false"], check=True, cwd=ROOT)
+                        "logger.progress=false", *args.overrides], check=True, cwd=ROOT)
         wall = time.perf_counter() - t0
     run = args.run / "seed_0"
     state = torch.load(run / "checkpoint.pt", weights_only=False)
@@ -51,7 +57,7 @@ def main(argv=None) -> int:
         k: v for k, v in spec.env_kwargs().items() if k not in ("num_envs", "seed")}, seed=0)
     tuned = _tuned(RESULTS / "tuned_ifds" / f"u6_v15_obstacle_t{spec.max_steps}.json", 6, 15, spec.max_steps)
     base = _fly(ref_env, tuned, seeds)["return"]
-    out = {"commit": source_commit(), "run": str(args.run), "main_job_wall_s": wall,
+    out = {"commit": source_commit(), "run": str(args.run), "overrides": args.overrides, "main_job_wall_s": wall,
            "train_wall_s": float(state["wall_time"]), "frames": int(state["frames"]),
            "tuned": {"action": tuned.action.tolist(), "return": ci95(base)}}
     for name in ("actor.pt", "actor_final.pt"):

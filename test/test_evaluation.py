@@ -215,3 +215,14 @@ def test_evaluate_instance_raise_errors_reraises():
     assert "boom" in evaluate_instance(broken, spec)["error"]
     with pytest.raises(RuntimeError, match="boom"):
         evaluate_instance(broken, spec, raise_errors=True)
+
+
+def test_every_benchmark_script_imports():
+    """A benchmark that cannot import fails here, not at the next person's run (main_job.py once did)."""
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    names = sorted(p.stem for p in bench.glob("*.py"))
+    assert "main_job" in names and len(names) >= 10
+    code = ("import importlib, sys; sys.path.insert(0, sys.argv[1]); "
+            "[importlib.import_module(n) for n in sys.argv[2:]]")
+    proc = subprocess.run([sys.executable, "-c", code, str(bench), *names], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
