@@ -71,6 +71,7 @@ def test_policy_spec_refuses_a_bad_residual(kwargs, message):
     ("search.gradient_fraction=1.5", "search.gradient_fraction"),
     ("search.store_fraction=0", "search.store_fraction"),
     ("search.sigma_init=0", "search.sigma_init"),
+    ("search.collision_penalty=-1", "search.collision_penalty"),
     ("model.actor_center=[1.0,1.0,1.0]", "model.actor_center"),  # without the residual head
     ("model.actor_residual_scale=-1", "model.actor_residual_scale"),
 ])
@@ -192,3 +193,11 @@ def test_plain_cem_trains_no_critic_and_stores_nothing(tmp_path):
     assert final["iterations"] == 3 and state["components"]["buffer"]["filled"] is None  # an empty buffer
     assert not (tmp_path / "run" / "scalars" / "loss").exists()
     assert len(_steps(tmp_path / "run/scalars/search/mean_score.csv")) == 3
+
+
+def test_search_scores_collisions_as_the_tuned_grid_and_the_validation_do_by_default():
+    from torchrl_ctfde.config import SearchConfig
+    from torchrl_ctfde.planners.tuned_ifds import COLLISION_PENALTY
+    from torchrl_ctfde.training.trainer import SELECTION_COLLISION_PENALTY
+
+    assert SearchConfig().collision_penalty == COLLISION_PENALTY == SELECTION_COLLISION_PENALTY == 2.0

@@ -314,7 +314,8 @@ class SearchConfig:
     ``gradient_steps`` Adam steps (``gradient_lr``) of the variant's actor loss (the critic's action gradient; from
     generation ``gradient_after`` on), flies all of them on ``instances`` fresh seeded
     training-side instances each (one batched env; seeds ``seed_base + 100000 seed`` on), and
-    refits the Gaussian to the ``elite`` best (return per UAV minus 2 per collision). The critic
+    refits the Gaussian to the ``elite`` best (return per UAV minus ``collision_penalty`` per
+    collision, 2 by default as in the tuned constant's grid search and the validation). The critic
     (and world model) train on ``store_fraction`` of the flown transitions,
     ``optim.updates_per_iteration`` updates per generation with ``mu`` as the target policy.
     Validation (every ``logger.eval_every`` generations) selects the saved ``mu``.
@@ -335,6 +336,7 @@ class SearchConfig:
     gradient_after: int = 2
     store_fraction: float = 0.005
     seed_base: int = 200_000
+    collision_penalty: float = 2.0
 
     def __post_init__(self):
         require(self.method in (None, "cem"), "search.method", "null (the gradient) or 'cem'", self.method)
@@ -348,6 +350,7 @@ class SearchConfig:
         check_number("search.sigma_min", self.sigma_min, 0)
         check_number("search.gradient_fraction", self.gradient_fraction, 0, 1)
         check_number("search.store_fraction", self.store_fraction, 0, 1, low_open=True)
+        check_number("search.collision_penalty", self.collision_penalty, 0)
 
 
 @dataclass

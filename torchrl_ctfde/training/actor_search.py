@@ -11,7 +11,8 @@ Combining evolutionary and gradient-based methods for policy search"); with the 
    ``gradient_steps`` Adam steps of the variant's actor loss (``-Q^i(z, pi(z^i))``, MADDPG's
    action gradient, on replayed states);
 3. every actor flies ``instances`` fresh seeded training-side instances, all of them in one
-   batched env (:class:`PopulationActor`), scored by return per UAV minus 2 per collision;
+   batched env (:class:`PopulationActor`), scored by return per UAV minus
+   ``search.collision_penalty`` (2) per collision;
 4. the Gaussian is refitted to the ``elite`` best, its std floored at ``sigma_min``;
 5. a share ``store_fraction`` of the flown transitions goes to the replay buffer, and the critic
    (and, for CTFDE-MPC, the world model with its multi-step targets) take
@@ -43,7 +44,6 @@ from torchrl.record.loggers.csv import CSVLogger
 from torchrl_ctfde import stopping
 from torchrl_ctfde.config import TrainConfig
 from torchrl_ctfde.evaluation import episode_summary, reset_instances
-from torchrl_ctfde.planners.tuned_ifds import COLLISION_PENALTY
 from torchrl_ctfde.training import trainer
 from torchrl_ctfde.training.builders import build_components, build_env
 
@@ -233,7 +233,7 @@ def train_search(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]
                 out = episode_summary(env, PopulationActor(parts.actor, cand), tensordict=reset_instances(env, seeds),
                                       on_step=keep)
             frames += flown
-            score = (out["return"] - COLLISION_PENALTY * out["collisions"]).reshape(P, K).mean(1)
+            score = (out["return"] - sc.collision_penalty * out["collisions"]).reshape(P, K).mean(1)
             mu, std, order = cem_refit(cand, score, sc.elite, sc.sigma_min)
             if n_grad:
                 stats["search/gradient_in_elite"] = float(((order[: sc.elite] >= 1) & (order[: sc.elite] <= n_grad))
