@@ -82,7 +82,7 @@ def test_rollout_example_bad_override_fails_naming_it(tmp_path, override, messag
 
 # ----------------------------------------------------------------------------- committed tables reproduce
 _RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
-_REPLAYED = ("IFDS (fixed)", "IFDS (tuned)", "ORCA-3D", "CTFDE-MPC", "Dec-DDPG")
+_REPLAYED = ("IFDS (fixed)", "IFDS (tuned)", "ORCA-3D", "CTFDE-MPC", "CTFDE-MPC (CEM)", "Dec-DDPG")
 
 
 @pytest.mark.parametrize("table", ["table1", "table2"])
