@@ -1,8 +1,8 @@
 """The README's main job against the tuned constant: wall time and held-out return of its actor.
 
-    python benchmarks/main_job.py                       # runs examples/ctfde_mpc.py (defaults), then evaluates
+    python benchmarks/main_job.py                       # runs the README's main job, then evaluates
     python benchmarks/main_job.py --run outputs/<date>/<time>   # evaluate a finished run only
-    python benchmarks/main_job.py search.generations=20         # hydra overrides go to the main job
+    python benchmarks/main_job.py search.generations=20         # hydra overrides instead of the README's
 
 Flies the run's ``seed_0/actor.pt`` (the best-validation actor) and ``actor_final.pt`` on
 ``--instances`` held-out instances (seeds ``--eval-seed`` on) beside the tuned constant
@@ -26,6 +26,8 @@ from torchrl_ctfde.envs import UAVPathfindingEnv
 from torchrl_ctfde.evaluation import InstanceSpec, load_actor_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the hydra overrides of the README's main job (``python examples/ctfde_mpc.py <these>``; a test keeps them equal)
+MAIN_JOB = ("search=cem", "search.generations=30", "logger.eval_instances=100")
 
 
 def main(argv=None) -> int:
@@ -35,10 +37,11 @@ def main(argv=None) -> int:
     p.add_argument("--eval-seed", type=int, default=10_000)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=RESULTS / "main_job.json")
-    p.add_argument("overrides", nargs="*", help="hydra overrides of the main job (not with --run)")
+    p.add_argument("overrides", nargs="*", help="hydra overrides of the job to run instead of the README's (not with --run)")
     args = p.parse_args(argv)
     if args.run is not None and args.overrides:
         p.error("overrides shape a new main job: leave them out with --run")
+    args.overrides = list(args.overrides or MAIN_JOB) if args.run is None else []
     if args.instances < 1:
         p.error("--instances must be >= 1")
     torch.set_num_threads(args.threads)

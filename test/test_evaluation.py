@@ -226,3 +226,15 @@ def test_every_benchmark_script_imports():
             "[importlib.import_module(n) for n in sys.argv[2:]]")
     proc = subprocess.run([sys.executable, "-c", code, str(bench), *names], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_readme_main_job_is_the_one_main_job_py_measures():
+    """The README's first command and ``benchmarks/main_job.py`` run the same job."""
+    root = Path(__file__).resolve().parents[1]
+    first = (root / "README.md").read_text().split("```bash\n", 1)[1].split("```", 1)[0]
+    assert "python examples/ctfde_mpc.py" in first, first
+    readme = first.split("python examples/ctfde_mpc.py", 1)[1].split()
+    sys.path.insert(0, str(root / "benchmarks"))
+    import main_job
+
+    assert tuple(readme) == main_job.MAIN_JOB

@@ -7,7 +7,9 @@ search:
 model:
   actor_head: residual
   actor_cells: []
-  # the center when model.actor_center is not given (the grid search of actor_init=tuned): with 8
-  # instances seeds 0-4 found five different constants, with 32 (about 30 s) seeds 0 and 4 still
-  # differ; give model.actor_center=[...] for a fixed one (the benchmarks: [0.825,3.0,3.0])
-  tune_instances: 32
+  # the center when model.actor_center is not given (the grid search of actor_init=tuned): the top
+  # of the grid is flat (its best 8 constants within 1 per UAV on 32 instances), so few instances
+  # pick different constants (8: five in seeds 0-4; 32: seed 0 finds (1.55, 2.275, 0.1), around
+  # which the search ends below the benchmarks' constant); 128 (about 2 min) find the benchmarks'
+  # (0.825, 3, 3) in seed 0. model.actor_center=[...] fixes it (the benchmarks: [0.825,3.0,3.0])
+  tune_instances: 128
