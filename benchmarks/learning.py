@@ -21,7 +21,8 @@ Per variant: success, return per UAV and collisions (mean and 95% interval over 
 the paired difference of return per UAV against the tuned constant, instance by instance, with its
 95% interval, and the share of the tuned-to-lookahead gap closed; the spread of the actions on
 held-out states (std of each component over the box width, share of actions within 0.01 of a
-bound). Claims: env steps at which CTFDE-MPC first reaches CTFDE's final mean evaluation return
+bound); the same return figures for the run's last actor (``actor_final.pt``, under ``final``).
+Claims: env steps at which CTFDE-MPC first reaches CTFDE's final mean evaluation return
 (the paper: at most half), and the mean prediction step N over the first and last tenth of
 CTFDE-MPC's training. Writes ``results/learning.json``, ``results/learning_curves.png`` and
 ``results/fig6.png`` (L_lambda, L_mu and mean N per evaluation interval, as the paper's Fig. 6).
@@ -189,14 +190,26 @@ def main(argv=None):
                 "action_std": got["action_std"], "near_bound": got["near_bound"], "action_mean": got["action_mean"],
                 **runs[(variant, seed)],
             }
+            # the run's last actor beside the selected one: validation picks the best of many
+            # near-equal noisy scores, so the selected actor can be the luckier, not the better
+            last = load_actor_checkpoint(run / "actor_final.pt", name=variant)
+            got_last = _fly(last.make_env(spec, num_envs=len(seeds)), last.policy, seeds)
+            diff_last = got_last["return"] - base
+            row["final"] = {**{k: float(got_last[k].mean()) for k in ("return", "success", "collisions")},
+                            "paired_vs_tuned": ci95(diff_last),
+                            "relative_vs_tuned": float(diff_last.mean() / abs(base.mean()))}
             rows.append(row)
             print(f"{variant} seed {seed}: return {row['return']:.2f} (tuned {base.mean():.2f}, paired "
                   f"{row['paired_vs_tuned']['mean']:+.2f} ± {row['paired_vs_tuned']['ci95']:.2f}), success "
                   f"{row['success']:.2f}, Co {row['collisions']:.2f}, action std {np.round(row['action_std'], 3)}, "
-                  f"near bound {row['near_bound']:.2f}", flush=True)
+                  f"near bound {row['near_bound']:.2f}; actor_final.pt paired "
+                  f"{row['final']['paired_vs_tuned']['mean']:+.2f} ± {row['final']['paired_vs_tuned']['ci95']:.2f}, "
+                  f"Co {row['final']['collisions']:.2f}", flush=True)
         per_seed[variant] = rows
         summary[variant] = {k: ci95([r[k] for r in rows]) for k in
                             ("return", "success", "collisions", "relative_vs_tuned", "gap_closed", "wall_time")}
+        summary[variant]["final"] = {k: ci95([r["final"][k] for r in rows])
+                                     for k in ("return", "success", "collisions", "relative_vs_tuned")}
 
     claims = {}
     if "ctfde" in args.variants and "ctfde_mpc" in args.variants:
