@@ -29,7 +29,7 @@ from torchrl_ctfde.evaluation import PAPER_TABLE2, SUMMARY_FIELDS, markdown_tabl
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_common_args(p, instances=1, learned=["Dec-DDPG", "CTFDE", "CTFDE-MPC"])
+    add_common_args(p, instances=1, learned=["Dec-DDPG", "CTFDE", "CTFDE-MPC", "CTFDE-MPC (CEM)"])
     p.add_argument("--sizes", type=int, nargs="+", default=[8, 10, 12, 24, 48], help="numbers of UAVs")
     p.add_argument("--name", default="table2",
                    help="file stem under --out (e.g. table2_large for a separate run of the big swarms)")
