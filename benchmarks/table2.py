@@ -22,14 +22,15 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from provenance import source_commit  # noqa: E402
-from table1 import add_common_args, check_args, run_cells  # noqa: E402
+from table1 import LEARNED, add_common_args, check_args, run_cells  # noqa: E402
 
 from torchrl_ctfde.evaluation import PAPER_TABLE2, SUMMARY_FIELDS, markdown_table, write_csv  # noqa: E402
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_common_args(p, instances=1, learned=["Dec-DDPG", "CTFDE", "CTFDE-MPC", "CTFDE-MPC (CEM)"])
+    # Table I's learned rows but CTPDE, which the paper's Table II leaves out
+    add_common_args(p, instances=1, learned=[m for m in LEARNED if m != "CTPDE"])
     p.add_argument("--sizes", type=int, nargs="+", default=[8, 10, 12, 24, 48], help="numbers of UAVs")
     p.add_argument("--name", default="table2",
                    help="file stem under --out (e.g. table2_large for a separate run of the big swarms)")
