@@ -21,7 +21,8 @@ from pathlib import Path
 import torch
 
 from provenance import source_commit
-from torchrl_ctfde.evaluation import InstanceSpec, evaluate_instance, load_actor_checkpoint, plot_trajectories_3d, read_csv
+from table1 import build_method
+from torchrl_ctfde.evaluation import InstanceSpec, evaluate_instance, plot_trajectories_3d, read_csv
 from torchrl_ctfde.planners import ACOPlanner, FixedIFDSPolicy, ORCAPlanner, RRTStarPlanner
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -29,13 +30,13 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def fig3(args) -> list[Path]:
     spec = InstanceSpec(n_uavs=6, change_interval=args.interval, seed=args.seed, max_steps=args.max_steps)
-    ckpt = args.checkpoint_dir / "ctfde.pt"
-    first = ("CTFDE", load_actor_checkpoint(ckpt, name="CTFDE")) if ckpt.is_file() else ("IFDS (fixed)", FixedIFDSPolicy())
+    ctfde = build_method("CTFDE", args)  # the tables' checkpoint of that row, or None
+    first = ("CTFDE", ctfde) if ctfde is not None else ("IFDS (fixed)", FixedIFDSPolicy())
     methods = [first, ("RRT*", RRTStarPlanner(seed=args.seed)), ("ACO", ACOPlanner(seed=args.seed)),
                ("ORCA-3D", ORCAPlanner())]
-    searched = args.checkpoint_dir / "ctfde_mpc_cem.pt"
-    if searched.is_file():
-        methods.append(("CTFDE-MPC (CEM)", load_actor_checkpoint(searched, name="CTFDE-MPC (CEM)")))
+    searched = build_method("CTFDE-MPC (CEM)", args)
+    if searched is not None:
+        methods.append(("CTFDE-MPC (CEM)", searched))
     out = []
     for name, method in methods:
         row, rollout = evaluate_instance(method, spec, name=name, return_rollout=True)
