@@ -83,6 +83,25 @@ def test_exported_actions_equal_checkpoint(policy_file, tmp_path):
     assert torch.equal(again.actor(obs), policy.actor(obs))
 
 
+def test_residual_actor_exports_with_its_head(tmp_path):
+    """A residual actor (``action_center``, what ``search=cem`` trains) exports and acts as its checkpoint."""
+    torch.manual_seed(0)
+    center = [0.825, 3.0, 3.0]
+    actor = make_actor(OBS_MF, num_cells=[], action_center=center)
+    with torch.no_grad():
+        actor[0].module[-1].weight.normal_(0.0, 1.0)
+    ckpt = make_checkpoint(actor, observation_dim=OBS_MF, num_cells=[], mean_field=MEAN_FIELD, scenario={},
+                           action_center=center)
+    rebuilt, config = build_actor(ckpt)
+    assert config["action_center"] == center
+    policy = load_exported_policy(export_policy(ckpt, tmp_path / "residual.pt2"))
+    obs = torch.randn(64, OBS_MF, generator=torch.Generator().manual_seed(2))
+    expected = actor(TensorDict({("agents", "observation"): obs}, batch_size=[64]))["agents", "action"]
+    torch.testing.assert_close(policy.actor(obs), expected, rtol=0, atol=0)
+    assert float((expected[:, 0] - 0.825).abs().max()) > 0.1  # the residual moves the action off its center
+    assert float(expected.max()) <= 3.0 and float((expected[:, 1:] == 3.0).float().mean()) > 0.2  # clamped to the box
+
+
 def test_exported_file_loads_with_torch_alone(policy_file):
     _, path = policy_file
     code = (

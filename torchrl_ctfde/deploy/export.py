@@ -116,9 +116,11 @@ class _ActorOnTensors(nn.Module):
 
 
 def build_actor(checkpoint) -> tuple[nn.Module, dict]:
-    """The checkpoint's actor (a ``TensorDictSequential``) with its weights loaded, and its config."""
-    from torchrl_ctfde.modules.actor_critic import make_actor
+    """The checkpoint's actor (a ``TensorDictSequential``) with its weights loaded, and its config.
 
+    The actor is :meth:`PolicySpec.make_actor <torchrl_ctfde.policy_spec.PolicySpec.make_actor>` of
+    the checkpoint's config, so a residual actor (``action_center``) gets its residual head.
+    """
     if isinstance(checkpoint, (str, os.PathLike)):
         checkpoint = torch.load(checkpoint, map_location="cpu", weights_only=True)
     if not isinstance(checkpoint, Mapping):
@@ -127,13 +129,13 @@ def build_actor(checkpoint) -> tuple[nn.Module, dict]:
         if key not in checkpoint:
             raise ValueError(f"checkpoint is missing {key!r} (has {sorted(checkpoint)}).")
     config = policy_config(checkpoint["config"])
-    actor = make_actor(config["observation_dim"], num_cells=config["num_cells"])
+    actor = PolicySpec.from_config(config).make_actor()
     try:
         actor.load_state_dict(checkpoint["actor"], strict=True)
     except RuntimeError as err:
         raise ValueError(
             f"checkpoint['actor'] does not fit make_actor({config['observation_dim']}, "
-            f"num_cells={config['num_cells']}): {err}"
+            f"num_cells={config['num_cells']}, action_center={config.get('action_center')}): {err}"
         ) from err
     return actor.eval(), config
 
