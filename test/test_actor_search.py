@@ -1,5 +1,6 @@
 """Tests of the residual actor head and of CEM-RL (``search=cem``, torchrl_ctfde.training.actor_search)."""
 import csv
+import math
 import signal
 import subprocess
 import sys
@@ -15,7 +16,13 @@ from torchrl_ctfde.modules import make_actor
 from torchrl_ctfde.modules.actor_critic import ResidualHead, start_actor_at
 from torchrl_ctfde.policy_spec import PolicySpec
 from torchrl_ctfde.training import CHECKPOINT, build_components, build_env, load_train_config, train
-from torchrl_ctfde.training.actor_search import PopulationActor, _gradient_steps, cem_refit
+from torchrl_ctfde.training.actor_search import (
+    PopulationActor,
+    _gradient_steps,
+    cem_refit,
+    recombination_weights,
+    sample_population,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 TUNED = (0.825, 3.0, 3.0)
@@ -72,6 +79,7 @@ def test_policy_spec_refuses_a_bad_residual(kwargs, message):
     ("search.store_fraction=0", "search.store_fraction"),
     ("search.sigma_init=0", "search.sigma_init"),
     ("search.collision_penalty=-1", "search.collision_penalty"),
+    ("search.weights=rank", "search.weights"),
     ("model.actor_center=[1.0,1.0,1.0]", "model.actor_center"),  # without the residual head
     ("model.actor_residual_scale=-1", "model.actor_residual_scale"),
 ])
@@ -90,6 +98,39 @@ def test_cem_refit_against_brute_force():
     torch.testing.assert_close(std, cand[best].std(0).clamp(min=0.02))
     _, std1, _ = cem_refit(cand, score, 1, 0.3)
     assert (std1 == 0.3).all()
+
+
+def test_log_weighted_refit_against_brute_force():
+    torch.manual_seed(1)
+    cand, score = torch.randn(16, 5), torch.randn(16)
+    mu, std, order = cem_refit(cand, score, 8, 0.02, weights="log")
+    best = sorted(range(16), key=lambda i: -float(score[i]))[:8]
+    raw = [math.log(8.5) - math.log(i + 1) for i in range(8)]  # CMA-ES's weights, by hand
+    w = [x / sum(raw) for x in raw]
+    ref_mu = sum(wi * cand[b] for wi, b in zip(w, best))
+    ref_var = sum(wi * (cand[b] - ref_mu) ** 2 for wi, b in zip(w, best)) / (1 - sum(wi ** 2 for wi in w))
+    torch.testing.assert_close(recombination_weights(8, "log"), torch.tensor(w))
+    torch.testing.assert_close(mu, ref_mu)
+    torch.testing.assert_close(std, ref_var.sqrt().clamp(min=0.02))
+    # equal weights through the weighted formula are the plain method's mean and sample std
+    eq = recombination_weights(4, "equal").unsqueeze(-1)
+    top = cand[order[:4]]
+    torch.testing.assert_close(((eq * (top - top.mean(0)) ** 2).sum(0) / (1 - (eq ** 2).sum())).sqrt(), top.std(0))
+    with pytest.raises(ValueError, match="kind must be 'equal' or 'log'"):
+        recombination_weights(4, "rank")
+
+
+def test_mirrored_population_pairs_its_noise_and_keeps_the_mean_first():
+    torch.manual_seed(2)
+    mu, std = torch.randn(6), torch.rand(6) + 0.1
+    for population in (2, 5, 16):
+        cand = sample_population(mu, std, population, mirrored=True)
+        pairs = (population - 1) // 2
+        assert cand.shape == (population, 6) and torch.equal(cand[0], mu)
+        torch.testing.assert_close(cand[1:1 + pairs] - mu, -(cand[1 + pairs:1 + 2 * pairs] - mu))
+        assert len({tuple(c.tolist()) for c in cand}) == population  # all distinct
+    plain = sample_population(mu, std, 16)
+    assert torch.equal(plain[0], mu) and not torch.allclose(plain[1:8] - mu, -(plain[8:15] - mu))
 
 
 def test_population_actor_matches_each_candidate_flown_alone():

@@ -96,7 +96,8 @@ def test_residual_actor_exports_with_its_head(tmp_path):
     assert config["action_center"] == center
     policy = load_exported_policy(export_policy(ckpt, tmp_path / "residual.pt2"))
     obs = torch.randn(64, OBS_MF, generator=torch.Generator().manual_seed(2))
-    expected = actor(TensorDict({("agents", "observation"): obs}, batch_size=[64]))["agents", "action"]
+    with torch.no_grad():
+        expected = actor(TensorDict({("agents", "observation"): obs}, batch_size=[64]))["agents", "action"]
     torch.testing.assert_close(policy.actor(obs), expected, rtol=0, atol=0)
     assert float((expected[:, 0] - 0.825).abs().max()) > 0.1  # the residual moves the action off its center
     assert float(expected.max()) <= 3.0 and float((expected[:, 1:] == 3.0).float().mean()) > 0.2  # clamped to the box

@@ -174,6 +174,9 @@ class ModelConfig:
     ``clamp(a0 + actor_residual_scale tanh(h(z)))`` around ``a0 = actor_center``, or, with
     ``actor_center: null``, around the tuned constant found as for ``actor_init="tuned"``; it
     starts at ``a0`` exactly (bounds included). ``actor_cells: []`` makes ``h`` linear.
+    ``shield_radius`` (residual actors of the plain ``search=cem`` only; ``0``: off): a UAV whose
+    nearest other UAV is closer than this flies ``a0`` itself
+    (:class:`~torchrl_ctfde.modules.shield.ProximityShield`).
     """
 
     actor_cells: List[int] = field(default_factory=lambda: [256, 256])
@@ -186,6 +189,7 @@ class ModelConfig:
     actor_head: str = "box"
     actor_center: Optional[List[float]] = None
     actor_residual_scale: float = 0.75
+    shield_radius: float = 0.0
 
     def __post_init__(self):
         v = list(self.actor_cells)
@@ -206,6 +210,10 @@ class ModelConfig:
             require(len(c) == 3 and all(ACTION_LOW <= x <= ACTION_HIGH for x in c), "model.actor_center",
                     f"three values in [{ACTION_LOW}, {ACTION_HIGH}] or null", c)
         check_number("model.actor_residual_scale", self.actor_residual_scale, 0, low_open=True)
+        check_number("model.shield_radius", self.shield_radius, 0)
+        require(not self.shield_radius or self.actor_head == "residual", "model.shield_radius",
+                "0 unless model.actor_head=residual (the shield falls back to the residual's center)",
+                self.shield_radius)
         check_int("model.tune_instances", self.tune_instances)
         check_int("model.tune_points", self.tune_points, 2)
 
@@ -315,7 +323,9 @@ class SearchConfig:
     generation ``gradient_after`` on), flies all of them on ``instances`` fresh seeded
     training-side instances each (one batched env; seeds ``seed_base + 100000 seed`` on), and
     refits the Gaussian to the ``elite`` best (return per UAV minus ``collision_penalty`` per
-    collision, 2 by default as in the tuned constant's grid search and the validation). The critic
+    collision, 2 by default as in the tuned constant's grid search and the validation), with
+    ``weights`` ``"equal"`` (the cross-entropy method) or ``"log"`` (CMA-ES's recombination
+    weights); ``mirrored`` draws the population in mirrored pairs ``mu +- std eps``. The critic
     (and world model) train on ``store_fraction`` of the flown transitions,
     ``optim.updates_per_iteration`` updates per generation with ``mu`` as the target policy.
     Validation (every ``logger.eval_every`` generations) selects the saved ``mu``.
@@ -337,6 +347,8 @@ class SearchConfig:
     store_fraction: float = 0.005
     seed_base: int = 200_000
     collision_penalty: float = 2.0
+    weights: str = "equal"
+    mirrored: bool = False
 
     def __post_init__(self):
         require(self.method in (None, "cem"), "search.method", "null (the gradient) or 'cem'", self.method)
@@ -351,6 +363,7 @@ class SearchConfig:
         check_number("search.gradient_fraction", self.gradient_fraction, 0, 1)
         check_number("search.store_fraction", self.store_fraction, 0, 1, low_open=True)
         check_number("search.collision_penalty", self.collision_penalty, 0)
+        check_choice("search.weights", self.weights, ("equal", "log"))
 
 
 @dataclass
@@ -386,6 +399,14 @@ class TrainConfig:
                  f"a multiple of env.num_envs ({self.env.num_envs})", self.collector.frames_per_batch)
         require(self.seeds is None or len(self.seeds) >= 1, "seeds", "a non-empty list or null", self.seeds)
         require(self.threads >= 1, "threads", ">= 1", self.threads)
+        # the gradient losses run the actor on imagined observations too, which hold no positions
+        plain_search = self.search.method == "cem" and self.search.gradient_fraction == 0
+        require(not self.model.shield_radius or plain_search, "model.shield_radius",
+                "0 unless search.method=cem with search.gradient_fraction=0 (the shield reads the UAVs' positions, "
+                "which the world model does not imagine)", self.model.shield_radius)
+        require(self.model.shield_radius <= self.env.scenario.d_nei, "model.shield_radius",
+                f"<= env.scenario.d_nei ({self.env.scenario.d_nei:g}, what a UAV hears of its neighbours)",
+                self.model.shield_radius)
 
 
 def make_env(cfg: EnvConfig | DictConfig, **overrides) -> UAVPathfindingEnv:

@@ -144,6 +144,10 @@ class PolicySpec:
             action of a residual actor, ``clamp(a0 + residual_scale tanh(h(z)))``
             (:class:`~torchrl_ctfde.modules.actor_critic.ResidualHead`).
         residual_scale: the residual actor's largest move from ``action_center``.
+        shield_radius: ``0`` or, for a residual actor, the distance to the nearest other UAV
+            under which a UAV flies ``action_center`` itself
+            (:class:`~torchrl_ctfde.modules.shield.ProximityShield`); at most the scenario's
+            ``d_nei``, so a UAV decides it from its neighbours' broadcast positions.
 
     Examples:
         >>> from torchrl_ctfde.policy_spec import MeanFieldSpec, PolicySpec, make_policy_env
@@ -164,6 +168,7 @@ class PolicySpec:
     name: str = "policy"
     action_center: Optional[Tuple[float, ...]] = None
     residual_scale: float = 0.75
+    shield_radius: float = 0.0
 
     def __post_init__(self):
         from torchrl_ctfde.envs.scenario import ScenarioConfig
@@ -191,6 +196,9 @@ class PolicySpec:
                     f"three values in [{ACTION_LOW}, {ACTION_HIGH}] or None", self.action_center)
             self.action_center = center
         self.residual_scale = check_number("residual_scale", self.residual_scale, 0, low_open=True)
+        self.shield_radius = check_number("shield_radius", self.shield_radius, 0, self.scenario.d_nei)
+        require(not self.shield_radius or self.action_center is not None, "shield_radius",
+                "0 unless action_center is given (the action flown near another UAV)", self.shield_radius)
         if self.n_observed_hazards is None:
             extra = 0 if mf is None else int(bool(mf.count_feature))
             slots = ((obs - extra) / (1 if mf is None else 2) - 12) / 4
@@ -229,7 +237,7 @@ class PolicySpec:
             if key not in config:
                 raise ValueError(f"checkpoint['config'] is missing {key!r} (has {sorted(config)}).")
         known = {"name", "observation_dim", "num_cells", "mode", "mean_field", "scenario", "n_observed_hazards",
-                 "action_center", "residual_scale", "env_kwargs", "frames"}
+                 "action_center", "residual_scale", "shield_radius", "env_kwargs", "frames"}
         unknown = sorted(set(config) - known)
         if unknown:
             raise ValueError(f"checkpoint['config'] has unknown keys {unknown} (allowed: {sorted(known)}).")
@@ -274,6 +282,7 @@ class PolicySpec:
                 name=name or config.get("name", "policy"),
                 action_center=config.get("action_center"),
                 residual_scale=config.get("residual_scale", 0.75),
+                shield_radius=config.get("shield_radius", 0.0),
             )
         except (TypeError, ValueError) as err:
             raise ValueError(f"checkpoint['config']: {err}") from err
@@ -288,7 +297,7 @@ class PolicySpec:
         from torchrl_ctfde.modules.actor_critic import make_actor
 
         return make_actor(self.observation_dim, num_cells=self.num_cells, action_center=self.action_center,
-                          residual_scale=self.residual_scale)
+                          residual_scale=self.residual_scale, shield_radius=self.shield_radius)
 
 
 def make_policy_env(spec: PolicySpec, *, scenario_overrides: Optional[Mapping[str, Any]] = None, **env_kwargs):

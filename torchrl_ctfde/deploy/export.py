@@ -164,8 +164,11 @@ def export_policy(checkpoint, path: str | os.PathLike) -> Path:
         >>> policy.actor(torch.zeros(5, 16)).shape, policy.config["n_observed_hazards"]
         (torch.Size([5, 3]), 1)
     """
+    from torchrl_ctfde.modules.actor_critic import unshielded
+
     actor, config = build_actor(checkpoint)
-    wrapped = _ActorOnTensors(actor, actor[0].in_keys[0], actor.out_keys[-1]).eval()
+    # a shield reads positions: the runtime applies it (SwarmRuntime.shield), the file holds the rest
+    wrapped = _ActorOnTensors(unshielded(actor), actor[0].in_keys[0], actor.out_keys[-1]).eval()
     example = torch.zeros(2, config["observation_dim"])
     n = torch.export.Dim("n_uavs", min=1, max=_MAX_UAVS)
     with torch.no_grad():

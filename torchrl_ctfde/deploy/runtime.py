@@ -24,6 +24,8 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_ctfde.deploy.export import ExportedPolicy, build_actor, load_exported_policy
+from torchrl_ctfde.modules.actor_critic import unshielded
+from torchrl_ctfde.modules.shield import proximity_fallback
 from torchrl_ctfde.policy_spec import PolicySpec
 from torchrl_ctfde.envs.observation import scenario_observation
 from torchrl_ctfde.envs.planning import swarm_ifds_command
@@ -123,6 +125,7 @@ class SwarmRuntime:
         self.scenario = self.spec.scenario
         self.n_slots = self.spec.n_observed_hazards
         self.observation_dim = self.spec.observation_dim
+        self._fallback = None if not self.spec.shield_radius else torch.tensor(self.spec.action_center)
         self.local = self.spec.mode == "ctfde" if local is None else bool(local)
         self.mean_field = self.spec.mean_field_transform(in_keys=[_OBS], out_keys=[_MF], position_key=_POS)
         self._scenarios = {self.scenario.rho_o: self.scenario}
@@ -145,6 +148,7 @@ class SwarmRuntime:
     def from_checkpoint(cls, checkpoint, **kwargs) -> "SwarmRuntime":
         """A runtime on a training checkpoint (dict or file), running the TensorDict actor eagerly."""
         actor, config = build_actor(checkpoint)
+        actor = unshielded(actor)  # the runtime applies the shield (shield)
         obs_key, act_key = actor[0].in_keys[0], actor.out_keys[-1]
 
         def run(observation: torch.Tensor) -> torch.Tensor:
@@ -219,6 +223,17 @@ class SwarmRuntime:
             return observation.new_zeros(*lead, 3)
         return self.actor(observation.reshape(-1, self.observation_dim)).reshape(*lead, 3)
 
+    def shield(self, action: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+        """The policy's proximity shield: ``action`` with the UAVs near another flying its fallback.
+
+        :func:`~torchrl_ctfde.modules.shield.proximity_fallback` with the policy's
+        ``shield_radius`` and ``action_center``; ``action`` itself for a policy without a shield.
+        ``action`` and ``position``: ``[*B, n, 3]``.
+        """
+        if self._fallback is None:
+            return action
+        return proximity_fallback(action, position, self.spec.shield_radius, self._fallback)
+
     @torch.no_grad()
     def act(self, position, velocity, start, goal, hazard_position=None, hazard_mask=None, *,
             hazard_radius: float | None = None, parked=None, validate: bool = True) -> Decision:
@@ -269,7 +284,7 @@ class SwarmRuntime:
 
     def _decide(self, cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked, hazard_radius=None):
         observation = self.observe(position, start, goal, velocity, hazard_position, hazard_mask)
-        action = self.policy(observation)
+        action = self.shield(self.policy(observation), position)
         command, ubar, _ = swarm_ifds_command(
             cfg, position, velocity, goal, action, hazard_position, hazard_mask, local=self.local, parked=parked,
             hazard_radius=hazard_radius,
@@ -394,7 +409,8 @@ class UAVRuntime:
                 obs = torch.cat([obs[:-1], obs[-1:] * (m / max(size - 1, 1))])
         else:
             obs = z
-        action = rt.policy(obs[None])
+        # the shield of the UAV's row among its neighbours (row 0)
+        action = rt.shield(rt.policy(obs[None]).expand(m + 1, 3), torch.cat([position[None], nb_pos]))[:1]
         if parked is None:
             parked = bool((position - goal).norm() < cfg.d_com)
         # row 0 is this UAV; the neighbours' rows are only there as its obstacles

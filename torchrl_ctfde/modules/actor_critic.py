@@ -24,8 +24,9 @@ from torchrl.data import Bounded
 from torchrl.modules import MLP, MultiAgentMLP, TanhModule, ValueOperator
 
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
+from torchrl_ctfde.modules.shield import ProximityShield
 
-__all__ = ["AgentCentricMLP", "ResidualHead", "make_actor", "make_critic", "start_actor_at"]
+__all__ = ["AgentCentricMLP", "ResidualHead", "make_actor", "make_critic", "start_actor_at", "unshielded"]
 
 
 class ResidualHead(nn.Module):
@@ -107,8 +108,10 @@ def make_actor(
     action_high: float = ACTION_HIGH,
     action_center: Sequence[float] | None = None,
     residual_scale: float = 0.75,
+    shield_radius: float = 0.0,
     observation_key=("agents", "observation"),
     action_key=("agents", "action"),
+    position_key=("agents", "position"),
     device: torch.device | str = "cpu",
 ) -> TensorDictSequential:
     """Shared-parameter decentralised deterministic actor ``a^i = pi(z^i)``.
@@ -122,7 +125,12 @@ def make_actor(
             reference action ``a0``: the actor is then the residual
             ``clamp(a0 + residual_scale tanh(h(z)))`` (:class:`ResidualHead`), starting at ``a0``.
         residual_scale: the residual's largest move from ``action_center``.
+        shield_radius: ``0`` (default) or, for a residual actor, the distance to the nearest
+            other UAV under which a UAV flies ``action_center`` itself
+            (:class:`~torchrl_ctfde.modules.shield.ProximityShield`, a third module that reads
+            ``position_key``).
         observation_key, action_key: where to read and write.
+        position_key: the UAVs' positions (read by the shield only).
         device: parameters' device.
 
     Examples:
@@ -157,7 +165,33 @@ def make_actor(
     else:
         spec = Bounded(action_low, action_high, shape=(action_dim,), device=device)
         head = TanhModule(in_keys=[head_key], out_keys=[action_key], spec=spec)
-    return TensorDictSequential(TensorDictModule(mlp, in_keys=[observation_key], out_keys=[head_key]), head)
+    modules = [TensorDictModule(mlp, in_keys=[observation_key], out_keys=[head_key]), head]
+    if shield_radius:
+        if action_center is None:
+            raise ValueError(f"make_actor: shield_radius={shield_radius!r} needs action_center (the action flown "
+                             "near another UAV); got None.")
+        modules.append(TensorDictModule(ProximityShield(action_center, shield_radius).to(device),
+                                        in_keys=[action_key, position_key], out_keys=[action_key]))
+    return TensorDictSequential(*modules)
+
+
+def unshielded(actor: TensorDictSequential) -> TensorDictSequential:
+    """``actor`` without its proximity shield (its network and head, observation in, action out).
+
+    What a deployment exports: the shield needs the UAVs' positions, which the runtime applies
+    itself (:meth:`~torchrl_ctfde.deploy.SwarmRuntime.shield`). An actor without a shield is
+    returned as it is.
+
+    Examples:
+        >>> from torchrl_ctfde.modules.actor_critic import make_actor, unshielded
+        >>> actor = make_actor(32, num_cells=[], action_center=[0.825, 3.0, 3.0], shield_radius=0.8)
+        >>> actor.in_keys, unshielded(actor).in_keys
+        ([('agents', 'observation'), ('agents', 'position')], [('agents', 'observation')])
+    """
+    modules = list(actor.module)
+    if len(modules) > 2 and isinstance(modules[-1].module, ProximityShield):
+        return TensorDictSequential(*modules[:-1])
+    return actor
 
 
 def make_critic(

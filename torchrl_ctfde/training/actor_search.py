@@ -6,14 +6,15 @@ Combining evolutionary and gradient-based methods for policy search"); with the 
 ``search.gradient_fraction=0`` it is the plain cross-entropy method. Each generation:
 
 1. ``population`` actors are drawn from a diagonal Gaussian over the actor's parameters (the
-   first is its mean ``mu``);
+   first is its mean ``mu``; with ``search.mirrored`` the others in mirrored pairs);
 2. from generation ``gradient_after`` on, ``gradient_fraction`` of the others take
    ``gradient_steps`` Adam steps of the variant's actor loss (``-Q^i(z, pi(z^i))``, MADDPG's
    action gradient, on replayed states);
 3. every actor flies ``instances`` fresh seeded training-side instances, all of them in one
    batched env (:class:`PopulationActor`), scored by return per UAV minus
    ``search.collision_penalty`` (2) per collision;
-4. the Gaussian is refitted to the ``elite`` best, its std floored at ``sigma_min``;
+4. the Gaussian is refitted to the ``elite`` best (equal weights, or CMA-ES's log weights with
+   ``search.weights=log``), its std floored at ``sigma_min``;
 5. a share ``store_fraction`` of the flown transitions goes to the replay buffer, and the critic
    (and, for CTFDE-MPC, the world model with its multi-step targets) take
    ``optim.updates_per_iteration`` updates with ``mu`` as the target policy.
@@ -29,6 +30,7 @@ batched env) but not comparable in sample efficiency.
 """
 from __future__ import annotations
 
+import math
 import random
 import time
 from pathlib import Path
@@ -47,15 +49,16 @@ from torchrl_ctfde.evaluation import episode_summary, reset_instances
 from torchrl_ctfde.training import trainer
 from torchrl_ctfde.training.builders import build_components, build_env
 
-__all__ = ["PopulationActor", "cem_refit", "train_search"]
+__all__ = ["PopulationActor", "cem_refit", "recombination_weights", "sample_population", "train_search"]
 
 
 class PopulationActor(TensorDictModuleBase):
     """Flies ``P`` parameter vectors of one actor at once: env ``e`` of a batch of ``P x K`` flies vector ``e // K``.
 
     The actor's network (``actor[0]``, an MLP) runs under :func:`torch.func.vmap` over the
-    population with each vector's parameters, then its parameter-free head (``actor[1]``: the
-    ``tanh`` box or the residual head) maps every output into the action box.
+    population with each vector's parameters, then its parameter-free modules (``actor[1]``: the
+    ``tanh`` box or the residual head; ``actor[2]``, if any: the proximity shield) map every
+    output to the action flown.
 
     Args:
         actor: an actor of :func:`~torchrl_ctfde.modules.make_actor`.
@@ -87,23 +90,49 @@ class PopulationActor(TensorDictModuleBase):
         self._net = vmap(lambda p, x: functional_call(actor[0].module, p, (x,)))
 
     def forward(self, td):
-        net, head = self.actor[0], self.actor[1]
+        net = self.actor[0]
         z = td.get(net.in_keys[0])
         batch = z.shape[:-2]
         z = z.reshape(self.population, -1, *z.shape[-2:])
         pre = self._net(self.params, z)
         td.set(net.out_keys[0], pre.reshape(*batch, *pre.shape[-2:]))
-        return head(td)
+        for module in self.actor.module[1:]:
+            td = module(td)
+        return td
 
 
-def cem_refit(candidates: torch.Tensor, scores: torch.Tensor, elite: int, sigma_min: float):
-    """The cross-entropy method's refit: mean and std (floored at ``sigma_min``) of the ``elite`` best candidates.
+def recombination_weights(elite: int, kind: str = "equal") -> torch.Tensor:
+    """The elite's weights in the refit, best first, summing to one.
+
+    ``"equal"``: the cross-entropy method's ``1 / elite`` each. ``"log"``: CMA-ES's
+    ``log(elite + 1/2) - log(i)`` for the ``i``-th best (Hansen, 2016, "The CMA Evolution
+    Strategy: A Tutorial"), which leans the mean towards the best candidates.
+
+    Examples:
+        >>> from torchrl_ctfde.training.actor_search import recombination_weights
+        >>> [round(w, 3) for w in recombination_weights(4, "log").tolist()]
+        [0.53, 0.286, 0.143, 0.041]
+    """
+    if kind == "equal":
+        return torch.full((elite,), 1.0 / elite)
+    if kind != "log":
+        raise ValueError(f"recombination_weights: kind must be 'equal' or 'log', got {kind!r}.")
+    w = math.log(elite + 0.5) - torch.log(torch.arange(1, elite + 1, dtype=torch.float32))
+    return w / w.sum()
+
+
+def cem_refit(candidates: torch.Tensor, scores: torch.Tensor, elite: int, sigma_min: float, weights: str = "equal"):
+    """The cross-entropy method's refit: weighted mean and std (floored at ``sigma_min``) of the ``elite`` best.
+
+    The variance is the weighted one with the reliability-weights correction,
+    ``sum_i w_i (x_i - mu)^2 / (1 - sum_i w_i^2)``: the sample variance for equal weights.
 
     Args:
         candidates: ``[P, D]`` parameter vectors.
         scores: ``[P]``, higher is better.
         elite: how many of the best are kept (with one, the std is ``sigma_min``).
         sigma_min: the floor of every component's std, which keeps the search searching.
+        weights: the elite's weights, :func:`recombination_weights` (``"equal"`` or ``"log"``).
 
     Returns:
         ``(mu, std, order)``: ``[D]``, ``[D]`` and the candidates' indices, best first.
@@ -117,8 +146,38 @@ def cem_refit(candidates: torch.Tensor, scores: torch.Tensor, elite: int, sigma_
     """
     order = scores.argsort(descending=True)
     best = candidates[order[:elite]]
-    std = best.std(0) if elite > 1 else torch.zeros_like(best[0])
-    return best.mean(0), std.clamp(min=sigma_min), order
+    if elite == 1:
+        return best[0].clone(), torch.full_like(best[0], sigma_min), order
+    if weights == "equal":  # the same numbers as the weighted form, summed as the plain method sums them
+        return best.mean(0), best.std(0).clamp(min=sigma_min), order
+    w = recombination_weights(elite, weights).to(best).unsqueeze(-1)
+    mu = (w * best).sum(0)
+    std = ((w * (best - mu) ** 2).sum(0) / (1 - (w ** 2).sum())).sqrt()
+    return mu, std.clamp(min=sigma_min), order
+
+
+def sample_population(mu: torch.Tensor, std: torch.Tensor, population: int, mirrored: bool = False) -> torch.Tensor:
+    """``population`` candidates ``mu + std eps``, the first ``mu`` itself.
+
+    With ``mirrored`` the others come in pairs ``mu + std eps`` and ``mu - std eps`` (mirrored
+    sampling, Brockhoff et al., 2010), so the noise of each pair cancels in the mean of the
+    population (one unpaired candidate when ``population - 1`` is odd).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_ctfde.training.actor_search import sample_population
+        >>> cand = sample_population(torch.zeros(4), torch.ones(4), 5, mirrored=True)
+        >>> bool((cand[0] == 0).all()), bool(torch.equal(cand[1:3], -cand[3:5]))
+        (True, True)
+    """
+    if not mirrored:
+        cand = mu + std * torch.randn(population, mu.numel())
+    else:
+        half = torch.randn((population - 1) // 2, mu.numel())
+        eps = torch.cat([torch.zeros(1, mu.numel()), half, -half, torch.randn((population - 1) % 2, mu.numel())])
+        cand = mu + std * eps
+    cand[0] = mu
+    return cand
 
 
 def _set_flat(params, flat: torch.Tensor) -> None:
@@ -218,8 +277,7 @@ def train_search(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]
         bar = tqdm(total=sc.generations, initial=generation, desc=f"{cfg.algo.name} {name} seed {seed}", unit="gen")
     try:
         while generation < sc.generations and stopping.requested() is None:
-            cand = mu + std * torch.randn(P, mu.numel())
-            cand[0] = mu
+            cand = sample_population(mu, std, P, sc.mirrored)
             stats = {}
             if generation >= sc.gradient_after and len(parts.buffer) >= cfg.optim.batch_size and n_grad:
                 moved = [_gradient_steps(cfg, parts, params, cand[i]) for i in range(1, 1 + n_grad)]
@@ -234,7 +292,7 @@ def train_search(cfg: TrainConfig, run_dir: Path, seed: int) -> Dict[str, float]
                                       on_step=keep)
             frames += flown
             score = (out["return"] - sc.collision_penalty * out["collisions"]).reshape(P, K).mean(1)
-            mu, std, order = cem_refit(cand, score, sc.elite, sc.sigma_min)
+            mu, std, order = cem_refit(cand, score, sc.elite, sc.sigma_min, sc.weights)
             if n_grad:
                 stats["search/gradient_in_elite"] = float(((order[: sc.elite] >= 1) & (order[: sc.elite] <= n_grad))
                                                           .float().mean())

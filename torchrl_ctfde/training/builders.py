@@ -152,7 +152,7 @@ def policy_spec(env_cfg: EnvConfig, algo: AlgoConfig, model: Optional[ModelConfi
         observation_dim=observation_dim(k, mean_field), num_cells=tuple(model.actor_cells), mode=algo.env_mode,
         mean_field=mean_field, scenario=env_cfg.scenario, n_observed_hazards=k, name=algo.name,
         action_center=None if model.actor_head == "box" else tuple(model.actor_center),
-        residual_scale=model.actor_residual_scale,
+        residual_scale=model.actor_residual_scale, shield_radius=model.shield_radius,
     )
 
 
@@ -309,7 +309,7 @@ def build_components(cfg: TrainConfig, env) -> Components:
         raise ValueError("model.actor_center is null: a residual actor needs its center (the trainer sets the tuned "
                          "constant there at the start of a run).")
     actor = make_actor(obs_dim, num_cells=model.actor_cells, action_center=model.actor_center if residual else None,
-                       residual_scale=model.actor_residual_scale)
+                       residual_scale=model.actor_residual_scale, shield_radius=model.shield_radius)
     # the unbatched spec, so the same exploring policy serves envs of any batch size (workers)
     exploration = AdditiveGaussianModule(
         spec=env.full_action_spec_unbatched["agents", "action"],
