@@ -3,6 +3,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -101,6 +102,22 @@ def test_residual_actor_exports_with_its_head(tmp_path):
     torch.testing.assert_close(policy.actor(obs), expected, rtol=0, atol=0)
     assert float((expected[:, 0] - 0.825).abs().max()) > 0.1  # the residual moves the action off its center
     assert float(expected.max()) <= 3.0 and float((expected[:, 1:] == 3.0).float().mean()) > 0.2  # clamped to the box
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in (Path(REPO) / "checkpoints").glob("*.pt")))
+def test_every_committed_checkpoint_exports_and_acts_as_in_the_tables(name, tmp_path):
+    """The tables' actors deploy: each file exports, and the exported actor gives the actor's actions."""
+    from torchrl_ctfde.evaluation import load_actor_checkpoint
+
+    path = Path(REPO) / "checkpoints" / f"{name}.pt"
+    method = load_actor_checkpoint(path, name=name)
+    runtime = SwarmRuntime.load(export_policy(path, tmp_path / f"{name}.pt2"))
+    obs = torch.randn(6, runtime.observation_dim, generator=torch.Generator().manual_seed(0))
+    spread = torch.arange(6.0).unsqueeze(-1) * torch.tensor([3.0, 0.0, 0.0])  # apart: no shield acts
+    td = TensorDict({("agents", "observation"): obs, ("agents", "position"): spread}, batch_size=[6])
+    with torch.no_grad():
+        expected = method.policy(td)["agents", "action"]
+    torch.testing.assert_close(runtime.policy(obs), expected, rtol=0, atol=1e-6)
 
 
 def test_exported_file_loads_with_torch_alone(policy_file):
