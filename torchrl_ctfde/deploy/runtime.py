@@ -148,7 +148,7 @@ class SwarmRuntime:
     def from_checkpoint(cls, checkpoint, **kwargs) -> "SwarmRuntime":
         """A runtime on a training checkpoint (dict or file), running the TensorDict actor eagerly."""
         actor, config = build_actor(checkpoint)
-        actor = unshielded(actor)  # the runtime applies the shield (shield)
+        actor = unshielded(actor)  # the runtime applies the shield itself (SwarmRuntime.shield)
         obs_key, act_key = actor[0].in_keys[0], actor.out_keys[-1]
 
         def run(observation: torch.Tensor) -> torch.Tensor:

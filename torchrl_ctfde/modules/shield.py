@@ -53,7 +53,7 @@ def proximity_fallback(action: torch.Tensor, position: torch.Tensor, radius: flo
         [0.824999988079071, 0.824999988079071, 1.0]
     """
     near = (nearest_neighbour_distance(position) < radius).unsqueeze(-1)
-    return torch.where(near, fallback.to(action.dtype).expand_as(action), action)
+    return torch.where(near, fallback.to(action).expand_as(action), action)
 
 
 class ProximityShield(nn.Module):
