@@ -4,12 +4,14 @@
 # population by the critic's gradient (CEM-RL)
 search:
   method: cem
-  # CMA-ES's log weights over the best 8 of 16, drawn in mirrored pairs: five seeds of 60
-  # generations, +2.8% +- 1.3% over the tuned constant at 0.06 contacts per instance, against
-  # equal weights over the best 4 (+2.6% +- 0.8%, 0.09); on a second held-out set, 20 generations,
-  # +2.03 against +0.50 per UAV (benchmarks/README, "Recombination weights")
+  # CMA-ES's log weights over the best half of 32 candidates, each flown on 32 instances (the env
+  # steps of 16 x 64), drawn in mirrored pairs: five seeds of 60 generations, +3.8% +- 1.1% over
+  # the tuned constant, 3% or more in every seed; equal weights over the best 4 of 16 x 64: +2.6%
+  # +- 0.8%, one seed at 3% (benchmarks/README, "Recombination weights")
   weights: log
-  elite: 8
+  population: 32
+  instances: 32
+  elite: 16
   mirrored: true
 model:
   actor_head: residual
