@@ -36,7 +36,7 @@ from omegaconf import OmegaConf
 from torchrl_ctfde.config import AlgoConfig, CollectorConfig, EnvConfig, ModelConfig, TrainConfig, env_kwargs, register_configs
 from torchrl_ctfde.envs.make import MEAN_FIELD_COUNT_SCALE
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
-from torchrl_ctfde.modules import ObservationRewardModel, make_actor, make_critic
+from torchrl_ctfde.modules import ObservationRewardModel, make_critic
 from torchrl_ctfde.objectives import (
     AdaptiveHorizon,
     MultiStepDDPGLoss,
@@ -304,12 +304,12 @@ def build_components(cfg: TrainConfig, env) -> Components:
     obs_dim = env.observation_spec["agents", "observation"].shape[-1]
     n_agents = env.base_env.n_uavs
     action_spec = env.full_action_spec["agents", "action"]
-    residual = model.actor_head == "residual"
-    if residual and model.actor_center is None:
-        raise ValueError("model.actor_center is null: a residual actor needs its center (the trainer sets the tuned "
-                         "constant there at the start of a run).")
-    actor = make_actor(obs_dim, num_cells=model.actor_cells, action_center=model.actor_center if residual else None,
-                       residual_scale=model.actor_residual_scale, shield_radius=model.shield_radius)
+    # the actor of the variant's policy spec (what its files record and every consumer rebuilds)
+    spec = policy_spec(cfg.env, algo, model)
+    if spec.observation_dim != obs_dim:
+        raise ValueError(f"build_components: the env's observation is {obs_dim} wide, the policy spec of cfg reads "
+                         f"{spec.observation_dim}: build the env from the same cfg (build_env).")
+    actor = spec.make_actor()
     # the unbatched spec, so the same exploring policy serves envs of any batch size (workers)
     exploration = AdditiveGaussianModule(
         spec=env.full_action_spec_unbatched["agents", "action"],
