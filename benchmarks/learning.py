@@ -96,6 +96,11 @@ def _fly(env, policy, seeds, record_actions=False):
     return out
 
 
+def _reference_env(spec: InstanceSpec, num_envs: int) -> UAVPathfindingEnv:
+    """The env the reference planners fly ``spec``'s instances in: CTFDE planning, the instance's scene."""
+    return UAVPathfindingEnv(mode="ctfde", **{**spec.env_kwargs(), "num_envs": num_envs})
+
+
 def _tuned(path: Path, n_uavs: int, V: int, max_steps: int) -> TunedIFDSPolicy:
     seeds = list(range(20000, 20032))
     if path.is_file():
@@ -158,8 +163,7 @@ def main(argv=None):
     # the reference methods on the held-out instances
     spec = InstanceSpec(n_uavs=env_cfg.n_uavs, change_interval=env_cfg.change_interval, seed=0,
                         max_steps=env_cfg.max_steps)
-    ref_env = UAVPathfindingEnv(num_envs=len(seeds), mode="ctfde", **{k: v for k, v in spec.env_kwargs().items()
-                                                                     if k not in ("num_envs", "seed")}, seed=0)
+    ref_env = _reference_env(spec, len(seeds))
     tuned = _tuned(results / "tuned_ifds" / f"u{spec.n_uavs}_v{spec.change_interval}_obstacle_t{spec.max_steps}.json",
                    spec.n_uavs, spec.change_interval, spec.max_steps)
     refs = {
@@ -245,8 +249,7 @@ def main(argv=None):
         ax.fill_between(steps, mean - half, mean + half, alpha=0.2)
     # the references on the curves' own instances: the validation instances of the training runs
     val = list(range(cfg.logger.eval_seed, cfg.logger.eval_seed + cfg.logger.eval_instances))
-    val_env = UAVPathfindingEnv(num_envs=len(val), mode="ctfde", **{k: v for k, v in spec.env_kwargs().items()
-                                                                   if k not in ("num_envs", "seed")}, seed=0)
+    val_env = _reference_env(spec, len(val))
     lines = {"tuned IFDS": tuned, "fixed IFDS": FixedIFDSPolicy(),
              "lookahead IFDS": LookaheadIFDSPolicy(ScenarioConfig(), mode="ctfde")}
     for (name, policy), style in zip(lines.items(), ("--", ":", (0, (1, 4)))):

@@ -20,9 +20,8 @@ from pathlib import Path
 
 import torch
 
-from learning import RESULTS, _fly, _tuned, ci95
+from learning import RESULTS, _fly, _reference_env, _tuned, ci95
 from provenance import source_commit
-from torchrl_ctfde.envs import UAVPathfindingEnv
 from torchrl_ctfde.evaluation import InstanceSpec, load_actor_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,8 +55,7 @@ def main(argv=None) -> int:
     state = torch.load(run / "checkpoint.pt", weights_only=False)
     seeds = list(range(args.eval_seed, args.eval_seed + args.instances))
     spec = InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=int(state["config"]["env"]["max_steps"]))
-    ref_env = UAVPathfindingEnv(num_envs=len(seeds), mode="ctfde", **{
-        k: v for k, v in spec.env_kwargs().items() if k not in ("num_envs", "seed")}, seed=0)
+    ref_env = _reference_env(spec, len(seeds))
     tuned = _tuned(RESULTS / "tuned_ifds" / f"u6_v15_obstacle_t{spec.max_steps}.json", 6, 15, spec.max_steps)
     base = _fly(ref_env, tuned, seeds)["return"]
     out = {"commit": source_commit(), "run": str(args.run), "overrides": args.overrides, "main_job_wall_s": wall,

@@ -22,9 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learning import RESULTS, _fly, _tuned, ci95
+from learning import RESULTS, _fly, _reference_env, _tuned, ci95
 from provenance import source_commit
-from torchrl_ctfde.envs import UAVPathfindingEnv
 from torchrl_ctfde.evaluation import InstanceSpec, load_actor_checkpoint
 
 FILES = ("actor.pt", "actor_final.pt")
@@ -54,8 +53,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     spec = InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=args.max_steps)
     tuned = _tuned(RESULTS / "tuned_ifds" / f"u6_v15_obstacle_t{args.max_steps}.json", 6, 15, args.max_steps)
-    ref_env = UAVPathfindingEnv(num_envs=args.instances, mode="ctfde", **{
-        k: v for k, v in spec.env_kwargs().items() if k not in ("num_envs", "seed")}, seed=0)
+    ref_env = _reference_env(spec, args.instances)
     out = {"commit": source_commit(), "instances": args.instances, "max_steps": args.max_steps,
            "tuned_action": tuned.action.tolist(), "sets": {}, "runs": {}}
     base = {}
