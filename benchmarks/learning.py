@@ -101,14 +101,26 @@ def _reference_env(spec: InstanceSpec, num_envs: int) -> UAVPathfindingEnv:
     return UAVPathfindingEnv(mode="ctfde", **{**spec.env_kwargs(), "num_envs": num_envs})
 
 
-def _tuned(path: Path, n_uavs: int, V: int, max_steps: int) -> TunedIFDSPolicy:
+def _tuned(tuned_dir: Path, spec: InstanceSpec) -> TunedIFDSPolicy:
+    """The constant tuned on 32 instances from seed 20,000 in ``spec``'s scene, cached in ``tuned_dir``.
+
+    The cache is ``u<n>_v<V>_obstacle_t<max_steps>.json``, with ``_m<ifds_margin>`` appended when
+    the scene's IFDS keeps a margin (the constant is tuned with the planner it flies).
+    """
     seeds = list(range(20000, 20032))
+    margin = spec.scenario.ifds_margin
+    name = f"u{spec.n_uavs}_v{spec.change_interval}_obstacle_t{spec.max_steps}" + (f"_m{margin:g}" if margin else "")
+    path = tuned_dir / f"{name}.json"
     if path.is_file():
         tuned = TunedIFDSPolicy.load(path)
-        if tuned.scores.get("seeds") == seeds and tuned.scores.get("max_steps") == max_steps:
+        if (tuned.scores.get("seeds") == seeds and tuned.scores.get("max_steps") == spec.max_steps
+                and tuned.scores.get("ifds_margin", 0.0) == margin):
             return tuned
-    tuned = TunedIFDSPolicy.tune(seeds, n_uavs=n_uavs, change_interval=V, max_steps=max_steps, progress=False)
-    tuned.scores.update(max_steps=max_steps, tangent_frame="obstacle")
+    tuned = TunedIFDSPolicy.tune(seeds, n_uavs=spec.n_uavs, change_interval=spec.change_interval,
+                                 max_steps=spec.max_steps, scenario=spec.scenario, progress=False)
+    tuned.scores.update(max_steps=spec.max_steps, tangent_frame=spec.scenario.tangent_frame)
+    if margin:
+        tuned.scores["ifds_margin"] = margin
     tuned.save(path)
     return tuned
 
@@ -160,19 +172,20 @@ def main(argv=None):
             runs[(variant, seed)] = {"wall_time": final["wall_time"], "frames": final["frames"]}
     env_cfg = cfg.env
 
-    # the reference methods on the held-out instances
+    # the reference methods on the held-out instances; they plan with the runs' IFDS (its margin included) in the default scene
+    scene = ScenarioConfig(ifds_margin=env_cfg.scenario.ifds_margin)
     spec = InstanceSpec(n_uavs=env_cfg.n_uavs, change_interval=env_cfg.change_interval, seed=0,
-                        max_steps=env_cfg.max_steps)
+                        max_steps=env_cfg.max_steps, scenario=scene)
     ref_env = _reference_env(spec, len(seeds))
-    tuned = _tuned(results / "tuned_ifds" / f"u{spec.n_uavs}_v{spec.change_interval}_obstacle_t{spec.max_steps}.json",
-                   spec.n_uavs, spec.change_interval, spec.max_steps)
+    tuned = _tuned(results / "tuned_ifds", spec)
     refs = {
         "tuned IFDS": _fly(ref_env, tuned, seeds),
         "fixed IFDS": _fly(ref_env, FixedIFDSPolicy(), seeds),
-        "lookahead IFDS": _fly(ref_env, LookaheadIFDSPolicy(ScenarioConfig(), mode="ctfde"), seeds),
+        "lookahead IFDS": _fly(ref_env, LookaheadIFDSPolicy(scene, mode="ctfde"), seeds),
     }
     orca = evaluate(ORCAPlanner(), make_instances(len(seeds), n_uavs=spec.n_uavs, change_interval=spec.change_interval,
-                                                  base_seed=args.eval_seed, max_steps=spec.max_steps), progress=False)
+                                                  base_seed=args.eval_seed, max_steps=spec.max_steps, scenario=scene),
+                    progress=False)
     refs["ORCA-3D"] = {k: np.array([r[k] for r in orca]) for k in ("return", "success", "collisions", "steps")}
     ref_summary = {name: {k: ci95(r[k]) for k in ("return", "success", "collisions", "steps")} for name, r in refs.items()}
     base, ceiling = refs["tuned IFDS"]["return"], refs["lookahead IFDS"]["return"]
@@ -251,7 +264,7 @@ def main(argv=None):
     val = list(range(cfg.logger.eval_seed, cfg.logger.eval_seed + cfg.logger.eval_instances))
     val_env = _reference_env(spec, len(val))
     lines = {"tuned IFDS": tuned, "fixed IFDS": FixedIFDSPolicy(),
-             "lookahead IFDS": LookaheadIFDSPolicy(ScenarioConfig(), mode="ctfde")}
+             "lookahead IFDS": LookaheadIFDSPolicy(scene, mode="ctfde")}
     for (name, policy), style in zip(lines.items(), ("--", ":", (0, (1, 4)))):
         ax.axhline(float(_fly(val_env, policy, val)["return"].mean()), color="gray", linestyle=style, label=name)
     ax.set_xlabel("env steps")

@@ -22,6 +22,7 @@ import torch
 
 from learning import RESULTS, _fly, _reference_env, _tuned, ci95
 from provenance import source_commit
+from torchrl_ctfde.envs import ScenarioConfig
 from torchrl_ctfde.evaluation import InstanceSpec, load_actor_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,9 +55,11 @@ def main(argv=None) -> int:
     run = args.run / "seed_0"
     state = torch.load(run / "checkpoint.pt", weights_only=False)
     seeds = list(range(args.eval_seed, args.eval_seed + args.instances))
-    spec = InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=int(state["config"]["env"]["max_steps"]))
+    margin = float(state["config"]["env"]["scenario"].get("ifds_margin", 0.0))
+    spec = InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=int(state["config"]["env"]["max_steps"]),
+                        scenario=ScenarioConfig(ifds_margin=margin))
     ref_env = _reference_env(spec, len(seeds))
-    tuned = _tuned(RESULTS / "tuned_ifds" / f"u6_v15_obstacle_t{spec.max_steps}.json", 6, 15, spec.max_steps)
+    tuned = _tuned(RESULTS / "tuned_ifds", spec)
     base = _fly(ref_env, tuned, seeds)["return"]
     out = {"commit": source_commit(), "run": str(args.run), "overrides": args.overrides, "main_job_wall_s": wall,
            "train_wall_s": float(state["wall_time"]), "frames": int(state["frames"]),

@@ -24,6 +24,7 @@ import torch
 
 from learning import RESULTS, _fly, _reference_env, _tuned, ci95
 from provenance import source_commit
+from torchrl_ctfde.envs import ScenarioConfig
 from torchrl_ctfde.evaluation import InstanceSpec, load_actor_checkpoint
 
 FILES = ("actor.pt", "actor_final.pt")
@@ -51,36 +52,45 @@ def main(argv=None) -> int:
         if not sorted(run.glob("seed_*/actor.pt")):
             p.error(f"--runs {label}={run}: no seed_<s>/actor.pt there")
     torch.set_num_threads(args.threads)
-    spec = InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=args.max_steps)
-    tuned = _tuned(RESULTS / "tuned_ifds" / f"u6_v15_obstacle_t{args.max_steps}.json", 6, 15, args.max_steps)
-    ref_env = _reference_env(spec, args.instances)
     out = {"commit": source_commit(), "instances": args.instances, "max_steps": args.max_steps,
-           "tuned_action": tuned.action.tolist(), "sets": {}, "runs": {}}
+           "baselines": {}, "runs": {}}
     base = {}
-    for first in args.eval_seeds:
-        seeds = list(range(first, first + args.instances))
-        got = _fly(ref_env, tuned, seeds)
-        base[first] = got["return"]
-        out["sets"][str(first)] = {"tuned_return": ci95(got["return"]), "tuned_collisions": float(got["collisions"].mean())}
+
+    def baseline(margin: float, first: int):
+        """The tuned constant's returns on the set from ``first``, planned with the runs' IFDS margin."""
+        if (margin, first) not in base:
+            spec = InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=args.max_steps,
+                                scenario=ScenarioConfig(ifds_margin=margin))
+            tuned = _tuned(RESULTS / "tuned_ifds", spec)
+            got = _fly(_reference_env(spec, args.instances), tuned, list(range(first, first + args.instances)))
+            base[margin, first] = got["return"]
+            out["baselines"].setdefault(f"{margin:g}", {"tuned_action": tuned.action.tolist(), "sets": {}})["sets"][
+                str(first)] = {"tuned_return": ci95(got["return"]), "tuned_collisions": float(got["collisions"].mean())}
+        return base[margin, first]
+
     rows = []
     for label, run in args.runs:
         out["runs"][label] = {"dir": str(run), "sets": {}}
         seed_dirs = sorted(run.glob("seed_*"), key=lambda d: int(d.name.split("_")[1]))
+        margin = load_actor_checkpoint(seed_dirs[0] / "actor.pt").spec.scenario.ifds_margin
+        out["runs"][label]["ifds_margin"] = margin
         for first in args.eval_seeds:
+            tuned_return = baseline(margin, first)
             seeds = list(range(first, first + args.instances))
             cell = {}
             for name in FILES:
                 per_seed = []
                 for d in seed_dirs:
                     m = load_actor_checkpoint(d / name, name=name)
-                    got = _fly(m.make_env(spec, num_envs=len(seeds)), m.policy, seeds)
-                    diff = got["return"] - base[first]
+                    got = _fly(m.make_env(InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=args.max_steps),
+                                          num_envs=len(seeds)), m.policy, seeds)
+                    diff = got["return"] - tuned_return
                     per_seed.append({"seed": int(d.name.split("_")[1]), "paired_vs_tuned": ci95(diff),
                                      "collisions": float(got["collisions"].mean()),
                                      "success": float(got["success"].mean())})
                 means = [s["paired_vs_tuned"]["mean"] for s in per_seed]
                 cell[name] = {"per_seed": per_seed, "paired_vs_tuned": ci95(means),
-                              "relative_vs_tuned": float(np.mean(means) / abs(base[first].mean())),
+                              "relative_vs_tuned": float(np.mean(means) / abs(tuned_return.mean())),
                               "collisions": ci95([s["collisions"] for s in per_seed])}
                 rows.append((label, first, name, cell[name]))
             out["runs"][label]["sets"][str(first)] = cell

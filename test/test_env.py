@@ -1,5 +1,6 @@
 """Tests of UAVPathfindingEnv: specs, IFDS against a brute-force reference, rewards, collisions,
 seeding, hazard redraws, resets, dynamics and bad input."""
+import dataclasses
 import math
 
 import numpy as np
@@ -12,6 +13,8 @@ from hypothesis import strategies as st
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_ctfde.envs import (
+    ACTION_HIGH,
+    ACTION_LOW,
     PointMassConfig,
     PointMassDynamics,
     ScenarioConfig,
@@ -186,6 +189,75 @@ def test_swarm_command_per_hazard_radius():
         swarm_ifds_command(cfg, p, v, p + 2, a, hz, mask, hazard_radius=torch.full((3, 4), 0.6))[0],
         swarm_ifds_command(wide, p, v, p + 2, a, hz, mask)[0],
     )
+
+
+def test_scenario_constants_are_pinned():
+    """The paper's and our scenario constants and the action box: a change to any of them fails here."""
+    assert dataclasses.asdict(ScenarioConfig()) == {
+        "rho_u": 0.2, "rho_o": 0.5, "d_nei": 2.0, "d_thr": 0.4, "d_com": 0.5, "r_a": 0.3, "r_in": 1.0, "r_b": 3.0,
+        "r_c": 0.5, "le_min": 0.02, "h_min": 0.5, "h_max": 3.5, "le_total": 30.0, "dt": 0.1, "v0": 1.0, "u_max": 5.0,
+        "velocity_decay": 8.0, "surface_floor": 0.4, "world_low": (-5.0, -5.0, 0.0), "world_high": (5.0, 5.0, 4.0),
+        "start_x": (-4.5, -3.5), "target_x": (3.5, 4.5), "hazard_x": (-3.0, 3.0), "spawn_margin": 0.1,
+        "hazard_candidates": 16, "goal_spacing": 0.9, "tangent_frame": "obstacle", "observation": "relative",
+        "ifds_margin": 0.0,
+    }
+    cfg = ScenarioConfig(ifds_margin=0.05)
+    assert math.isclose(cfg.rho_ij, 0.4) and math.isclose(cfg.rho_ik, 0.7)  # contact radii: the margin leaves them
+    assert (ACTION_LOW, ACTION_HIGH) == (0.1, 3.0)
+
+
+def test_ifds_margin_plans_around_spheres_grown_by_it():
+    """``ifds_margin=m`` plans exactly as a scene whose UAV and hazard radii are ``m / 2`` larger
+    (``2 rho_u + m``, ``rho_u + rho_o + m``), and moves the plan where an obstacle is near."""
+    from torchrl_ctfde.envs.planning import swarm_ifds_command
+
+    m = 0.1
+    g = torch.Generator().manual_seed(5)
+    p = torch.rand(3, 5, 3, generator=g) * 3 - 1.5 + torch.tensor([0.0, 0.0, 2.0])
+    v = torch.rand(3, 5, 3, generator=g) - 0.5
+    a = 0.1 + 2.9 * torch.rand(3, 5, 3, generator=g)
+    hz = torch.rand(3, 4, 3, generator=g) * 3 - 1.5 + torch.tensor([0.0, 0.0, 2.0])
+    mask = torch.rand(3, 4, generator=g) > 0.2
+    margin = swarm_ifds_command(ScenarioConfig(ifds_margin=m), p, v, p + 2, a, hz, mask)[0]
+    grown = swarm_ifds_command(ScenarioConfig(rho_u=0.2 + m / 2, rho_o=0.5 + m / 2), p, v, p + 2, a, hz, mask)[0]
+    torch.testing.assert_close(margin, grown)
+    plain = swarm_ifds_command(ScenarioConfig(), p, v, p + 2, a, hz, mask)[0]
+    assert (margin - plain).norm(dim=-1).max() > 1e-3
+    # per-hazard radii are grown too
+    r = torch.full((3, 4), 0.6)
+    torch.testing.assert_close(
+        swarm_ifds_command(ScenarioConfig(ifds_margin=m), p, v, p + 2, a, hz, mask, hazard_radius=r)[0],
+        swarm_ifds_command(ScenarioConfig(rho_u=0.2 + m / 2), p, v, p + 2, a, hz, mask, hazard_radius=r + m / 2)[0],
+    )
+
+
+def test_ifds_margin_keeps_uavs_off_and_contacts_stay_at_the_contact_radius():
+    """A UAV with weak repulsion (psi 0.1) flying past a hazard just off its line: the margin keeps it
+    about ``m`` farther off, and the env counts contact onsets at ``rho_ik`` whatever the margin
+    (brute force from positions). With the literal eq. (9.1) (``surface_floor=0``) it grazes the
+    hazard twice without a margin and not at all with ``m = 0.1``."""
+    start = torch.tensor([[-2.0, 0.0, 2.0], [0.0, 4.0, 2.0]])
+    goal = torch.tensor([[3.0, 0.0, 2.0], [0.0, 4.0, 2.0]])
+    hazard = torch.tensor([[[0.0, 0.05, 2.0]]])
+    closest, contacts = {}, {}
+    for floor in (0.0, 0.4):
+        for margin in (0.0, 0.1):
+            env = UAVPathfindingEnv(num_envs=1, n_uavs=2, n_targets=1, n_hazards=(1, 1), seed=0, change_interval=1000,
+                                    scenario=ScenarioConfig(ifds_margin=margin, surface_floor=floor))
+            rho = env.scenario.rho_ik
+            td = reset_scene(env, start=start, goal=goal, hazard_position=hazard)
+            d = []
+            for _ in range(60):
+                td = env.step(td.set(("agents", "action"), torch.tensor([[[0.1, 1.0, 1.0]] * 2])))["next"]
+                d.append(float((td["agents", "position"][0, 0] - hazard[0, 0]).norm()))
+            onsets = sum(1 for t in range(len(d)) if d[t] < rho and (t == 0 or d[t - 1] >= rho))
+            contacts[floor, margin] = int(td["agents", "info", "collisions"][0, 0, 0])
+            assert contacts[floor, margin] == onsets
+            closest[floor, margin] = min(d)
+    assert contacts[0.0, 0.0] >= 1 and contacts[0.0, 0.1] == 0
+    assert closest[0.0, 0.1] >= 0.7
+    for floor in (0.0, 0.4):
+        assert closest[floor, 0.1] >= closest[floor, 0.0] + 0.09
 
 
 def test_ifds_float32_close_to_reference():
@@ -678,6 +750,8 @@ def test_bad_constructor_arguments(kwargs, match):
         (dict(dt=0), "dt"),
         (dict(world_low=(0, 0, 0), world_high=(0, 1, 1)), "world_low"),
         (dict(r_c=-1.0), "r_c"),
+        (dict(ifds_margin=-0.01), r"ifds_margin must be in \[0, 0.5\)"),
+        (dict(ifds_margin=0.5), r"ifds_margin must be in \[0, 0.5\)"),
     ],
 )
 def test_bad_scenario_values(kwargs, match):

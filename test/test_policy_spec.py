@@ -79,7 +79,9 @@ def test_older_actor_configs_convert_on_load(tmp_path):
     from torchrl_ctfde.envs import ScenarioConfig
     import dataclasses
 
-    old_scenario = {k: v for k, v in dataclasses.asdict(ScenarioConfig()).items() if k not in LEGACY_SCENARIO}
+    # saved before tangent_frame / observation (and ifds_margin, added later) existed
+    old_scenario = {k: v for k, v in dataclasses.asdict(ScenarioConfig()).items()
+                    if k not in LEGACY_SCENARIO and k != "ifds_margin"}
     spec = PolicySpec.from_config({"observation_dim": 65, "num_cells": [8], "mean_field": True,
                                    "env_kwargs": {"radius": "d_nei", "weighting": "uniform"}, "scenario": old_scenario})
     assert spec.mean_field == MeanFieldSpec(radius=2.0, weighting="uniform", normalize_count=True)
@@ -116,6 +118,21 @@ def test_make_policy_env_refuses_a_conflicting_mode():
     spec = PolicySpec(observation_dim=32, mode="ctpde")
     with pytest.raises(ValueError, match="mode='ctfde' disagrees with the policy's 'ctpde'"):
         make_policy_env(spec, num_envs=1, mode="ctfde")
+
+
+def test_the_ifds_margin_flies_with_the_policy_not_the_instance():
+    """A policy trained with an IFDS margin keeps it on any instance's scene; a file saved before the
+    field existed reads as 0 (the IFDS it was trained with)."""
+    from torchrl_ctfde.envs import ScenarioConfig
+
+    spec = PolicySpec(observation_dim=32, scenario=ScenarioConfig(ifds_margin=0.05))
+    env = make_policy_env(spec, num_envs=1, scenario=ScenarioConfig(rho_o=0.6))
+    assert env.base_env.scenario.ifds_margin == 0.05 and env.base_env.scenario.rho_o == 0.6
+    assert make_policy_env(PolicySpec(observation_dim=32), num_envs=1,
+                           scenario=ScenarioConfig(ifds_margin=0.1)).base_env.scenario.ifds_margin == 0.0
+    assert PolicySpec.from_config(spec.to_config()).scenario.ifds_margin == 0.05
+    older = {k: v for k, v in spec.to_config()["scenario"].items() if k != "ifds_margin"}
+    assert PolicySpec.from_config({**spec.to_config(), "scenario": older}).scenario.ifds_margin == 0.0
 
 
 def test_variant_files_set_their_own_name():

@@ -24,8 +24,10 @@ from typing import Any, Mapping, Optional, Tuple
 from torchrl_ctfde.validation import MODES, WEIGHTINGS, check_choice, check_number, require
 
 __all__ = [
+    "ADDED_SINCE_LEGACY",
     "LEGACY_SCENARIO",
     "MeanFieldSpec",
+    "POLICY_SCENARIO_FIELDS",
     "PolicySpec",
     "convert_actor_file",
     "make_policy_env",
@@ -37,6 +39,13 @@ __all__ = [
 #: What a saved scenario without ``tangent_frame`` / ``observation`` (an actor saved before they
 #: existed) was trained with.
 LEGACY_SCENARIO = {"tangent_frame": "world", "observation": "absolute"}
+
+#: Scenario fields added after :data:`LEGACY_SCENARIO`'s; a file without them gets their defaults.
+ADDED_SINCE_LEGACY = ("ifds_margin",)
+
+#: Scenario fields that belong to the policy, not to the instance it flies: how its actions are
+#: planned (the tangent frame, the IFDS clearance) and what it observes.
+POLICY_SCENARIO_FIELDS = ("tangent_frame", "observation", "ifds_margin")
 
 
 def saved_scenario(scenario: Mapping[str, Any]) -> dict:
@@ -57,7 +66,8 @@ def saved_scenario(scenario: Mapping[str, Any]) -> dict:
     from torchrl_ctfde.envs.scenario import ScenarioConfig
 
     scenario = dict(scenario)
-    older = [f.name for f in dataclasses.fields(ScenarioConfig) if f.name not in LEGACY_SCENARIO]
+    older = [f.name for f in dataclasses.fields(ScenarioConfig)
+             if f.name not in LEGACY_SCENARIO and f.name not in ADDED_SINCE_LEGACY]
     if all(k in scenario for k in older) and not any(k in scenario for k in LEGACY_SCENARIO):
         scenario.update(LEGACY_SCENARIO)
     return scenario
@@ -306,10 +316,11 @@ def make_policy_env(spec: PolicySpec, *, scenario_overrides: Optional[Mapping[st
     Args:
         spec: the policy's :class:`PolicySpec`.
         scenario_overrides: scenario fields that the instance sets on top of the policy's (e.g. a
-            table's hazard radius); the tangent frame and observation layout stay the policy's.
+            table's hazard radius); the :data:`POLICY_SCENARIO_FIELDS` stay the policy's.
         **env_kwargs: :class:`~torchrl_ctfde.envs.UAVPathfindingEnv` arguments (``num_envs``,
             ``n_uavs``, ``seed``, ``change_interval``, ``max_steps``...). A ``scenario`` given here
-            is the instance's scene; the policy's ``tangent_frame`` and ``observation`` replace its own.
+            is the instance's scene; the policy's :data:`POLICY_SCENARIO_FIELDS` (tangent frame,
+            observation layout, IFDS margin) replace its own.
 
     Returns:
         a :class:`~torchrl.envs.TransformedEnv` (with the mean-field transform when the spec has one).
@@ -329,8 +340,7 @@ def make_policy_env(spec: PolicySpec, *, scenario_overrides: Optional[Mapping[st
     if scenario is None:
         scenario = spec.scenario
     else:
-        scenario = dataclasses.replace(scenario, tangent_frame=spec.scenario.tangent_frame,
-                                       observation=spec.scenario.observation)
+        scenario = dataclasses.replace(scenario, **{k: getattr(spec.scenario, k) for k in POLICY_SCENARIO_FIELDS})
     if scenario_overrides:
         scenario = dataclasses.replace(scenario, **scenario_overrides)
     base = UAVPathfindingEnv(mode=spec.mode, scenario=scenario, n_observed_hazards=spec.n_observed_hazards, **env_kwargs)

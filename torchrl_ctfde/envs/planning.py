@@ -29,7 +29,8 @@ def swarm_ifds_command(
     """Next position command of every UAV of every swarm (eq. 9.2).
 
     UAV ``i``'s obstacles are the other UAVs (collision radius ``2 rho_u``, moving with their
-    velocity) and the hazards within ``d_nei`` (radius ``rho_u + rho_o``, static). With
+    velocity) and the hazards within ``d_nei`` (radius ``rho_u + rho_o``, static), each sphere grown by
+    ``cfg.ifds_margin`` (default 0). With
     ``local=True`` (CTFDE, or a CTPDE UAV cut off from the planner) only the UAVs within ``d_nei``
     count; with ``local=False`` (the CTPDE centralised planner) every other UAV does.
 
@@ -88,7 +89,7 @@ def obstacle_flow(
     The obstacle rules of :func:`swarm_ifds_command` for any set of planning points: the UAVs
     ``uav_position`` (radius ``2 rho_u``, moving with ``uav_velocity``) that ``uav_mask`` admits,
     all of them (``local=False``) or those within ``d_nei`` (``local=True``), and the hazards within
-    ``d_nei`` (radius ``rho_u + hazard_radius``, static). Used for the swarm's own step and for
+    ``d_nei`` (radius ``rho_u + hazard_radius``, static), every radius grown by ``cfg.ifds_margin``. Used for the swarm's own step and for
     what-if steps (a UAV at a trial position among predicted neighbours).
 
     Args:
@@ -123,6 +124,8 @@ def obstacle_flow(
     else:
         hz_radius = (cfg.rho_u + hazard_radius.to(dist.dtype)).expand_as(hz_dist)
         radius = torch.cat([hz_radius.new_full((*hz_radius.shape[:-1], m), cfg.rho_ij), hz_radius], -1)
+    if cfg.ifds_margin:
+        radius = radius + cfg.ifds_margin
     r_goal = position - goal
     d_goal = r_goal.norm(dim=-1, keepdim=True)
     u = r_goal * (-cfg.v0 / d_goal.clamp(min=cfg.v0 * cfg.dt))

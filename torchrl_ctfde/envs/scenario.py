@@ -95,6 +95,15 @@ class ScenarioConfig:
             :func:`~torchrl_ctfde.envs.observation.build_observation`); ``"absolute"``: eq. (7)
             read literally, world coordinates unscaled (what actors saved before this field
             existed were trained with).
+        ifds_margin: clearance the IFDS keeps beyond every contact radius: the planner flows around
+            spheres of radius ``rho_ij + ifds_margin`` (UAVs) and ``rho_ik + ifds_margin``
+            (hazards), while contacts, the reward and the hazards' spawn test keep ``rho_ij`` and
+            ``rho_ik``. The modulation only keeps a UAV on or outside the sphere it flows around, and
+            a discrete step or a moving neighbour can cross that surface, so a planner whose sphere is
+            the contact sphere grazes it (two UAVs side by side at exactly ``rho_ij`` touch at every
+            other step). Must be below ``goal_spacing - rho_ij`` (a UAV parked at a shared target must
+            not cover its neighbour's goal) and ``d_nei - rho_ik``. Ours: ``0`` (the paper's IFDS,
+            which plans around the contact spheres); ``benchmarks/README`` measures ``0.05``.
 
     Examples:
         >>> from torchrl_ctfde.envs import ScenarioConfig
@@ -135,6 +144,7 @@ class ScenarioConfig:
     goal_spacing: float | None = None
     tangent_frame: str = "obstacle"
     observation: str = "relative"
+    ifds_margin: float = 0.0
 
     def __post_init__(self):
         check_choice("tangent_frame", self.tangent_frame, TANGENT_FRAMES)
@@ -188,6 +198,9 @@ class ScenarioConfig:
         if self.goal_spacing is None:
             self.goal_spacing = 2 * self.rho_u + self.d_thr + 0.1
         require(self.goal_spacing > 0, "goal_spacing", "> 0", self.goal_spacing)
+        bound = min(self.goal_spacing - self.rho_ij, self.d_nei - self.rho_ik)
+        require(0 <= self.ifds_margin < bound, "ifds_margin",
+                f"in [0, {bound:g}) (min(goal_spacing - 2 rho_u, d_nei - rho_u - rho_o))", self.ifds_margin)
 
     @property
     def rho_ij(self) -> float:
