@@ -22,6 +22,7 @@ from torchrl_ctfde.deploy import (
 )
 from torchrl_ctfde.deploy.closed_loop import run_closed_loop
 from torchrl_ctfde.deploy.serve import GroundStation
+from torchrl_ctfde.envs.planning import swarm_ifds_command
 from torchrl_ctfde.envs.uav_env import UAVPathfindingEnv
 from torchrl_ctfde.modules.actor_critic import make_actor
 from torchrl_ctfde.transforms.mean_field import MeanFieldTransform
@@ -188,6 +189,36 @@ def test_swarm_runtime_commands_equal_env_next_position(policy_file, tmp_path, m
         moved += float((nxt - agents["position"]).norm(dim=-1).sum())
         td = out["next"]
     assert moved > 1.0  # the swarms did fly
+
+
+def test_runtime_plans_with_the_checkpoints_ifds_margin(tmp_path):
+    """A policy trained with an IFDS margin is served with it: the runtime's commands are the env's
+    next positions under that margin (and differ from the same actor's without one)."""
+    from torchrl_ctfde.envs import ScenarioConfig
+
+    ckpt = _checkpoint(None)
+    ckpt["config"]["scenario"] = {"ifds_margin": 0.1}
+    runtime = SwarmRuntime.load(export_policy(ckpt, tmp_path / "margin.pt2"))
+    assert runtime.scenario.ifds_margin == 0.1
+    actor, _ = build_actor(ckpt)
+    env = UAVPathfindingEnv(num_envs=3, n_uavs=6, n_targets=4, change_interval=5, mode="ctfde", seed=3,
+                            scenario=ScenarioConfig(ifds_margin=0.1))
+    td = env.reset()
+    moved_apart = 0.0
+    for _ in range(20):
+        agents = td["agents"]
+        args = (agents["position"], agents["velocity"], agents["start"], agents["goal"],
+                td["hazards", "position"], td["hazards", "mask"][..., 0])
+        decision = runtime.act(*args, parked=agents["info", "reached"][..., 0])
+        with torch.no_grad():
+            td = actor(td)
+        out = env.step(td)
+        torch.testing.assert_close(decision.command, out["next", "agents", "position"], rtol=0, atol=1e-6)
+        plain, _, _ = swarm_ifds_command(ScenarioConfig(), agents["position"], agents["velocity"], agents["goal"],
+                                         td["agents", "action"], *args[4:], parked=agents["info", "reached"][..., 0])
+        moved_apart = max(moved_apart, float((plain - decision.command).norm(dim=-1).max()))
+        td = out["next"]
+    assert moved_apart > 1e-3  # the margin changed some command
 
 
 def test_uav_runtime_equals_swarm_runtime(policy_file):
