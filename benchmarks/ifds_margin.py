@@ -7,7 +7,8 @@ For every ``--margins`` value ``m`` and every instance set (``--eval-seeds`` sta
 ``--instances`` each; 10,000 is ``learning.py``'s held-out set): the constant tuned with margin
 ``m`` (the cache of ``learning.py``, tuned when missing), the fixed IFDS (box mid-point) and the
 privileged lookahead, all planning with margin ``m``: success, return per UAV and contacts per
-instance. Each ``--runs LABEL=DIR`` (``DIR/seed_<s>/actor.pt``) flies the same instances with its
+instance; and the tuned constant's score on its 32 tuning instances (seeds 20,000-20,031), by which
+a user tuning the margin beside the constant picks it (the best is starred). Each ``--runs LABEL=DIR`` (``DIR/seed_<s>/actor.pt``) flies the same instances with its
 planner's margin replaced by ``m`` (``scenario_overrides``), paired per instance against the
 constant tuned at ``m``. Prints a table; writes ``--out`` with the commit.
 """
@@ -63,7 +64,8 @@ def main(argv=None) -> int:
         refs = {"tuned": tuned, "fixed": FixedIFDSPolicy()}
         if not args.no_lookahead:
             refs["lookahead"] = LookaheadIFDSPolicy(scene, mode="ctfde")
-        cell = out["margins"][f"{m:g}"] = {"tuned_action": tuned.action.tolist(), "sets": {}}
+        tuning_score = float(np.max(tuned.scores["score"]))
+        cell = out["margins"][f"{m:g}"] = {"tuned_action": tuned.action.tolist(), "tuning_score": tuning_score, "sets": {}}
         for first in args.eval_seeds:
             seeds = list(range(first, first + args.instances))
             env = _reference_env(spec, len(seeds))
@@ -87,6 +89,11 @@ def main(argv=None) -> int:
                 row[name].pop("per_instance_return")
             cell["sets"][str(first)] = row
             lines.append((m, first, row))
+    best = max(out["margins"], key=lambda k: out["margins"][k]["tuning_score"])
+    out["best_margin_on_tuning_instances"] = float(best)
+    print("tuned constant on its tuning instances: " + ", ".join(
+        f"margin {k}{'*' if k == best else ''} {v['tuning_score']:.2f} {np.round(v['tuned_action'], 3).tolist()}"
+        for k, v in out["margins"].items()))
     print(f"{'margin':>6} | {'set':>6} | tuned return (Co.) | fixed (Co.) | lookahead (Co.) | runs: vs tuned per seed (Co. per seed)")
     for m, first, row in lines:
         refs_txt = " | ".join(f"{row[n]['return']['mean']:.2f} ({row[n]['collisions']:.2f})" if n in row else "-"
@@ -97,8 +104,41 @@ def main(argv=None) -> int:
         print(f"{m:>6g} | {first:>6} | {refs_txt} | {runs_txt}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=2))
-    print(f"wrote {args.out}")
+    _plot(out, list(actors), args.eval_seeds, args.out.with_suffix(".png"))
+    print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
     return 0
+
+
+def _plot(out: dict, labels, sets, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    margins = sorted(out["margins"], key=float)
+    x = [float(m) for m in margins]
+    fig, axes = plt.subplots(2, len(sets), figsize=(4.2 * len(sets), 6), squeeze=False, sharex=True)
+    for j, first in enumerate(sets):
+        rows = [out["margins"][m]["sets"][str(first)] for m in margins]
+        for name, style in (("tuned", "o-"), ("fixed", "s:"), ("lookahead", "^--")):
+            if name in rows[0]:
+                axes[0, j].plot(x, [r[name]["return"]["mean"] for r in rows], style, label=name)
+                axes[1, j].plot(x, [r[name]["collisions"] for r in rows], style, label=name)
+        for label in labels:
+            tuned = np.array([r["tuned"]["return"]["mean"] for r in rows])
+            gain = np.array([r[label]["paired_vs_tuned"]["mean"] for r in rows])
+            half = np.array([r[label]["paired_vs_tuned"]["ci95"] for r in rows])
+            axes[0, j].errorbar(x, tuned + gain, yerr=half, fmt="d-", capsize=3, label=f"{label} (mean of seeds)")
+            axes[1, j].plot(x, [r[label]["collisions"]["mean"] for r in rows], "d-", label=label)
+        axes[0, j].set_title(f"{out['instances']} U6/V15 instances from seed {first}", fontsize=9)
+        axes[1, j].set_xlabel("env.scenario.ifds_margin (m)")
+    axes[0, 0].set_ylabel("return per UAV")
+    axes[1, 0].set_ylabel("contacts per instance")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(f"IFDS margin, commit {out['commit']}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
