@@ -170,16 +170,19 @@ def test_obstacle_frame_tangent_is_orthogonal_to_the_normal():
     assert bool((tangential.norm(dim=-1) > 1e-3).all())
 
 
-def test_swarm_command_per_hazard_radius():
-    from torchrl_ctfde.envs.planning import swarm_ifds_command
-
-    cfg = ScenarioConfig()
-    g = torch.Generator().manual_seed(4)
-    p = torch.rand(3, 5, 3, generator=g) * 4 - 2 + torch.tensor([0.0, 0.0, 2.0])
+def _random_swarms(seed: int, span: float):
+    """Three seeded swarms of five UAVs and four hazard slots (some empty) in a ``span``-wide cube at 2 m."""
+    g = torch.Generator().manual_seed(seed)
+    p = torch.rand(3, 5, 3, generator=g) * span - span / 2 + torch.tensor([0.0, 0.0, 2.0])
     v = torch.rand(3, 5, 3, generator=g) - 0.5
     a = 0.1 + 2.9 * torch.rand(3, 5, 3, generator=g)
-    hz = torch.rand(3, 4, 3, generator=g) * 4 - 2 + torch.tensor([0.0, 0.0, 2.0])
-    mask = torch.rand(3, 4, generator=g) > 0.2
+    hz = torch.rand(3, 4, 3, generator=g) * span - span / 2 + torch.tensor([0.0, 0.0, 2.0])
+    return p, v, a, hz, torch.rand(3, 4, generator=g) > 0.2
+
+
+def test_swarm_command_per_hazard_radius():
+    cfg = ScenarioConfig()
+    p, v, a, hz, mask = _random_swarms(4, 4.0)
     default = swarm_ifds_command(cfg, p, v, p + 2, a, hz, mask)[0]
     same = swarm_ifds_command(cfg, p, v, p + 2, a, hz, mask, hazard_radius=torch.full((3, 4), cfg.rho_o))[0]
     torch.testing.assert_close(same, default, rtol=0, atol=0)
@@ -209,15 +212,8 @@ def test_scenario_constants_are_pinned():
 def test_ifds_margin_plans_around_spheres_grown_by_it():
     """``ifds_margin=m`` plans exactly as a scene whose UAV and hazard radii are ``m / 2`` larger
     (``2 rho_u + m``, ``rho_u + rho_o + m``), and moves the plan where an obstacle is near."""
-    from torchrl_ctfde.envs.planning import swarm_ifds_command
-
     m = 0.1
-    g = torch.Generator().manual_seed(5)
-    p = torch.rand(3, 5, 3, generator=g) * 3 - 1.5 + torch.tensor([0.0, 0.0, 2.0])
-    v = torch.rand(3, 5, 3, generator=g) - 0.5
-    a = 0.1 + 2.9 * torch.rand(3, 5, 3, generator=g)
-    hz = torch.rand(3, 4, 3, generator=g) * 3 - 1.5 + torch.tensor([0.0, 0.0, 2.0])
-    mask = torch.rand(3, 4, generator=g) > 0.2
+    p, v, a, hz, mask = _random_swarms(5, 3.0)
     margin = swarm_ifds_command(ScenarioConfig(ifds_margin=m), p, v, p + 2, a, hz, mask)[0]
     grown = swarm_ifds_command(ScenarioConfig(rho_u=0.2 + m / 2, rho_o=0.5 + m / 2), p, v, p + 2, a, hz, mask)[0]
     torch.testing.assert_close(margin, grown)
