@@ -13,6 +13,14 @@ search:
   instances: 32
   elite: 16
   mirrored: true
+env:
+  scenario:
+    # the IFDS keeps 0.15 m beyond every contact radius: the margin by which the tuned constant
+    # scores best on its 32 tuning instances (0 / 0.05 / 0.1 / 0.15 / 0.2: -57.04 / -56.25 /
+    # -55.61 / -55.29 / -55.64), so the constant the actor is measured against plans with it too;
+    # five seeds: no contact on the 100 held-out instances (0.10 per instance at 0), +3.0% over the
+    # constant tuned at 0.15 (benchmarks/README, "The IFDS margin")
+    ifds_margin: 0.15
 model:
   actor_head: residual
   actor_cells: []
