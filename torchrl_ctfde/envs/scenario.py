@@ -103,7 +103,8 @@ class ScenarioConfig:
             the contact sphere grazes it (two UAVs side by side at exactly ``rho_ij`` touch at every
             other step). Must be below ``goal_spacing - rho_ij`` (a UAV parked at a shared target must
             not cover its neighbour's goal) and ``d_nei - rho_ik``. Ours: ``0`` (the paper's IFDS,
-            which plans around the contact spheres); ``benchmarks/README`` measures ``0.05``.
+            which plans around the contact spheres); ``search=cem`` sets ``0.15``, the margin
+            the tuned constant scores best with (``benchmarks/ifds_margin.py``).
 
     Examples:
         >>> from torchrl_ctfde.envs import ScenarioConfig

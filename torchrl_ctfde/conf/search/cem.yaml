@@ -5,9 +5,10 @@
 search:
   method: cem
   # CMA-ES's log weights over the best half of 32 candidates, each flown on 32 instances (the env
-  # steps of 16 x 64), drawn in mirrored pairs: five seeds of 60 generations, +3.8% +- 1.1% over
-  # the tuned constant, 3% or more in every seed; equal weights over the best 4 of 16 x 64: +2.6%
-  # +- 0.8%, one seed at 3% (benchmarks/README, "Recombination weights")
+  # steps of 16 x 64), drawn in mirrored pairs: five seeds of 60 generations without the IFDS
+  # margin below, +3.8% +- 1.1% over the tuned constant, 3% or more in every seed; equal weights
+  # over the best 4 of 16 x 64: +2.6% +- 0.8%, one seed at 3% (benchmarks/README,
+  # "Recombination weights")
   weights: log
   population: 32
   instances: 32
