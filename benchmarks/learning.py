@@ -14,6 +14,7 @@ batched, every env replaying its seeded instance), and so do, on the same instan
 
 * the tuned constant (:class:`~torchrl_ctfde.planners.TunedIFDSPolicy`, 5x5x5 grid on 32 tuning
   instances from seed 20,000; cached in ``results/tuned_ifds/``): the bar a learned policy must clear;
+  it and the IFDS references below plan with the runs' ``env.scenario.ifds_margin``;
 * the fixed IFDS (action-box mid-point), ORCA-3D, and the privileged
   :class:`~torchrl_ctfde.planners.LookaheadIFDSPolicy` (the ceiling).
 

@@ -7,7 +7,8 @@ Each ``--runs LABEL=DIR`` is a run directory of ``examples/ctfde_mpc.py`` with `
 subdirectories (several seeds: ``seeds=[0,1,2,3,4]``). Every seed's ``actor.pt`` (the
 validation's choice) and ``actor_final.pt`` (the last actor) fly ``--instances`` U6/V15
 instances from each ``--eval-seeds`` start (10,000: the held-out set of ``learning.py``),
-beside the tuned constant (the cache of ``learning.py``) on the same instances. Per run, set and
+beside the tuned constant (the cache of ``learning.py``; tuned with the run's IFDS margin,
+``env.scenario.ifds_margin``, read from its actor file) on the same instances. Per run, set and
 file: the paired difference of return per UAV against the constant per seed (95% interval over
 instances), its mean over seeds (95% over seeds), collisions and success per seed. Prints a
 table; writes ``--out`` with the commit.
