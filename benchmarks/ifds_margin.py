@@ -7,10 +7,11 @@ For every ``--margins`` value ``m`` and every instance set (``--eval-seeds`` sta
 ``--instances`` each; 10,000 is ``learning.py``'s held-out set): the constant tuned with margin
 ``m`` (the cache of ``learning.py``, tuned when missing), the fixed IFDS (box mid-point) and the
 privileged lookahead, all planning with margin ``m``: success, return per UAV and contacts per
-instance; and the tuned constant's score on its 32 tuning instances (seeds 20,000-20,031), by which
-a user tuning the margin beside the constant picks it (the best is starred). Each ``--runs LABEL=DIR`` (``DIR/seed_<s>/actor.pt``) flies the same instances with its
-planner's margin replaced by ``m`` (``scenario_overrides``), paired per instance against the
-constant tuned at ``m``. Prints a table; writes ``--out`` with the commit.
+instance; and the tuned constant's score on its 32 tuning instances (seeds 20,000-20,031), by
+which a user tuning the margin beside the constant picks it (the best is starred). Each
+``--runs LABEL=DIR`` (``DIR/seed_<s>/actor.pt``) flies the same instances with its planner's
+margin replaced by ``m`` (``scenario_overrides``), paired per instance against the constant tuned
+at ``m``. Prints a table; writes ``--out`` with the commit.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from torchrl_ctfde.planners import FixedIFDSPolicy, LookaheadIFDSPolicy
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--margins", type=float, nargs="+", default=[0.0, 0.05, 0.1, 0.2])
+    p.add_argument("--margins", type=float, nargs="+", default=[0.0, 0.05, 0.1, 0.15, 0.2])
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[10_000, 30_000], help="first seed of each instance set")
     p.add_argument("--instances", type=int, default=100)
     p.add_argument("--max-steps", type=int, default=300)

@@ -173,7 +173,7 @@ def main(argv=None):
             runs[(variant, seed)] = {"wall_time": final["wall_time"], "frames": final["frames"]}
     env_cfg = cfg.env
 
-    # the reference methods on the held-out instances; they plan with the runs' IFDS (its margin included) in the default scene
+    # the reference methods on the held-out instances, planning with the runs' IFDS margin in the default scene
     scene = ScenarioConfig(ifds_margin=env_cfg.scenario.ifds_margin)
     spec = InstanceSpec(n_uavs=env_cfg.n_uavs, change_interval=env_cfg.change_interval, seed=0,
                         max_steps=env_cfg.max_steps, scenario=scene)

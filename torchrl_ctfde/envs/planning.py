@@ -89,8 +89,9 @@ def obstacle_flow(
     The obstacle rules of :func:`swarm_ifds_command` for any set of planning points: the UAVs
     ``uav_position`` (radius ``2 rho_u``, moving with ``uav_velocity``) that ``uav_mask`` admits,
     all of them (``local=False``) or those within ``d_nei`` (``local=True``), and the hazards within
-    ``d_nei`` (radius ``rho_u + hazard_radius``, static), every radius grown by ``cfg.ifds_margin``. Used for the swarm's own step and for
-    what-if steps (a UAV at a trial position among predicted neighbours).
+    ``d_nei`` (radius ``rho_u + hazard_radius``, static), every radius grown by
+    ``cfg.ifds_margin``. Used for the swarm's own step and for what-if steps (a UAV at a trial
+    position among predicted neighbours).
 
     Args:
         cfg: scenario constants (``tangent_frame`` included).
