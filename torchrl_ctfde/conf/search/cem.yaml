@@ -20,7 +20,9 @@ env:
     # scores best on its 32 tuning instances (0 / 0.05 / 0.1 / 0.15 / 0.2: -57.04 / -56.25 /
     # -55.61 / -55.29 / -55.64), so the constant the actor is measured against plans with it too;
     # five seeds: no contact on the 100 held-out instances (0.10 per instance at 0), +3.0% over the
-    # constant tuned at 0.15 (benchmarks/README, "The IFDS margin")
+    # constant tuned at 0.15, three seeds at 3%; with search.population=64 search.elite=32 (twice
+    # the env steps, so not the main job's): +4.5%, every seed at 3% or more, no contact, 100%
+    # success (benchmarks/README, "ifds_margin.py")
     ifds_margin: 0.15
 model:
   actor_head: residual
