@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learning import RESULTS, _fly, _reference_env, _tuned, ci95
+from learning import RESULTS, _fly, _heldout_spec, _paired_seed, _reference_env, _tuned, ci95
 from provenance import source_commit
 from search_ablation import _run_arg
 from torchrl_ctfde.envs import ScenarioConfig
-from torchrl_ctfde.evaluation import InstanceSpec, load_actor_checkpoint
+from torchrl_ctfde.evaluation import load_actor_checkpoint
 from torchrl_ctfde.planners import FixedIFDSPolicy, LookaheadIFDSPolicy
 
 
@@ -59,8 +59,8 @@ def main(argv=None) -> int:
            "runs": {label: str(run) for label, run in args.runs}, "margins": {}}
     lines = []
     for m in args.margins:
-        scene = ScenarioConfig(ifds_margin=m)
-        spec = InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=args.max_steps, scenario=scene)
+        spec = _heldout_spec(args.max_steps, m)
+        scene = spec.scenario
         tuned = _tuned(RESULTS / "tuned_ifds", spec)
         refs = {"tuned": tuned, "fixed": FixedIFDSPolicy()}
         if not args.no_lookahead:
@@ -77,13 +77,9 @@ def main(argv=None) -> int:
                              "collisions": float(got["collisions"].mean()), "per_instance_return": got["return"].tolist()}
             base = np.asarray(row["tuned"]["per_instance_return"])
             for label, seeded in actors.items():
-                per_seed = []
-                for seed, method in seeded:
-                    got = _fly(method.make_env(InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=args.max_steps),
-                                               num_envs=len(seeds), scenario_overrides={"ifds_margin": m}),
-                               method.policy, seeds)
-                    per_seed.append({"seed": seed, "paired_vs_tuned": ci95(got["return"] - base),
-                                     "collisions": float(got["collisions"].mean()), "success": float(got["success"].mean())})
+                per_seed = [{"seed": seed, **_paired_seed(method, _heldout_spec(args.max_steps), seeds, base,
+                                                          scenario_overrides={"ifds_margin": m})}
+                            for seed, method in seeded]
                 row[label] = {"per_seed": per_seed, "paired_vs_tuned": ci95([s["paired_vs_tuned"]["mean"] for s in per_seed]),
                               "collisions": ci95([s["collisions"] for s in per_seed])}
             for name in refs:

@@ -102,6 +102,20 @@ def _reference_env(spec: InstanceSpec, num_envs: int) -> UAVPathfindingEnv:
     return UAVPathfindingEnv(mode="ctfde", **{**spec.env_kwargs(), "num_envs": num_envs})
 
 
+def _heldout_spec(max_steps: int, ifds_margin: float = 0.0, n_uavs: int = 6, change_interval: int = 15) -> InstanceSpec:
+    """The scene of the held-out instances (default U6/V15), its IFDS planning with ``ifds_margin``."""
+    return InstanceSpec(n_uavs=n_uavs, change_interval=change_interval, seed=0, max_steps=max_steps,
+                        scenario=ScenarioConfig(ifds_margin=ifds_margin))
+
+
+def _paired_seed(method, spec: InstanceSpec, seeds, base, **env_overrides) -> dict:
+    """One trained actor on ``seeds`` in ``spec``'s scene (``env_overrides``: of its ``make_env``),
+    its return paired per instance against ``base``; its collisions and success."""
+    got = _fly(method.make_env(spec, num_envs=len(seeds), **env_overrides), method.policy, seeds)
+    return {"paired_vs_tuned": ci95(got["return"] - base), "collisions": float(got["collisions"].mean()),
+            "success": float(got["success"].mean())}
+
+
 def _tuned(tuned_dir: Path, spec: InstanceSpec) -> TunedIFDSPolicy:
     """The constant tuned on 32 instances from seed 20,000 in ``spec``'s scene, cached in ``tuned_dir``.
 
@@ -174,9 +188,8 @@ def main(argv=None):
     env_cfg = cfg.env
 
     # the reference methods on the held-out instances, planning with the runs' IFDS margin in the default scene
-    scene = ScenarioConfig(ifds_margin=env_cfg.scenario.ifds_margin)
-    spec = InstanceSpec(n_uavs=env_cfg.n_uavs, change_interval=env_cfg.change_interval, seed=0,
-                        max_steps=env_cfg.max_steps, scenario=scene)
+    spec = _heldout_spec(env_cfg.max_steps, env_cfg.scenario.ifds_margin, env_cfg.n_uavs, env_cfg.change_interval)
+    scene = spec.scenario
     ref_env = _reference_env(spec, len(seeds))
     tuned = _tuned(results / "tuned_ifds", spec)
     refs = {

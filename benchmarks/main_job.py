@@ -20,10 +20,9 @@ from pathlib import Path
 
 import torch
 
-from learning import RESULTS, _fly, _reference_env, _tuned, ci95
+from learning import RESULTS, _fly, _heldout_spec, _reference_env, _tuned, ci95
 from provenance import source_commit
-from torchrl_ctfde.envs import ScenarioConfig
-from torchrl_ctfde.evaluation import InstanceSpec, load_actor_checkpoint
+from torchrl_ctfde.evaluation import load_actor_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the hydra overrides of the README's main job (``python examples/ctfde_mpc.py <these>``; a test keeps them equal)
@@ -55,9 +54,8 @@ def main(argv=None) -> int:
     run = args.run / "seed_0"
     state = torch.load(run / "checkpoint.pt", weights_only=False)
     seeds = list(range(args.eval_seed, args.eval_seed + args.instances))
-    margin = float(state["config"]["env"]["scenario"].get("ifds_margin", 0.0))
-    spec = InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=int(state["config"]["env"]["max_steps"]),
-                        scenario=ScenarioConfig(ifds_margin=margin))
+    spec = _heldout_spec(int(state["config"]["env"]["max_steps"]),
+                         float(state["config"]["env"]["scenario"].get("ifds_margin", 0.0)))
     ref_env = _reference_env(spec, len(seeds))
     tuned = _tuned(RESULTS / "tuned_ifds", spec)
     base = _fly(ref_env, tuned, seeds)["return"]

@@ -23,10 +23,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learning import RESULTS, _fly, _reference_env, _tuned, ci95
+from learning import RESULTS, _fly, _heldout_spec, _paired_seed, _reference_env, _tuned, ci95
 from provenance import source_commit
-from torchrl_ctfde.envs import ScenarioConfig
-from torchrl_ctfde.evaluation import InstanceSpec, load_actor_checkpoint
+from torchrl_ctfde.evaluation import load_actor_checkpoint
 
 FILES = ("actor.pt", "actor_final.pt")
 
@@ -60,8 +59,7 @@ def main(argv=None) -> int:
     def baseline(margin: float, first: int):
         """The tuned constant's returns on the set from ``first``, planned with the runs' IFDS margin."""
         if (margin, first) not in base:
-            spec = InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=args.max_steps,
-                                scenario=ScenarioConfig(ifds_margin=margin))
+            spec = _heldout_spec(args.max_steps, margin)
             tuned = _tuned(RESULTS / "tuned_ifds", spec)
             got = _fly(_reference_env(spec, args.instances), tuned, list(range(first, first + args.instances)))
             base[margin, first] = got["return"]
@@ -82,13 +80,9 @@ def main(argv=None) -> int:
             for name in FILES:
                 per_seed = []
                 for d in seed_dirs:
-                    m = load_actor_checkpoint(d / name, name=name)
-                    got = _fly(m.make_env(InstanceSpec(n_uavs=6, change_interval=15, seed=0, max_steps=args.max_steps),
-                                          num_envs=len(seeds)), m.policy, seeds)
-                    diff = got["return"] - tuned_return
-                    per_seed.append({"seed": int(d.name.split("_")[1]), "paired_vs_tuned": ci95(diff),
-                                     "collisions": float(got["collisions"].mean()),
-                                     "success": float(got["success"].mean())})
+                    per_seed.append({"seed": int(d.name.split("_")[1]),
+                                     **_paired_seed(load_actor_checkpoint(d / name, name=name),
+                                                    _heldout_spec(args.max_steps), seeds, tuned_return)})
                 means = [s["paired_vs_tuned"]["mean"] for s in per_seed]
                 cell[name] = {"per_seed": per_seed, "paired_vs_tuned": ci95(means),
                               "relative_vs_tuned": float(np.mean(means) / abs(tuned_return.mean())),
