@@ -3,8 +3,10 @@
 Rows: RRT* (OMPL, APF-biased), ACO (chaotic-polarized-simulated, torch), ORCA-3D (RVO2-3D, not in
 the paper), the IFDS baselines flown in CTFDE planning (fixed: the action-box mid-point; tuned:
 the best constant of a 5x5x5 grid on ``--tune-instances`` instances disjoint from the table's,
-tuned per cell and cached under ``--out/tuned_ifds/``; lookahead: the privileged per-step search,
-the ceiling), and the learned Dec-DDPG, CTPDE, CTFDE, CTFDE-MPC and CTFDE-MPC (CEM) when their
+tuned per cell and cached under ``--out/tuned_ifds/``; tuned, margin: the same, tuned and flown
+with the IFDS keeping ``--ifds-margin`` beyond every contact radius, by default the margin of
+``conf/search/cem.yaml`` that the searched actor flies with; lookahead: the privileged per-step
+search, the ceiling), and the learned Dec-DDPG, CTPDE, CTFDE, CTFDE-MPC and CTFDE-MPC (CEM) when their
 checkpoints exist (``<checkpoint-dir>/{dec_ddpg,ctpde,ctfde,ctfde_mpc,ctfde_mpc_cem}.pt``, see
 ``torchrl_ctfde.evaluation.load_actor_checkpoint``); otherwise those rows say "not trained yet".
 
@@ -34,6 +36,7 @@ from typing import Dict, List, Optional
 import torch
 
 from provenance import source_commit
+from torchrl_ctfde.envs import ScenarioConfig
 from torchrl_ctfde.evaluation import (
     BACKENDS,
     PAPER_TABLE1,
@@ -61,11 +64,19 @@ from torchrl_ctfde.planners import (
 )
 
 RESULTS = Path(__file__).resolve().parent / "results"
-PLANNERS = ("RRT*", "ACO", "ORCA-3D", "IFDS (fixed)", "IFDS (tuned)", "IFDS (lookahead)")
+PLANNERS = ("RRT*", "ACO", "ORCA-3D", "IFDS (fixed)", "IFDS (tuned)", "IFDS (tuned, margin)", "IFDS (lookahead)")
 #: row name -> checkpoint file stem; "CTFDE-MPC (CEM)" is CTFDE-MPC's actor searched by the cross-entropy
 #: method (``search=cem``, a residual around the tuned constant), the others are gradient-trained
 LEARNED = {"Dec-DDPG": "dec_ddpg", "CTPDE": "ctpde", "CTFDE": "ctfde", "CTFDE-MPC": "ctfde_mpc",
            "CTFDE-MPC (CEM)": "ctfde_mpc_cem"}
+
+
+def search_margin() -> float:
+    """The IFDS margin of ``conf/search/cem.yaml`` (what ``search=cem`` trains and flies with)."""
+    from omegaconf import OmegaConf
+
+    path = Path(__file__).resolve().parents[1] / "torchrl_ctfde" / "conf" / "search" / "cem.yaml"
+    return float(OmegaConf.load(path).env.scenario.ifds_margin)
 
 
 def add_common_args(p: argparse.ArgumentParser, instances: int, learned: List[str]) -> None:
@@ -82,6 +93,8 @@ def add_common_args(p: argparse.ArgumentParser, instances: int, learned: List[st
                    help="torch threads (1: on a shared 2-core machine more threads slow small ops ~10x)")
     p.add_argument("--tune-instances", type=int, default=32, help="tuning instances of IFDS (tuned)")
     p.add_argument("--tune-seed", type=int, default=20000, help="seed of the first tuning instance")
+    p.add_argument("--ifds-margin", type=float, default=search_margin(),
+                   help="IFDS margin of the 'IFDS (tuned, margin)' row (default: conf/search/cem.yaml's)")
     p.add_argument("--out", type=Path, default=RESULTS)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--backend", choices=BACKENDS, default="serial",
@@ -103,6 +116,9 @@ def build_parser_defaults(argv=()) -> argparse.Namespace:
 def check_args(args) -> None:
     if args.instances < 1 or args.tune_instances < 1:
         raise SystemExit(f"--instances and --tune-instances must be >= 1, got {args.instances}, {args.tune_instances}")
+    if not 0.0 < args.ifds_margin < 0.5:
+        raise SystemExit(f"--ifds-margin must be in (0, 0.5) (ScenarioConfig.ifds_margin's range, 0 being "
+                         f"the 'IFDS (tuned)' row), got {args.ifds_margin}")
     if any(v < 1 for v in args.intervals):
         raise SystemExit(f"--intervals must be >= 1, got {args.intervals}")
     known = set(PLANNERS) | set(LEARNED)
@@ -117,21 +133,28 @@ def check_args(args) -> None:
         raise SystemExit("--ray-num-cpus bounds a local Ray only: leave it unset with --ray-address")
 
 
-def tuned_ifds(args, n_uavs: int, V: int) -> TunedIFDSPolicy:
-    """The tuned constant of a cell, from ``--out/tuned_ifds/u<n>_v<V>.json`` or tuned now and saved there."""
-    path = args.out / "tuned_ifds" / f"u{n_uavs}_v{V}.json"
+def tuned_ifds(args, n_uavs: int, V: int, margin: float = 0.0) -> TunedIFDSPolicy:
+    """The tuned constant of a cell, from ``--out/tuned_ifds/u<n>_v<V>[_m<margin>].json`` or tuned now and saved there.
+
+    ``margin``: the IFDS margin it is tuned (and then flown) with.
+    """
+    path = args.out / "tuned_ifds" / (f"u{n_uavs}_v{V}" + (f"_m{margin:g}" if margin else "") + ".json")
     seeds = list(range(args.tune_seed, args.tune_seed + args.tune_instances))
     if path.is_file():
         tuned = TunedIFDSPolicy.load(path)
-        if tuned.scores.get("seeds") == seeds and tuned.scores.get("max_steps", args.max_steps) == args.max_steps:
+        if (tuned.scores.get("seeds") == seeds and tuned.scores.get("max_steps", args.max_steps) == args.max_steps
+                and tuned.scores.get("ifds_margin", 0.0) == margin):
             return tuned
     t0 = time.perf_counter()
     tuned = TunedIFDSPolicy.tune(seeds, n_uavs=n_uavs, change_interval=V, max_steps=args.max_steps,
-                                 progress=not args.no_progress)
+                                 scenario=ScenarioConfig(ifds_margin=margin), progress=not args.no_progress)
     tuned.scores["max_steps"] = args.max_steps
     tuned.scores["tuning_seconds"] = time.perf_counter() - t0
+    if margin:
+        tuned.scores["ifds_margin"] = margin
     tuned.save(path)
-    print(f"U{n_uavs} V{V} IFDS (tuned): {tuned} in {tuned.scores['tuning_seconds']:.0f}s", flush=True)
+    print(f"U{n_uavs} V{V} IFDS (tuned{', margin %g' % margin if margin else ''}): {tuned} "
+          f"in {tuned.scores['tuning_seconds']:.0f}s", flush=True)
     return tuned
 
 
@@ -147,6 +170,9 @@ def build_method(name: str, args, n_uavs: int = 6, V: int = 15):
         return PolicyMethod(FixedIFDSPolicy(), name=name, mode="ctfde")
     if name == "IFDS (tuned)":
         return PolicyMethod(tuned_ifds(args, n_uavs, V), name=name, mode="ctfde")
+    if name == "IFDS (tuned, margin)":
+        return PolicyMethod(tuned_ifds(args, n_uavs, V, args.ifds_margin), name=name, mode="ctfde",
+                            policy_scenario={"ifds_margin": args.ifds_margin})
     if name == "IFDS (lookahead)":
         return PolicyMethod(LookaheadIFDSPolicy(mode="ctfde"), name=name, mode="ctfde")
     path = args.checkpoint_dir / f"{LEARNED[name]}.pt"
@@ -154,7 +180,10 @@ def build_method(name: str, args, n_uavs: int = 6, V: int = 15):
 
 
 #: The arguments that shape the instance rows: a resumed table must have been run with the same.
-ROW_ARGS = ("seed", "max_steps", "rrt_budget", "aco_iterations", "aco_ants", "tune_instances", "tune_seed", "checkpoint_dir")
+ROW_ARGS = ("seed", "max_steps", "rrt_budget", "aco_iterations", "aco_ants", "tune_instances", "tune_seed", "checkpoint_dir",
+            "ifds_margin")
+#: Row-shaping arguments added later: a file made before one existed has no row that depends on it.
+ROW_ARGS_ADDED = ("ifds_margin",)
 
 
 def _row_args(args) -> Dict:
@@ -166,7 +195,8 @@ def _open_rows(args, rows_path: Path) -> RowLog:
     meta = rows_path.with_suffix(".json")
     if args.resume and rows_path.is_file() and meta.is_file():
         before = json.loads(meta.read_text())
-        changed = [k for k in ROW_ARGS if before.get(k) != _row_args(args)[k]]
+        changed = [k for k in ROW_ARGS if before.get(k) != _row_args(args)[k]
+                   and not (k in ROW_ARGS_ADDED and k not in before)]
         if changed:
             raise SystemExit(
                 f"--resume: {rows_path} was made with other " + ", ".join(f"--{k.replace('_', '-')}={before.get(k)!r}"

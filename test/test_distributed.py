@@ -4,6 +4,7 @@ One local Ray (``num_cpus=2``, started by the library's :func:`init_local_ray`) 
 the hydra run joins it through ``collector.ray_address``.
 """
 import csv
+import json
 import math
 import socket
 import subprocess
@@ -309,3 +310,11 @@ def test_interrupted_table_keeps_its_rows_and_resumes_the_rest(tmp_path, monkeyp
     assert again[3].split(",")[:4] == full[3].split(",")[:4] and len(again) == 4
     with pytest.raises(SystemExit, match="--max-steps"):
         table1.main([*argv(max_steps=40), "--resume"])
+    with pytest.raises(SystemExit, match="--ifds-margin"):
+        table1.main([*argv(), "--ifds-margin", "0.1", "--resume"])
+    # a file made before --ifds-margin existed (no row of it could depend on it) resumes
+    meta = path.with_suffix(".json")
+    meta.write_text(json.dumps({k: v for k, v in json.loads(meta.read_text()).items() if k != "ifds_margin"}))
+    flown.clear()
+    assert table1.main([*argv(), "--ifds-margin", "0.1", "--resume"]) == 0
+    assert flown == [] and path.read_text().splitlines() == again

@@ -82,7 +82,7 @@ def test_rollout_example_bad_override_fails_naming_it(tmp_path, override, messag
 
 # ----------------------------------------------------------------------------- committed tables reproduce
 _RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
-_REPLAYED = ("IFDS (fixed)", "IFDS (tuned)", "ORCA-3D", "CTFDE-MPC", "CTFDE-MPC (CEM)", "Dec-DDPG")
+_REPLAYED = ("IFDS (fixed)", "IFDS (tuned)", "IFDS (tuned, margin)", "ORCA-3D", "CTFDE-MPC", "CTFDE-MPC (CEM)", "Dec-DDPG")
 
 
 @pytest.mark.parametrize("table", ["table1", "table2"])
@@ -108,6 +108,42 @@ def test_committed_table_rows_replay_with_this_code(table):
         for key in ("steps", "collisions", "success"):
             assert got[key] == pytest.approx(float(r[key]), abs=1e-6), (name, key)
         assert got["return"] == pytest.approx(float(r["return"]), abs=1e-3), name
+
+
+def test_policy_method_flies_its_policy_scenario_fields_on_the_instance():
+    from torchrl_ctfde.envs import ScenarioConfig
+
+    spec = InstanceSpec(n_uavs=3, change_interval=5, seed=7, max_steps=40, scenario=ScenarioConfig(rho_o=0.6))
+    method = PolicyMethod(FixedIFDSPolicy(), mode="ctfde", policy_scenario={"ifds_margin": 0.2})
+    env = method.make_env(spec)
+    assert env.scenario.ifds_margin == 0.2 and env.scenario.rho_o == 0.6  # the policy's field, the instance's scene
+    plain = PolicyMethod(FixedIFDSPolicy(), mode="ctfde")
+    assert plain.make_env(spec).scenario.ifds_margin == 0.0
+    # the margin changes the flight (the planner's spheres), same instance otherwise
+    with_margin, without = evaluate_instance(method, spec), evaluate_instance(plain, spec)
+    assert with_margin["error"] == without["error"] == ""
+    assert with_margin["path_length"] != pytest.approx(without["path_length"], abs=1e-6)
+    with pytest.raises(ValueError, match="policy_scenario may set only"):
+        PolicyMethod(FixedIFDSPolicy(), policy_scenario={"rho_o": 0.6})
+    with pytest.raises(ValueError, match="ifds_margin"):  # ScenarioConfig's range check, before the flight
+        PolicyMethod(FixedIFDSPolicy(), mode="ctfde", policy_scenario={"ifds_margin": 0.7}).make_env(spec)
+
+
+def test_tables_tuned_margin_row_is_tuned_and_flown_with_the_margin(tmp_path):
+    sys.path.insert(0, str(_RESULTS.parent))
+    import table1 as script
+
+    assert script.search_margin() == 0.15  # conf/search/cem.yaml's, what the searched actor flies with
+    args = script.build_parser_defaults(["--tune-instances", "2", "--max-steps", "30", "--out", str(tmp_path),
+                                         "--no-progress", "--ifds-margin", "0.1"])
+    method = script.build_method("IFDS (tuned, margin)", args, 2, 5)
+    assert method.policy_scenario == {"ifds_margin": 0.1}
+    assert method.policy.scores["ifds_margin"] == 0.1 and (tmp_path / "tuned_ifds" / "u2_v5_m0.1.json").is_file()
+    spec = InstanceSpec(n_uavs=2, change_interval=5, seed=1000, max_steps=30)
+    assert method.make_env(spec).scenario.ifds_margin == 0.1
+    for bad in ("0", "0.5"):
+        with pytest.raises(SystemExit, match="--ifds-margin"):
+            script.check_args(script.build_parser_defaults(["--ifds-margin", bad]))
 
 
 _SCENE = dict(

@@ -20,6 +20,7 @@ Per instance the runner measures:
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -30,7 +31,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import step_mdp
 
-from torchrl_ctfde.policy_spec import PolicySpec, make_policy_env, read_actor_file
+from torchrl_ctfde.policy_spec import POLICY_SCENARIO_FIELDS, PolicySpec, make_policy_env, read_actor_file
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.evaluation.metrics import METRIC_NAMES, episode_metrics
 
@@ -120,12 +121,35 @@ class PolicyMethod:
         spec: a trained actor's :class:`~torchrl_ctfde.policy_spec.PolicySpec`: its env is
             :func:`~torchrl_ctfde.policy_spec.make_policy_env` of the spec on the instance (the
             policy's mode, tangent frame, observation layout and mean field; the instance's scene).
+        policy_scenario: for a policy without ``spec``, the
+            :data:`~torchrl_ctfde.policy_spec.POLICY_SCENARIO_FIELDS` it flies with in place of the
+            instance's (e.g. ``{"ifds_margin": 0.15}`` for a constant tuned with that margin).
+
+    Raises:
+        ValueError: ``policy_scenario`` names a field that belongs to the instance, or is given
+            beside ``spec`` (a trained actor's fields come from its spec).
+
+    Examples:
+        >>> from torchrl_ctfde.planners import FixedIFDSPolicy
+        >>> method = PolicyMethod(FixedIFDSPolicy(), mode="ctfde", policy_scenario={"ifds_margin": 0.1})
+        >>> method.make_env(InstanceSpec(n_uavs=2, change_interval=5, seed=0)).scenario.ifds_margin
+        0.1
     """
 
     policy: Callable[[TensorDictBase], TensorDictBase]
     name: str = "policy"
     mode: str = "ctpde"
     spec: Optional[PolicySpec] = None
+    policy_scenario: Optional[Dict[str, Any]] = None
+
+    def __post_init__(self) -> None:
+        if self.policy_scenario:
+            bad = sorted(set(self.policy_scenario) - set(POLICY_SCENARIO_FIELDS))
+            if bad:
+                raise ValueError(f"PolicyMethod: policy_scenario may set only {POLICY_SCENARIO_FIELDS}, got {bad}.")
+            if self.spec is not None:
+                raise ValueError("PolicyMethod: give policy_scenario only for a policy without spec "
+                                 "(a trained actor flies its spec's scenario fields).")
 
     def make_env(self, spec: InstanceSpec, **overrides):
         """The env that flies ``spec`` for this policy (``overrides``: env arguments, e.g. ``num_envs``)."""
@@ -133,6 +157,8 @@ class PolicyMethod:
 
         kwargs = {**spec.env_kwargs(), **overrides}
         if self.spec is None:
+            if self.policy_scenario:
+                kwargs["scenario"] = dataclasses.replace(kwargs["scenario"], **self.policy_scenario)
             return UAVPathfindingEnv(mode=self.mode, **kwargs)
         return make_policy_env(self.spec, **kwargs)
 
