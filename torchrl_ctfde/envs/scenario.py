@@ -101,8 +101,12 @@ class ScenarioConfig:
             ``rho_ik``. The modulation only keeps a UAV on or outside the sphere it flows around, and
             a discrete step or a moving neighbour can cross that surface, so a planner whose sphere is
             the contact sphere grazes it (two UAVs side by side at exactly ``rho_ij`` touch at every
-            other step). Must be below ``goal_spacing - rho_ij`` (a UAV parked at a shared target must
-            not cover its neighbour's goal) and ``d_nei - rho_ik``. Ours: ``0`` (the paper's IFDS,
+            other step). Must be below ``goal_spacing - rho_ij`` (a UAV parked on its goal at a
+            shared target must not cover its neighbour's goal) and ``d_nei - rho_ik``. A UAV parks
+            anywhere within ``d_com`` of its goal, so even below that bound a parked UAV's grown
+            sphere can reach a neighbour's goal: in crowded target areas (U12 sharing four targets)
+            a margin makes IFDS stagnation short of the goal more frequent (``benchmarks/README.md``,
+            Table II). Ours: ``0`` (the paper's IFDS,
             which plans around the contact spheres); ``search=cem`` sets ``0.15``, the margin
             the tuned constant scores best with (``benchmarks/ifds_margin.py``).
 
