@@ -122,22 +122,11 @@ def _tuned(tuned_dir: Path, spec: InstanceSpec) -> TunedIFDSPolicy:
     The cache is ``u<n>_v<V>_obstacle_t<max_steps>.json``, with ``_m<ifds_margin>`` appended when
     the scene's IFDS keeps a margin (the constant is tuned with the planner it flies).
     """
-    seeds = list(range(20000, 20032))
     margin = spec.scenario.ifds_margin
     name = f"u{spec.n_uavs}_v{spec.change_interval}_obstacle_t{spec.max_steps}" + (f"_m{margin:g}" if margin else "")
-    path = tuned_dir / f"{name}.json"
-    if path.is_file():
-        tuned = TunedIFDSPolicy.load(path)
-        if (tuned.scores.get("seeds") == seeds and tuned.scores.get("max_steps") == spec.max_steps
-                and tuned.scores.get("ifds_margin", 0.0) == margin):
-            return tuned
-    tuned = TunedIFDSPolicy.tune(seeds, n_uavs=spec.n_uavs, change_interval=spec.change_interval,
-                                 max_steps=spec.max_steps, scenario=spec.scenario, progress=False)
-    tuned.scores.update(max_steps=spec.max_steps, tangent_frame=spec.scenario.tangent_frame)
-    if margin:
-        tuned.scores["ifds_margin"] = margin
-    tuned.save(path)
-    return tuned
+    return TunedIFDSPolicy.load_or_tune(tuned_dir / f"{name}.json", range(20000, 20032), n_uavs=spec.n_uavs,
+                                        change_interval=spec.change_interval, max_steps=spec.max_steps,
+                                        scenario=spec.scenario, progress=False)
 
 
 def _band(curves):

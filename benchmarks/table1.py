@@ -139,22 +139,12 @@ def tuned_ifds(args, n_uavs: int, V: int, margin: float = 0.0) -> TunedIFDSPolic
     ``margin``: the IFDS margin it is tuned (and then flown) with.
     """
     path = args.out / "tuned_ifds" / (f"u{n_uavs}_v{V}" + (f"_m{margin:g}" if margin else "") + ".json")
-    seeds = list(range(args.tune_seed, args.tune_seed + args.tune_instances))
-    if path.is_file():
-        tuned = TunedIFDSPolicy.load(path)
-        if (tuned.scores.get("seeds") == seeds and tuned.scores.get("max_steps", args.max_steps) == args.max_steps
-                and tuned.scores.get("ifds_margin", 0.0) == margin):
-            return tuned
-    t0 = time.perf_counter()
-    tuned = TunedIFDSPolicy.tune(seeds, n_uavs=n_uavs, change_interval=V, max_steps=args.max_steps,
-                                 scenario=ScenarioConfig(ifds_margin=margin), progress=not args.no_progress)
-    tuned.scores["max_steps"] = args.max_steps
-    tuned.scores["tuning_seconds"] = time.perf_counter() - t0
-    if margin:
-        tuned.scores["ifds_margin"] = margin
-    tuned.save(path)
+    tuned = TunedIFDSPolicy.load_or_tune(
+        path, range(args.tune_seed, args.tune_seed + args.tune_instances), n_uavs=n_uavs, change_interval=V,
+        max_steps=args.max_steps, scenario=ScenarioConfig(ifds_margin=margin), progress=not args.no_progress,
+    )
     print(f"U{n_uavs} V{V} IFDS (tuned{', margin %g' % margin if margin else ''}): {tuned} "
-          f"in {tuned.scores['tuning_seconds']:.0f}s", flush=True)
+          f"(tuned in {tuned.scores.get('tuning_seconds', float('nan')):.0f}s, {path.name})", flush=True)
     return tuned
 
 

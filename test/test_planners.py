@@ -338,6 +338,33 @@ def test_tuned_ifds_grid_search_matches_serial_reference():
     assert tuned.mode == "ctfde" and TunedIFDSPolicy.from_dict(tuned.to_dict()).action.tolist() == tuned.action.tolist()
 
 
+def test_load_or_tune_reuses_only_a_file_tuned_for_the_same_instances_and_planner(tmp_path, monkeypatch):
+    from torchrl_ctfde.envs import ScenarioConfig
+    from torchrl_ctfde.planners import TunedIFDSPolicy
+
+    real, calls = TunedIFDSPolicy.tune.__func__, []
+
+    def counting(cls, seeds, **kw):
+        calls.append(kw["scenario"].ifds_margin)
+        return real(cls, seeds, **kw)
+
+    monkeypatch.setattr(TunedIFDSPolicy, "tune", classmethod(counting))
+    path = tmp_path / "cell.json"
+    kw = dict(n_uavs=3, n_targets=2, change_interval=5, max_steps=40, points=2, progress=False)
+    margin = ScenarioConfig(ifds_margin=0.1)
+    first = TunedIFDSPolicy.load_or_tune(path, [20000, 20001], scenario=margin, **kw)
+    assert calls == [0.1] and first.scores["ifds_margin"] == 0.1 and first.scores["max_steps"] == 40
+    again = TunedIFDSPolicy.load_or_tune(path, [20000, 20001], scenario=margin, **kw)
+    assert calls == [0.1] and again.action.tolist() == first.action.tolist()  # read, not tuned
+    # another margin, other seeds, another horizon or swarm: tuned again (and the file replaced)
+    TunedIFDSPolicy.load_or_tune(path, [20000, 20001], scenario=ScenarioConfig(), **kw)
+    TunedIFDSPolicy.load_or_tune(path, [20000, 20002], **kw)
+    TunedIFDSPolicy.load_or_tune(path, [20000, 20002], **{**kw, "max_steps": 30})
+    TunedIFDSPolicy.load_or_tune(path, [20000, 20002], **{**kw, "max_steps": 30, "n_uavs": 2})
+    assert calls == [0.1, 0.0, 0.0, 0.0, 0.0]
+    assert TunedIFDSPolicy.load(path).scores["n_uavs"] == 2
+
+
 def test_action_grid_includes_the_corners():
     from torchrl_ctfde.planners import action_grid
 

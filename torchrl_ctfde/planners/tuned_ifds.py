@@ -143,6 +143,62 @@ class TunedIFDSPolicy(FixedIFDSPolicy):
         }
         return cls(grid[best].tolist(), mode=mode, scores=scores)
 
+    @classmethod
+    def load_or_tune(
+        cls,
+        path: str | os.PathLike,
+        seeds: Sequence[int],
+        *,
+        n_uavs: int = 6,
+        change_interval: int = 15,
+        max_steps: int = 500,
+        scenario: ScenarioConfig | None = None,
+        progress: bool = True,
+        **tune_kwargs,
+    ) -> "TunedIFDSPolicy":
+        """The constant saved at ``path`` if it was tuned for the same instances and planner, else :meth:`tune` d now and saved there.
+
+        A saved file is reused when its ``scores`` name the same ``seeds``, ``n_uavs``,
+        ``change_interval`` and ``max_steps``, and the same ``scenario.ifds_margin`` (``0`` when not
+        recorded) and ``scenario.tangent_frame`` (when recorded): a constant is tuned with the
+        planner it flies. A new one records those, and ``tuning_seconds``, in its ``scores``.
+
+        Args:
+            path: the JSON file (:meth:`save`).
+            seeds, n_uavs, change_interval, max_steps, scenario, progress, **tune_kwargs: :meth:`tune`'s.
+
+        Examples:
+            >>> import os, tempfile
+            >>> from torchrl_ctfde.envs import ScenarioConfig
+            >>> from torchrl_ctfde.planners import TunedIFDSPolicy
+            >>> path = os.path.join(tempfile.mkdtemp(), "u3_v15_m0.1.json")
+            >>> kw = dict(n_uavs=3, max_steps=40, scenario=ScenarioConfig(ifds_margin=0.1), points=2, progress=False)
+            >>> first = TunedIFDSPolicy.load_or_tune(path, range(20000, 20002), **kw)
+            >>> again = TunedIFDSPolicy.load_or_tune(path, range(20000, 20002), **kw)  # read, not tuned
+            >>> again.scores["tuning_seconds"] == first.scores["tuning_seconds"], again.scores["ifds_margin"]
+            (True, 0.1)
+        """
+        import time
+
+        scenario = scenario if scenario is not None else ScenarioConfig()
+        seeds = [int(s) for s in seeds]
+        path = Path(path)
+        if path.is_file():
+            tuned = cls.load(path)
+            s = tuned.scores
+            if (s.get("seeds") == seeds and s.get("n_uavs", n_uavs) == n_uavs
+                    and s.get("change_interval", change_interval) == change_interval
+                    and s.get("max_steps") == max_steps and s.get("ifds_margin", 0.0) == scenario.ifds_margin
+                    and s.get("tangent_frame", scenario.tangent_frame) == scenario.tangent_frame):
+                return tuned
+        t0 = time.perf_counter()
+        tuned = cls.tune(seeds, n_uavs=n_uavs, change_interval=change_interval, max_steps=max_steps,
+                         scenario=scenario, progress=progress, **tune_kwargs)
+        tuned.scores.update(max_steps=max_steps, tangent_frame=scenario.tangent_frame,
+                            ifds_margin=scenario.ifds_margin, tuning_seconds=time.perf_counter() - t0)
+        tuned.save(path)
+        return tuned
+
     def to_dict(self) -> dict:
         """The action, mode and tuning scores, JSON-serialisable."""
         return {"action": self.action.tolist(), "mode": self.mode, "scores": self.scores}
