@@ -27,6 +27,7 @@ RRT* and ACO apart where a plan runs into its time budget (then two serial runs 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -71,12 +72,12 @@ LEARNED = {"Dec-DDPG": "dec_ddpg", "CTPDE": "ctpde", "CTFDE": "ctfde", "CTFDE-MP
            "CTFDE-MPC (CEM)": "ctfde_mpc_cem"}
 
 
+@functools.lru_cache(maxsize=None)
 def search_margin() -> float:
-    """The IFDS margin of ``conf/search/cem.yaml`` (what ``search=cem`` trains and flies with)."""
-    from omegaconf import OmegaConf
+    """The IFDS margin that ``search=cem`` trains and flies with (its composed config's)."""
+    from torchrl_ctfde.training import load_train_config
 
-    path = Path(__file__).resolve().parents[1] / "torchrl_ctfde" / "conf" / "search" / "cem.yaml"
-    return float(OmegaConf.load(path).env.scenario.ifds_margin)
+    return float(load_train_config("search=cem").env.scenario.ifds_margin)
 
 
 def add_common_args(p: argparse.ArgumentParser, instances: int, learned: List[str]) -> None:
@@ -116,9 +117,12 @@ def build_parser_defaults(argv=()) -> argparse.Namespace:
 def check_args(args) -> None:
     if args.instances < 1 or args.tune_instances < 1:
         raise SystemExit(f"--instances and --tune-instances must be >= 1, got {args.instances}, {args.tune_instances}")
-    if not 0.0 < args.ifds_margin < 0.5:
-        raise SystemExit(f"--ifds-margin must be in (0, 0.5) (ScenarioConfig.ifds_margin's range, 0 being "
-                         f"the 'IFDS (tuned)' row), got {args.ifds_margin}")
+    try:
+        ScenarioConfig(ifds_margin=args.ifds_margin)
+    except ValueError as err:
+        raise SystemExit(f"--ifds-margin: {err}") from None
+    if args.ifds_margin <= 0:
+        raise SystemExit(f"--ifds-margin must be > 0 (0 is the 'IFDS (tuned)' row), got {args.ifds_margin}")
     if any(v < 1 for v in args.intervals):
         raise SystemExit(f"--intervals must be >= 1, got {args.intervals}")
     known = set(PLANNERS) | set(LEARNED)
@@ -161,8 +165,8 @@ def build_method(name: str, args, n_uavs: int = 6, V: int = 15):
     if name == "IFDS (tuned)":
         return PolicyMethod(tuned_ifds(args, n_uavs, V), name=name, mode="ctfde")
     if name == "IFDS (tuned, margin)":
-        return PolicyMethod(tuned_ifds(args, n_uavs, V, args.ifds_margin), name=name, mode="ctfde",
-                            policy_scenario={"ifds_margin": args.ifds_margin})
+        tuned = tuned_ifds(args, n_uavs, V, args.ifds_margin)
+        return PolicyMethod(tuned, name=name, mode="ctfde", policy_scenario={"ifds_margin": tuned.scores["ifds_margin"]})
     if name == "IFDS (lookahead)":
         return PolicyMethod(LookaheadIFDSPolicy(mode="ctfde"), name=name, mode="ctfde")
     path = args.checkpoint_dir / f"{LEARNED[name]}.pt"

@@ -20,10 +20,9 @@ Per instance the runner measures:
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence
 
@@ -158,7 +157,7 @@ class PolicyMethod:
         kwargs = {**spec.env_kwargs(), **overrides}
         if self.spec is None:
             if self.policy_scenario:
-                kwargs["scenario"] = dataclasses.replace(kwargs["scenario"], **self.policy_scenario)
+                kwargs["scenario"] = replace(kwargs["scenario"], **self.policy_scenario)
             return UAVPathfindingEnv(mode=self.mode, **kwargs)
         return make_policy_env(self.spec, **kwargs)
 

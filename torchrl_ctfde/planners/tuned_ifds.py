@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 from typing import Sequence
 
@@ -178,8 +179,6 @@ class TunedIFDSPolicy(FixedIFDSPolicy):
             >>> again.scores["tuning_seconds"] == first.scores["tuning_seconds"], again.scores["ifds_margin"]
             (True, 0.1)
         """
-        import time
-
         scenario = scenario if scenario is not None else ScenarioConfig()
         seeds = [int(s) for s in seeds]
         path = Path(path)
