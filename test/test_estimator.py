@@ -78,7 +78,27 @@ def as_world_model(system: nn.Module, group: str = GROUP) -> TensorDictModule:
     )
 
 
-def make_actor_critic(group: str = GROUP, seed: int = 0):
+class FlatJointCritic(nn.Module):
+    """A centralised critic that joins the agents' features with ``reshape(*batch, -1)``.
+
+    As many hand-written critics do, it cannot be called on a batch with an empty dim (the
+    ``-1`` of an empty tensor is ambiguous), so it catches a critic call on zero imagined steps.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(N_AGENTS * (OBS_DIM + ACT_DIM), 16), nn.Tanh(), nn.Linear(16, N_AGENTS)
+        )
+
+    def forward(self, observation, action):
+        batch = observation.shape[:-2]
+        joint = torch.cat([observation, action], -1).reshape(*batch, -1)
+        return self.net(joint).reshape(*batch, N_AGENTS, 1)
+
+
+def make_actor_critic(group: str = GROUP, seed: int = 0, critic_net=None):
+    """Seeded actor and critic; ``critic_net`` (a callable) builds the critic's network instead of the MLP."""
     torch.manual_seed(seed)
     actor = TensorDictModule(
         nn.Sequential(
@@ -95,15 +115,15 @@ def make_actor_critic(group: str = GROUP, seed: int = 0):
         MultiAgentMLP(
             OBS_DIM + ACT_DIM, 1, N_AGENTS, centralized=True, share_params=False,
             depth=1, num_cells=16, activation_class=nn.Tanh,
-        ),
+        ) if critic_net is None else critic_net(),
         in_keys=[(group, "observation"), (group, "action")],
         out_keys=[(group, "state_action_value")],
     )
     return actor, critic
 
 
-def make_loss(cls=DDPGLoss, group: str = GROUP, set_keys: bool = True, **kwargs):
-    actor, critic = make_actor_critic(group)
+def make_loss(cls=DDPGLoss, group: str = GROUP, set_keys: bool = True, critic_net=None, **kwargs):
+    actor, critic = make_actor_critic(group, critic_net=critic_net)
     loss = cls(actor, critic, delay_value=True, **kwargs)
     if set_keys:
         loss.set_keys(
@@ -556,6 +576,24 @@ class TestLossContract:
         a, b = ours(td.clone()), stock(td.clone())
         for key in stock.out_keys:
             torch.testing.assert_close(a[key], b[key])
+
+    @pytest.mark.parametrize("horizon", [1, AdaptiveHorizon(n_base=6, n_max=1)])
+    def test_multistep_loss_at_horizon_one_is_td0(self, horizon):
+        """N = 1: no imagined step, so no critic call on an empty step dim; the loss is DDPGLoss + TD(0)."""
+        with pytest.raises(RuntimeError):
+            FlatJointCritic()(torch.zeros(8, 0, N_AGENTS, OBS_DIM), torch.zeros(8, 0, N_AGENTS, ACT_DIM))
+        td = make_batch(8)
+        ours = make_loss(MultiStepDDPGLoss, critic_net=FlatJointCritic)
+        ours.make_value_estimator(make_estimator(ours, as_world_model(LinearMultiAgentSystem()), horizon))
+        stock = make_loss(DDPGLoss, critic_net=FlatJointCritic)
+        stock.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
+        got, expected = ours(td.clone()), stock(td.clone())
+        for key in stock.out_keys:
+            torch.testing.assert_close(got[key], expected[key])
+        torch.testing.assert_close(got["horizon_mean"], torch.tensor(1.0))
+        (got["loss_value"] + got["loss_actor"]).backward()
+        grads = [p.grad for p in ours.value_network_params.values(True, True)]
+        assert all(g is not None and torch.isfinite(g).all() for g in grads)
 
     def test_make_value_estimator_from_class(self):
         loss = make_loss()

@@ -612,7 +612,11 @@ class MultiStepDDPGLoss(DDPGLoss):
             return loss_value, metadata
         keys = estimator.tensor_keys
         rollout, estimator.last_rollout = estimator.last_rollout, None
+        metadata["horizon_mean"] = rollout.get(keys.horizon).float().mean()
         imagined = rollout.get("imagined")[..., 1:]  # the imagined steps n >= 1
+        if imagined.batch_size[-1] == 0:
+            # N = 1 for the whole batch: no imagined term, and no critic call on an empty step dim
+            return loss_value, metadata
         td_in = imagined.select(*self.value_network.in_keys, strict=False)
         with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
             self.value_network(td_in)
@@ -625,6 +629,5 @@ class MultiStepDDPGLoss(DDPGLoss):
         loss_value = loss_value + self._reduce_loss(
             per_step.sum(tensordict.batch_dims), tensordict=tensordict, weights=weights
         )
-        metadata["horizon_mean"] = rollout.get(keys.horizon).float().mean()
         self._clear_weakrefs(tensordict, "value_network_params")
         return loss_value, metadata
