@@ -9,12 +9,15 @@ import torch
 
 from torchrl_ctfde.envs import UAVPathfindingEnv
 from torchrl_ctfde.evaluation import (
+    METRIC_NAMES,
     InstanceSpec,
     PolicyMethod,
     episode_metrics,
+    episode_summary,
     evaluate_instance,
     plot_trajectories_3d,
     read_csv,
+    reset_instances,
     reset_scene,
     rollout_episodes,
 )
@@ -47,6 +50,21 @@ def test_metrics_equal_hand_computation_on_scripted_two_uav_instance():
     assert rows[1]["success"] == 0.0 and rows[1]["steps"] == 50 and rows[1]["reached_fraction"] == 0.5
     far = sum(-(30.0 - 0.1 * t) / 30.0 for t in range(1, 51))
     assert rows[1]["return_total"] == pytest.approx(per_uav + far, abs=1e-3)
+
+
+def test_episode_summary_equals_stored_rollout_metrics_on_episodes_with_contacts():
+    """The streamed summary is the stored rollout's metrics, Co. included (a running count, not onsets)."""
+    env = UAVPathfindingEnv(num_envs=4, n_uavs=12, max_steps=150, seed=0)
+    seeds = [1, 2, 3, 4]
+    rows = episode_metrics(rollout_episodes(env, FixedIFDSPolicy(), tensordict=reset_instances(env, seeds)))
+    summary = episode_summary(env, FixedIFDSPolicy(), tensordict=reset_instances(env, seeds))
+    # contacts, a success and a truncation, so that no field can match vacuously
+    assert sum(row["collisions"] for row in rows) > 0
+    assert {row["success"] for row in rows} == {0.0, 1.0}
+    assert sorted(summary) == sorted(METRIC_NAMES)
+    for name in METRIC_NAMES:
+        expected = torch.tensor([row[name] for row in rows])
+        torch.testing.assert_close(summary[name], expected, atol=1e-4, rtol=1e-5, msg=lambda m: f"{name}: {m}")
 
 
 def test_plot_writes_png(tmp_path):
