@@ -376,8 +376,12 @@ def test_action_grid_includes_the_corners():
         action_grid(0)
 
 
-def _lookahead_reference(cfg, td, actions, horizon, local):
-    """Per UAV and action, Python loops: fly the UAV alone among predicted neighbours and hazards."""
+def _lookahead_reference(cfg, td, actions, horizon, local, gamma=1.0, neighbours=True):
+    """Per UAV and action, Python loops: fly the UAV alone among predicted neighbours and hazards.
+
+    ``gamma`` discounts the imagined rewards and the terminal cost; ``neighbours=False`` leaves the
+    other UAVs out of the imagined flow (they still count in the reward).
+    """
     from torchrl_ctfde.envs import ifds_velocity
     from torchrl_ctfde.envs.reward import path_reward
 
@@ -395,7 +399,7 @@ def _lookahead_reference(cfg, td, actions, horizon, local):
                 others = p + v * (h * cfg.dt)
                 centres, radii, vels = [], [], []
                 for j in range(n):
-                    if j != i and (not local or (q - others[j]).norm() < cfg.d_nei):
+                    if neighbours and j != i and (not local or (q - others[j]).norm() < cfg.d_nei):
                         centres.append(others[j]), radii.append(cfg.rho_ij), vels.append(v[j])
                 for k in range(hz.shape[0]):
                     if hm[k] and (q - hz[k]).norm() < cfg.d_nei:
@@ -419,27 +423,41 @@ def _lookahead_reference(cfg, td, actions, horizon, local):
                     cfg, new_q[None], start[i][None], goal[i][None], (new_q - hz).norm(dim=-1)[None], hm[None],
                     (new_q - moved).norm(dim=-1)[None], (torch.arange(n) != i)[None], seg[None], path[None],
                     torch.tensor([arrived]))
-                total += float(r)
+                total += gamma ** h * float(r)
                 arrived, q = bool(reached), new_q
             if not arrived:
                 d0 = float((start[i] - goal[i]).norm())
-                total -= float((q - goal[i]).norm()) ** 2 / (2 * d0 * cfg.v0 * cfg.dt)
+                total -= gamma ** horizon * float((q - goal[i]).norm()) ** 2 / (2 * d0 * cfg.v0 * cfg.dt)
             out[i, a] = total
     return out
 
 
-@pytest.mark.parametrize("mode", ["ctfde", "ctpde"])
-def test_lookahead_scores_match_bruteforce_reference(mode):
+@pytest.mark.parametrize("mode, n_uavs, gamma", [
+    ("ctfde", 3, 1.0), ("ctpde", 3, 1.0),
+    ("ctfde", 4, 1.0),  # UAVs within d_nei of each other: the local flow's neighbours matter
+    ("ctfde", 4, 0.6),
+])
+def test_lookahead_scores_match_bruteforce_reference(mode, n_uavs, gamma):
     from torchrl_ctfde.planners import FixedIFDSPolicy, LookaheadIFDSPolicy
 
-    env = UAVPathfindingEnv(num_envs=1, n_uavs=3, n_targets=2, change_interval=15, mode=mode, seed=5)
+    env = UAVPathfindingEnv(num_envs=1, n_uavs=n_uavs, n_targets=2, change_interval=15, mode=mode, seed=5)
     td = env.reset()
     for _ in range(25):  # fly a little so velocities, path lengths and neighbours are not trivial
         td = env.step(FixedIFDSPolicy()(td))["next"]
-    planner = LookaheadIFDSPolicy(env.scenario, mode=mode, horizon=3)
+    planner = LookaheadIFDSPolicy(env.scenario, mode=mode, horizon=3, gamma=gamma)
     got = planner.scores(td)[0].double()
-    ref = _lookahead_reference(env.scenario, td, planner.actions.tolist(), 3, local=mode == "ctfde")
+    actions, local = planner.actions.tolist(), mode == "ctfde"
+    ref = _lookahead_reference(env.scenario, td, actions, 3, local=local, gamma=gamma)
     torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-3)
+    # the scene must tell a planner that gets the discount or the neighbours wrong from a right one
+    if gamma != 1.0:
+        undiscounted = _lookahead_reference(env.scenario, td, actions, 3, local=local)
+        assert (ref - undiscounted).abs().max() > 1.0
+    if n_uavs == 4:
+        p = td["agents", "position"][0]
+        assert ((torch.cdist(p, p) + 1e3 * torch.eye(n_uavs)) < env.scenario.d_nei).any()
+        alone = _lookahead_reference(env.scenario, td, actions, 3, local=local, gamma=gamma, neighbours=False)
+        assert (ref - alone).abs().max() > 0.1 and (ref.argmax(-1) != alone.argmax(-1)).any()
     action = planner(td.clone())["agents", "action"][0]
     torch.testing.assert_close(action, planner.actions[ref.argmax(-1)].float())
 
