@@ -1,8 +1,8 @@
 """Fig. 3 (3-D trajectories of a six-UAV instance over time) and Fig. 7 (return against scale per V).
 
 Fig. 3 flies one seeded six-UAV instance with each method (the learned CTFDE policy when its
-checkpoint exists, else fixed-parameter IFDS, plus RRT*, ACO, ORCA-3D and the searched CTFDE-MPC
-actor of ``ctfde_mpc_cem.pt`` when it exists) and draws each with
+checkpoint exists, else fixed-parameter IFDS, plus RRT*, ACO, ORCA-3D and the IFDS residual search
+of ``ifds_residual_search.pt`` when it exists) and draws each with
 ``plot_trajectories_3d`` (paths so far, the hazards of that moment, target areas, at three moments).
 Fig. 7 reads the per-instance CSVs of ``table1.py`` (U6) and ``table2.py`` (U8 and up, any ``--name``) and plots
 the mean episode return (Re.) against the number of UAVs, one line per change interval, one panel
@@ -34,9 +34,9 @@ def fig3(args) -> list[Path]:
     first = ("CTFDE", ctfde) if ctfde is not None else ("IFDS (fixed)", FixedIFDSPolicy())
     methods = [first, ("RRT*", RRTStarPlanner(seed=args.seed)), ("ACO", ACOPlanner(seed=args.seed)),
                ("ORCA-3D", ORCAPlanner())]
-    searched = build_method("CTFDE-MPC (CEM)", args)
+    searched = build_method("IFDS residual search", args)
     if searched is not None:
-        methods.append(("CTFDE-MPC (CEM)", searched))
+        methods.append(("IFDS residual search", searched))
     out = []
     for name, method in methods:
         row, rollout = evaluate_instance(method, spec, name=name, return_rollout=True)

@@ -4,10 +4,11 @@ Rows: RRT* (OMPL, APF-biased), ACO (chaotic-polarized-simulated, torch), ORCA-3D
 the paper), the IFDS baselines flown in CTFDE planning (fixed: the action-box mid-point; tuned:
 the best constant of a 5x5x5 grid on ``--tune-instances`` instances disjoint from the table's,
 tuned per cell and cached under ``--out/tuned_ifds/``; tuned, margin: the same, tuned and flown
-with the IFDS keeping ``--ifds-margin`` beyond every contact radius, by default the margin of
-``conf/search/cem.yaml`` that the searched actor flies with; lookahead: the privileged per-step
-search, the ceiling), and the learned Dec-DDPG, CTPDE, CTFDE, CTFDE-MPC and CTFDE-MPC (CEM) when their
-checkpoints exist (``<checkpoint-dir>/{dec_ddpg,ctpde,ctfde,ctfde_mpc,ctfde_mpc_cem}.pt``, see
+with the IFDS keeping ``--ifds-margin`` beyond every contact radius, by default the margin that
+the IFDS residual search trains and flies with (``search=cem``); lookahead: the
+privileged per-step search, the ceiling), the gradient-trained Dec-DDPG, CTPDE, CTFDE and CTFDE-MPC
+and the IFDS residual search when their checkpoints exist
+(``<checkpoint-dir>/{dec_ddpg,ctpde,ctfde,ctfde_mpc,ifds_residual_search}.pt``, see
 ``torchrl_ctfde.evaluation.load_actor_checkpoint``); otherwise those rows say "not trained yet".
 
 Writes ``table1_instances.csv`` (one row per method and instance), ``table1.csv`` (means) and
@@ -66,10 +67,10 @@ from torchrl_ctfde.planners import (
 
 RESULTS = Path(__file__).resolve().parent / "results"
 PLANNERS = ("RRT*", "ACO", "ORCA-3D", "IFDS (fixed)", "IFDS (tuned)", "IFDS (tuned, margin)", "IFDS (lookahead)")
-#: row name -> checkpoint file stem; "CTFDE-MPC (CEM)" is CTFDE-MPC's actor searched by the cross-entropy
-#: method (``search=cem``, a residual around the tuned constant), the others are gradient-trained
+#: row name -> checkpoint file stem; the IFDS residual search (``algo=ifds_residual_search``) is a
+#: residual around the tuned constant searched by the cross-entropy method, the others are gradient-trained
 LEARNED = {"Dec-DDPG": "dec_ddpg", "CTPDE": "ctpde", "CTFDE": "ctfde", "CTFDE-MPC": "ctfde_mpc",
-           "CTFDE-MPC (CEM)": "ctfde_mpc_cem"}
+           "IFDS residual search": "ifds_residual_search"}
 
 
 @functools.lru_cache(maxsize=None)
