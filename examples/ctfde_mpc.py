@@ -36,7 +36,7 @@ from torchrl_ctfde.training.ray_collection import CollectorWorkerLost  # noqa: E
 register_configs()
 
 
-@hydra.main(config_path="../torchrl_ctfde/conf", config_name="ctfde_mpc", version_base="1.3")
+@hydra.main(config_path="../conf", config_name="ctfde_mpc", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     train_cfg = OmegaConf.to_object(cfg)  # validates every value before any work starts
     run_dir = Path(train_cfg.resume or train_cfg.output_dir or HydraConfig.get().runtime.output_dir)

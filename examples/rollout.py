@@ -2,6 +2,7 @@
 
     python examples/rollout.py                       # 8 instances of the U6/V15 scenario
     python examples/rollout.py env.change_interval=5 env.dynamics=point_mass env.num_envs=32
+    python examples/rollout.py mode=ctfde            # each UAV plans around the neighbours it hears
 
 Outputs land in hydra's run directory (``outputs/<date>/<time>/``): ``episodes.csv`` (one row per
 instance: success, steps, return, collisions, path length, ...) and ``trajectories.png``.
@@ -22,9 +23,9 @@ from torchrl_ctfde.planners import FixedIFDSPolicy
 register_configs()
 
 
-@hydra.main(config_path="../torchrl_ctfde/conf", config_name="rollout", version_base="1.3")
+@hydra.main(config_path="../conf", config_name="rollout", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    env = make_env(cfg.env)
+    env = make_env(cfg.env, mode=cfg.mode)
     policy = FixedIFDSPolicy(action=list(cfg.action))
     if not 0 <= cfg.plot_env < env.num_envs:
         raise ValueError(f"plot_env must be in [0, env.num_envs={env.num_envs}), got {cfg.plot_env}.")

@@ -15,7 +15,6 @@ from torchrl_ctfde.policy_spec import (
     observation_dim,
 )
 from torchrl_ctfde.training import build_env, compose_config, policy_spec, variant_defaults
-from torchrl_ctfde.training.trainer import actor_config
 
 
 
@@ -35,8 +34,9 @@ def test_every_consumer_builds_the_same_env_from_one_spec(tmp_path):
     cfg.model.actor_cells = [16]
     train_env = build_env(cfg.env, cfg.algo, seed=0)
     spec = policy_spec(cfg.env, cfg.algo, cfg.model)
-    config = actor_config(cfg, train_env)
+    config = spec.to_config()
     assert PolicySpec.from_config(config) == spec
+    assert train_env.observation_spec["agents", "observation"].shape[-1] == spec.observation_dim
     actor = spec.make_actor()
     torch.save({"actor": actor.state_dict(), "config": config}, tmp_path / "actor.pt")
     method = load_actor_checkpoint(tmp_path / "actor.pt")
@@ -144,8 +144,9 @@ def test_variant_files_set_their_own_name():
     assert cfg.algo.weighting == "uniform" and cfg.algo.mean_field
 
 
-def test_conflicting_env_mode_is_rejected_naming_both_keys():
-    with pytest.raises(Exception, match="env.mode='ctpde' conflicts with algo.env_mode='ctfde'"):
-        OmegaConf.to_object(_compose("env.mode=ctpde", "algo=ctfde"))
-    assert OmegaConf.to_object(_compose("env.mode=ctfde", "algo=ctfde")).algo.env_mode == "ctfde"
-    assert OmegaConf.to_object(_compose("algo=ctpde")).env.mode is None
+def test_the_planning_mode_has_one_key_the_algorithms():
+    with pytest.raises(Exception, match="mode"):
+        OmegaConf.to_object(_compose("env.mode=ctpde", "algo=ctfde"))  # the env node has no mode
+    assert OmegaConf.to_object(_compose("algo=ctfde")).algo.env_mode == "ctfde"
+    env = build_env(OmegaConf.to_object(_compose("algo=ctpde", "env.num_envs=1")).env, variant_defaults("ctpde"))
+    assert env.base_env.mode == "ctpde"

@@ -12,7 +12,7 @@ from torchrl_ctfde.modules.actor_critic import unshielded
 from torchrl_ctfde.modules.shield import nearest_neighbour_distance, proximity_fallback
 from torchrl_ctfde.policy_spec import MeanFieldSpec, PolicySpec, make_policy_env
 from torchrl_ctfde.training import load_train_config
-from torchrl_ctfde.training.actor_search import PopulationActor
+from torchrl_ctfde.training.residual_search import PopulationActor
 
 CENTER = (0.825, 3.0, 3.0)
 OBS = 2 * (12 + 4 * 5) + 1
@@ -100,21 +100,19 @@ def test_spec_and_config_carry_and_check_the_shield_radius():
     with pytest.raises(ValueError, match="needs action_center"):
         make_actor(OBS, num_cells=[], shield_radius=0.8)
     register_configs()
-    cfg = load_train_config("algo=ctfde_mpc", "search=cem", "model.actor_center=[0.825,3.0,3.0]",
+    cfg = load_train_config("algo=ifds_residual_search", "model.actor_center=[0.825,3.0,3.0]",
                             "model.shield_radius=0.8")
     assert cfg.model.shield_radius == 0.8
     for bad, match in (
-        (["model.shield_radius=0.8"], "model.shield_radius must be 0 unless model.actor_head=residual"),
-        (["model.actor_head=residual", "model.actor_center=[0.825,3.0,3.0]", "model.shield_radius=0.8"],
-         "model.shield_radius must be 0 unless search.method=cem"),
-        (["search=cem", "model.actor_center=[0.825,3.0,3.0]", "model.shield_radius=0.8",
-          "search.gradient_fraction=0.5"], "model.shield_radius must be 0 unless search.method=cem"),
-        (["search=cem", "model.actor_center=[0.825,3.0,3.0]", "model.shield_radius=2.5"],
+        (["algo=ctfde_mpc", "model.shield_radius=0.8"], "model.shield_radius must be 0 unless algo.trainer=residual_search"),
+        (["algo=ctfde_mpc", "model.actor_head=residual", "model.actor_center=[0.825,3.0,3.0]",
+          "model.shield_radius=0.8"], "model.shield_radius must be 0 unless algo.trainer=residual_search"),
+        (["algo=ifds_residual_search", "model.actor_center=[0.825,3.0,3.0]", "model.shield_radius=2.5"],
          r"model.shield_radius must be <= env.scenario.d_nei \(2"),
-        (["search=cem", "model.shield_radius=-1"], "model.shield_radius must be >= 0"),
+        (["algo=ifds_residual_search", "model.shield_radius=-1"], "model.shield_radius must be >= 0"),
     ):
         with pytest.raises(ValueError, match=match):
-            load_train_config("algo=ctfde_mpc", *bad)
+            load_train_config(*bad)
 
 
 def test_runtimes_apply_the_shield_as_the_actor_does(tmp_path):

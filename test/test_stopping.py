@@ -16,7 +16,7 @@ from torchrl_ctfde import stopping
 from torchrl_ctfde.config import CheckpointConfig, EnvConfig, TrainConfig
 from torchrl_ctfde.training import CHECKPOINT, build_components, build_env, variant_defaults
 from torchrl_ctfde.training.builders import buffer_state_dict, load_buffer_state_dict, state_nbytes
-from torchrl_ctfde.training.trainer import _write_checkpoint
+from torchrl_ctfde.training.harness import write_checkpoint as _write_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "ctfde_mpc.py"
@@ -33,7 +33,7 @@ _DRIVER = textwrap.dedent(
     phase, script = sys.argv[1], sys.argv[2]
     sys.argv = [script] + sys.argv[3:]
     from torchrl_ctfde.envs import UAVPathfindingEnv
-    from torchrl_ctfde.training import trainer
+    from torchrl_ctfde.training import harness as trainer
     calls = {"n": 0}
 
     def hit(at, times=1):

@@ -100,7 +100,7 @@ def test_components_state_dict_round_trip_keeps_buffer_and_networks():
 
 
 def _preactivation_after_update(penalty: float) -> tuple[float, float, dict]:
-    from torchrl_ctfde.training.trainer import _update
+    from torchrl_ctfde.training.maddpg import gradient_updates as _update
 
     torch.manual_seed(0)
     cfg = TrainConfig(env=EnvConfig(num_envs=2, max_steps=20), algo=variant_defaults("ctfde"))
@@ -221,7 +221,7 @@ def test_td3_option_twin_critics_and_policy_delay():
     """algo.loss=td3: TorchRL's TD3Loss with two critics; the actor moves only every policy_delay updates."""
     from torchrl.objectives import TD3Loss
 
-    from torchrl_ctfde.training.trainer import _update
+    from torchrl_ctfde.training.maddpg import gradient_updates as _update
 
     torch.manual_seed(0)
     cfg = TrainConfig(env=EnvConfig(num_envs=2, max_steps=20), algo=variant_defaults("ctfde"))

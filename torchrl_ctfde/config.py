@@ -14,10 +14,11 @@ from typing import List, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from torchrl_ctfde.envs import PointMassConfig, ScenarioConfig, UAVPathfindingEnv
+from torchrl_ctfde.envs import ACTION_HIGH, ACTION_LOW, PointMassConfig, ScenarioConfig, UAVPathfindingEnv
 from torchrl_ctfde.validation import MODES, WEIGHTINGS, check_choice, check_int, check_number, require
 
 __all__ = [
+    "TRAINERS",
     "AlgoConfig",
     "CheckpointConfig",
     "CollectorConfig",
@@ -29,11 +30,15 @@ __all__ = [
     "RolloutConfig",
     "SearchConfig",
     "TrainConfig",
+    "actor_cells",
+    "actor_head",
     "env_kwargs",
     "make_env",
     "register_configs",
 ]
 
+#: The training loops the run harness drives (``algo.trainer``).
+TRAINERS = ("maddpg", "residual_search")
 
 
 @dataclass
@@ -45,8 +50,6 @@ class EnvConfig:
     n_targets: int = 4
     n_hazards: List[int] = field(default_factory=lambda: [3, 5])
     change_interval: int = 15
-    # the planning mode; null: the training variant's (algo.env_mode), the env's default (ctpde) elsewhere
-    mode: Optional[str] = None
     dynamics: str = "kinematic"
     max_steps: int = 500
     planner_dropout: float = 0.0
@@ -61,20 +64,28 @@ class RolloutConfig:
     """``examples/rollout.py``: roll out the fixed-parameter IFDS planner and plot it."""
 
     env: EnvConfig = field(default_factory=EnvConfig)
+    mode: str = "ctpde"
     action: List[float] = field(default_factory=lambda: [1.55, 1.55, 1.55])
     plot_env: int = 0
+
+    def __post_init__(self):
+        check_choice("mode", self.mode, MODES)
 
 
 @dataclass
 class AlgoConfig:
-    """One training variant: CTPDE, CTFDE, CTFDE-MPC or Dec-DDPG (``conf/algo/*.yaml``), and its estimator.
+    """One training algorithm (``conf/algo/*.yaml``): a MADDPG variant or the IFDS residual search.
 
-    The flags that make a variant (``name``, ``env_mode``, ``mean_field``, ``critic``,
-    ``model_based``) have no default here: each ``conf/algo/<variant>.yaml`` sets them, and
-    :func:`~torchrl_ctfde.training.variant_defaults` reads them from there. ``name`` is a free
-    label (``ctfde_uniform`` logs, plots and saves as ``ctfde_uniform``).
+    ``trainer`` names the loop the run harness drives: ``"maddpg"`` (the paper's CTPDE, CTFDE,
+    CTFDE-MPC and Dec-DDPG, :mod:`torchrl_ctfde.training.maddpg`) or ``"residual_search"`` (the
+    cross-entropy search of a residual actor around the tuned constant, no critic and no world
+    model, :mod:`torchrl_ctfde.training.residual_search`). The flags that make a variant
+    (``name``, ``env_mode``, ``mean_field``, and for MADDPG ``critic``) have no default here: each
+    ``conf/algo/<name>.yaml`` sets them, and :func:`~torchrl_ctfde.training.variant_defaults`
+    reads them from there. ``name`` is a free label (``ctfde_uniform`` logs, plots and saves as
+    ``ctfde_uniform``).
 
-    ``env_mode`` sets the env's planning mode, ``mean_field`` the CTFDE extended observation
+    ``env_mode`` sets the env's planning mode (the one key for it in training), ``mean_field`` the CTFDE extended observation
     (``weighting``, ``mean_field_radius``: default the scenario's ``d_nei``), ``critic`` MADDPG's
     centralised critic or Dec-DDPG's local one, ``model_based`` the world model with the
     multi-step estimator (``horizon: null`` = the adaptive horizon of eq. 23 with ``n_base``,
@@ -85,8 +96,9 @@ class AlgoConfig:
     name: str = MISSING
     env_mode: str = MISSING
     mean_field: bool = MISSING
-    critic: str = MISSING
-    model_based: bool = MISSING
+    trainer: str = "maddpg"
+    critic: Optional[str] = None
+    model_based: bool = False
     weighting: str = "inverse_distance"
     mean_field_radius: Optional[float] = None
     horizon: Optional[int] = None
@@ -111,7 +123,13 @@ class AlgoConfig:
                 "a non-empty label", self.name)
         check_choice("algo.env_mode", self.env_mode, MODES)
         check_choice("algo.weighting", self.weighting, WEIGHTINGS)
-        check_choice("algo.critic", self.critic, ("centralised", "local"))
+        check_choice("algo.trainer", self.trainer, TRAINERS)
+        if self.trainer == "maddpg":
+            check_choice("algo.critic", self.critic, ("centralised", "local"))
+        else:
+            require(self.critic is None and not self.model_based, "algo.critic",
+                    f"null with algo.model_based=false for algo.trainer={self.trainer!r} (it trains no critic)",
+                    self.critic)
         require(self.mean_field_radius is None or self.mean_field_radius > 0, "algo.mean_field_radius",
                 "> 0 or null", self.mean_field_radius)
         require(self.horizon is None or self.horizon >= 1, "algo.horizon", ">= 1 or null (adaptive)", self.horizon)
@@ -131,14 +149,14 @@ class AlgoConfig:
 
 @dataclass
 class OptimConfig:
-    """Optimisers, replay and the update schedule of a training run.
+    """Optimisers, replay and the update schedule of a MADDPG run.
 
-    The paper's ``lr = 1e-3`` saturates the actor's ``tanh`` within about 100 updates and 1e-4 still
-    drifts it to a corner of the action box within 16k frames (benchmarks/README, learning
-    experiments), hence ``actor_lr = 3e-5``. ``policy_delay``: the actor moves every that many
-    critic updates; ``actor_delay_frames``: only the critic learns until then (without, the first
-    critic's gradient drives the actor to a corner). ``preactivation_penalty``: an L2 penalty on
-    the actor's pre-``tanh`` output added to its loss (a saturated ``tanh`` has no gradient).
+    ``actor_lr`` is below the paper's ``1e-3``, at which the actor's ``tanh`` saturates within a
+    few hundred updates (docs/experiments.md). ``policy_delay``: the actor moves every that many
+    critic updates; ``actor_delay_frames``: only the critic learns until then (the first critic's
+    gradient otherwise drives the actor to a corner of the box). ``preactivation_penalty``: an L2
+    penalty on the actor's pre-``tanh`` output added to its loss (a saturated ``tanh`` has no
+    gradient).
     """
 
     actor_lr: float = 3e-5
@@ -165,55 +183,50 @@ class OptimConfig:
 class ModelConfig:
     """Network widths (the authors': actor 256-256, critic and world model 512-512) and the actor's start.
 
-    ``actor_init``: ``"mid"`` (the action-box mid-point, the fixed IFDS) or ``"tuned"`` (the best
-    constant of a ``tune_points``-per-component grid search on ``tune_instances`` training-side
-    instances, :class:`~torchrl_ctfde.planners.TunedIFDSPolicy`, run at the start of training and
-    counted in its wall time). ``critic_layer_norm``: a ``LayerNorm`` after each hidden layer.
+    ``actor_init``: ``"mid"`` (the action-box mid-point, the fixed IFDS) or ``"tuned"`` (the run's
+    tuned constant: the best constant of a ``tune_points``-per-component grid search on
+    ``tune_instances`` training-side instances, :class:`~torchrl_ctfde.planners.TunedIFDSPolicy`,
+    found at the start of every run, where it is also the reference line of the learning curves).
+    ``critic_layer_norm``: a ``LayerNorm`` after each hidden layer.
 
     ``actor_head``: ``"box"`` (a ``tanh`` over the action box) or ``"residual"``: the actor is
     ``clamp(a0 + actor_residual_scale tanh(h(z)))`` around ``a0 = actor_center``, or, with
-    ``actor_center: null``, around the tuned constant found as for ``actor_init="tuned"``; it
-    starts at ``a0`` exactly (bounds included). ``actor_cells: []`` makes ``h`` linear.
-    ``shield_radius`` (residual actors of the plain ``search=cem`` only; ``0``: off): a UAV whose
+    ``actor_center: null``, around the run's tuned constant; it starts at ``a0`` exactly (bounds
+    included). ``actor_cells: []`` makes ``h`` linear. ``actor_head`` and ``actor_cells`` left
+    null take the algorithm's actor: a 256-256 ``box`` actor for MADDPG, a linear ``residual``
+    one for the residual search. ``shield_radius`` (residual search only; ``0``: off): a UAV whose
     nearest other UAV is closer than this flies ``a0`` itself
     (:class:`~torchrl_ctfde.modules.shield.ProximityShield`).
     """
 
-    actor_cells: List[int] = field(default_factory=lambda: [256, 256])
+    actor_cells: Optional[List[int]] = None
     critic_cells: List[int] = field(default_factory=lambda: [512, 512])
     critic_layer_norm: bool = False
     world_model_cells: List[int] = field(default_factory=lambda: [512, 512])
     actor_init: str = "mid"
     tune_instances: int = 8
     tune_points: int = 5
-    actor_head: str = "box"
+    actor_head: Optional[str] = None
     actor_center: Optional[List[float]] = None
     actor_residual_scale: float = 0.75
     shield_radius: float = 0.0
 
     def __post_init__(self):
-        v = list(self.actor_cells)
-        require(all(c >= 1 for c in v), "model.actor_cells", "a list of widths >= 1 ([]: linear)", v)
+        v = self.actor_cells
+        require(v is None or all(c >= 1 for c in v), "model.actor_cells",
+                "a list of widths >= 1 ([]: linear) or null (the algorithm's)", v)
         for key in ("critic_cells", "world_model_cells"):
             v = list(getattr(self, key))
             require(len(v) >= 1 and all(c >= 1 for c in v), f"model.{key}", "a non-empty list of widths >= 1", v)
         check_choice("model.actor_init", self.actor_init, ("mid", "tuned"))
-        check_choice("model.actor_head", self.actor_head, ("box", "residual"))
-        require(self.actor_head == "residual" or self.actor_center is None, "model.actor_center",
-                "null unless model.actor_head=residual", self.actor_center)
-        require(not (self.actor_head == "residual" and self.actor_init == "tuned"), "model.actor_init",
-                "'mid' with model.actor_head=residual (the residual starts at its center)", self.actor_init)
+        require(self.actor_head in (None, "box", "residual"), "model.actor_head",
+                "'box', 'residual' or null (the algorithm's)", self.actor_head)
         if self.actor_center is not None:
-            from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
-
             c = list(self.actor_center)
             require(len(c) == 3 and all(ACTION_LOW <= x <= ACTION_HIGH for x in c), "model.actor_center",
                     f"three values in [{ACTION_LOW}, {ACTION_HIGH}] or null", c)
         check_number("model.actor_residual_scale", self.actor_residual_scale, 0, low_open=True)
         check_number("model.shield_radius", self.shield_radius, 0)
-        require(not self.shield_radius or self.actor_head == "residual", "model.shield_radius",
-                "0 unless model.actor_head=residual (the shield falls back to the residual's center)",
-                self.shield_radius)
         check_int("model.tune_instances", self.tune_instances)
         check_int("model.tune_points", self.tune_points, 2)
 
@@ -313,65 +326,44 @@ class CheckpointConfig:
 
 @dataclass
 class SearchConfig:
-    """The actor's improvement step: MADDPG's gradient (``method: null``) or a search (``method: cem``).
+    """The IFDS residual search (``algo=ifds_residual_search``, :mod:`torchrl_ctfde.training.residual_search`).
 
-    With ``method: cem`` (:mod:`torchrl_ctfde.training.actor_search`) the actor's parameters are
-    searched by the cross-entropy method, as in CEM-RL (Pourchot and Sigaud, 2019): each of
-    ``generations`` samples ``population`` actors from a diagonal Gaussian (mean ``mu``, std from
-    ``sigma_init``, floored at ``sigma_min``), moves ``gradient_fraction`` of them by
-    ``gradient_steps`` Adam steps (``gradient_lr``) of the variant's actor loss (the critic's action gradient; from
-    generation ``gradient_after`` on), flies all of them on ``instances`` fresh seeded
-    training-side instances each (one batched env; seeds ``seed_base + 100000 seed`` on), and
-    refits the Gaussian to the ``elite`` best (return per UAV minus ``collision_penalty`` per
-    collision, 2 by default as in the tuned constant's grid search and the validation), with
+    The cross-entropy method over the residual actor's parameters: each of ``generations``
+    samples ``population`` actors from a diagonal Gaussian (mean ``mu``, std from ``sigma_init``,
+    floored at ``sigma_min``; with ``mirrored`` in pairs ``mu +- std eps``), flies all of them on
+    ``instances`` fresh seeded training-side instances each (one batched env; seeds
+    ``seed_base + 100000 seed`` on), and refits the Gaussian to the ``elite`` best (return per
+    UAV minus :data:`~torchrl_ctfde.envs.episodes.COLLISION_PENALTY` per collision) with
     ``weights`` ``"equal"`` (the cross-entropy method) or ``"log"`` (CMA-ES's recombination
-    weights); ``mirrored`` draws the population in mirrored pairs ``mu +- std eps``. The critic
-    (and world model) train on ``store_fraction`` of the flown transitions,
-    ``optim.updates_per_iteration`` updates per generation with ``mu`` as the target policy.
-    Validation (every ``logger.eval_every`` generations) selects the saved ``mu``.
-    ``gradient_fraction: 0`` (the default) is the plain cross-entropy method (no critic is
-    trained); CEM-RL's ``0.5`` measured worse on held-out instances (benchmarks/README).
+    weights). Validation every ``logger.eval_every`` generations selects the saved ``mu``.
     """
 
-    method: Optional[str] = None
     generations: int = 60
-    population: int = 16
-    elite: int = 4
-    instances: int = 64
+    population: int = 32
+    elite: int = 16
+    instances: int = 32
     sigma_init: float = 0.5
     sigma_min: float = 0.02
-    gradient_fraction: float = 0.0
-    gradient_steps: int = 8
-    gradient_lr: float = 1e-3
-    gradient_after: int = 2
-    store_fraction: float = 0.005
     seed_base: int = 200_000
-    collision_penalty: float = 2.0
-    weights: str = "equal"
-    mirrored: bool = False
+    weights: str = "log"
+    mirrored: bool = True
 
     def __post_init__(self):
-        require(self.method in (None, "cem"), "search.method", "null (the gradient) or 'cem'", self.method)
-        for key in ("generations", "population", "elite", "instances", "gradient_steps"):
+        for key in ("generations", "population", "elite", "instances"):
             check_int(f"search.{key}", getattr(self, key))
         require(self.elite <= self.population, "search.elite", f"<= search.population ({self.population})", self.elite)
-        check_int("search.gradient_after", self.gradient_after, 0)
         check_int("search.seed_base", self.seed_base, 0)
         check_number("search.sigma_init", self.sigma_init, 0, low_open=True)
-        check_number("search.gradient_lr", self.gradient_lr, 0, low_open=True)
         check_number("search.sigma_min", self.sigma_min, 0)
-        check_number("search.gradient_fraction", self.gradient_fraction, 0, 1)
-        check_number("search.store_fraction", self.store_fraction, 0, 1, low_open=True)
-        check_number("search.collision_penalty", self.collision_penalty, 0)
         check_choice("search.weights", self.weights, ("equal", "log"))
 
 
 @dataclass
 class TrainConfig:
-    """``examples/ctfde_mpc.py``: train (and evaluate) one variant, for one or several seeds."""
+    """``examples/ctfde_mpc.py``: train (and evaluate) one algorithm, for one or several seeds."""
 
     env: EnvConfig = field(default_factory=lambda: EnvConfig(num_envs=16))
-    algo: AlgoConfig = MISSING  # a variant: conf/algo/<name>.yaml, or variant_defaults(name)
+    algo: AlgoConfig = MISSING  # an algorithm: conf/algo/<name>.yaml, or variant_defaults(name)
     optim: OptimConfig = field(default_factory=OptimConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
@@ -383,30 +375,54 @@ class TrainConfig:
     seeds: Optional[List[int]] = None  # several seeds: one run each, then mean +- std plots
     resume: Optional[str] = None  # a previous run directory to continue
     output_dir: Optional[str] = None  # default: hydra's run directory
-    # torch intra-op threads: the nets and envs are small, so extra threads mostly spin (and on a
-    # loaded 2-core machine one thread was 5x faster than two)
+    # torch intra-op threads: the nets and envs are small, so extra threads mostly spin
     threads: int = 1
 
     def __post_init__(self):
-        require(isinstance(self.algo, AlgoConfig), "algo", "a variant (algo=<name>, or variant_defaults(name))",
+        require(isinstance(self.algo, AlgoConfig), "algo", "an algorithm (algo=<name>, or variant_defaults(name))",
                 self.algo)
-        if self.env.mode is not None and self.env.mode != self.algo.env_mode:
-            raise ValueError(
-                f"env.mode={self.env.mode!r} conflicts with algo.env_mode={self.algo.env_mode!r} (the variant "
-                f"{self.algo.name!r} sets the planning mode): drop env.mode or choose a variant in that mode."
-            )
         require(self.collector.frames_per_batch % self.env.num_envs == 0, "collector.frames_per_batch",
                  f"a multiple of env.num_envs ({self.env.num_envs})", self.collector.frames_per_batch)
         require(self.seeds is None or len(self.seeds) >= 1, "seeds", "a non-empty list or null", self.seeds)
         require(self.threads >= 1, "threads", ">= 1", self.threads)
-        # the gradient losses run the actor on imagined observations too, which hold no positions
-        plain_search = self.search.method == "cem" and self.search.gradient_fraction == 0
-        require(not self.model.shield_radius or plain_search, "model.shield_radius",
-                "0 unless search.method=cem with search.gradient_fraction=0 (the shield reads the UAVs' positions, "
-                "which the world model does not imagine)", self.model.shield_radius)
+        head = actor_head(self.algo, self.model)
+        require(head == "residual" or self.model.actor_center is None, "model.actor_center",
+                "null unless the actor is residual (model.actor_head)", self.model.actor_center)
+        require(not (head == "residual" and self.model.actor_init == "tuned"), "model.actor_init",
+                "'mid' with a residual actor (it starts at its center)", self.model.actor_init)
+        search = self.algo.trainer == "residual_search"
+        require(not search or head == "residual", "model.actor_head",
+                "'residual' or null for algo.trainer=residual_search (it searches a residual around a constant)",
+                self.model.actor_head)
+        # the MADDPG losses run the actor on imagined observations too, which hold no positions
+        require(not self.model.shield_radius or search, "model.shield_radius",
+                "0 unless algo.trainer=residual_search (the shield reads the UAVs' positions, which the world "
+                "model does not imagine)", self.model.shield_radius)
         require(self.model.shield_radius <= self.env.scenario.d_nei, "model.shield_radius",
                 f"<= env.scenario.d_nei ({self.env.scenario.d_nei:g}, what a UAV hears of its neighbours)",
                 self.model.shield_radius)
+
+
+
+def actor_head(algo: AlgoConfig, model: ModelConfig) -> str:
+    """``model.actor_head``, or the algorithm's: ``"residual"`` for the residual search, else ``"box"``.
+
+    Examples:
+        >>> from torchrl_ctfde.config import AlgoConfig, ModelConfig, actor_head
+        >>> algo = AlgoConfig(name="s", env_mode="ctfde", mean_field=True, trainer="residual_search")
+        >>> actor_head(algo, ModelConfig()), actor_head(algo, ModelConfig(actor_head="box"))
+        ('residual', 'box')
+    """
+    if model.actor_head is not None:
+        return model.actor_head
+    return "residual" if algo.trainer == "residual_search" else "box"
+
+
+def actor_cells(algo: AlgoConfig, model: ModelConfig) -> List[int]:
+    """``model.actor_cells``, or the algorithm's: ``[]`` (linear) for the residual search, else ``[256, 256]``."""
+    if model.actor_cells is not None:
+        return list(model.actor_cells)
+    return [] if algo.trainer == "residual_search" else [256, 256]
 
 
 def make_env(cfg: EnvConfig | DictConfig, **overrides) -> UAVPathfindingEnv:
@@ -422,11 +438,14 @@ def make_env(cfg: EnvConfig | DictConfig, **overrides) -> UAVPathfindingEnv:
 
 
 def env_kwargs(cfg: EnvConfig | DictConfig, **overrides) -> dict:
-    """The :class:`UAVPathfindingEnv` keyword arguments of an :class:`EnvConfig` (``mode`` left out when null).
+    """The :class:`UAVPathfindingEnv` keyword arguments of an :class:`EnvConfig`.
+
+    The planning mode is not the env node's: a training algorithm's ``algo.env_mode`` or a
+    rollout's ``mode`` passes it as an override.
 
     Examples:
         >>> from torchrl_ctfde.config import EnvConfig, env_kwargs
-        >>> env_kwargs(EnvConfig(num_envs=2), seed=3)["seed"], "mode" in env_kwargs(EnvConfig())
+        >>> env_kwargs(EnvConfig(num_envs=2), seed=3, mode="ctfde")["seed"], "mode" in env_kwargs(EnvConfig())
         (3, False)
     """
     if isinstance(cfg, DictConfig):
@@ -435,8 +454,6 @@ def env_kwargs(cfg: EnvConfig | DictConfig, **overrides) -> dict:
     kwargs["n_hazards"] = tuple(kwargs["n_hazards"])
     if kwargs["dynamics"] != "point_mass":
         kwargs.pop("point_mass")
-    if kwargs["mode"] is None:
-        kwargs.pop("mode")
     kwargs.update(overrides)
     return kwargs
 

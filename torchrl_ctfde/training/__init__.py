@@ -1,4 +1,5 @@
-"""Training: builders of the CTPDE / CTFDE / CTFDE-MPC / Dec-DDPG variants and the training loop."""
+"""Training: one run harness and the algorithms that run on it (the MADDPG family, the IFDS residual search)."""
+from torchrl_ctfde.training.algorithm import TrainingAlgorithm
 from torchrl_ctfde.training.builders import (
     CONF_DIR,
     Components,
@@ -10,13 +11,15 @@ from torchrl_ctfde.training.builders import (
     policy_spec,
     variant_defaults,
 )
-from torchrl_ctfde.training.trainer import ACTOR_FILE, CHECKPOINT, evaluate_policy, train, train_seeds
+from torchrl_ctfde.training.harness import ACTOR_FILE, ALGORITHMS, CHECKPOINT, evaluate_policy, train, train_seeds
 
 __all__ = [
     "ACTOR_FILE",
+    "ALGORITHMS",
     "CHECKPOINT",
     "Components",
     "CONF_DIR",
+    "TrainingAlgorithm",
     "build_collector",
     "build_components",
     "build_env",

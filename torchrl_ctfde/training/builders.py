@@ -1,7 +1,7 @@
-"""Builders that assemble each training variant from TorchRL parts.
+"""Builders that assemble each training algorithm from TorchRL parts, and the config loader.
 
-The example script, the benchmarks and the tests all build through these functions, so a
-variant means the same thing everywhere:
+The example script, the benchmarks and the tests all build through these functions, so an
+algorithm means the same thing everywhere. The MADDPG variants:
 
 =============  ==========  ==========  ========  ======================================
 variant        env mode    mean field  critic    value target
@@ -11,6 +11,9 @@ variant        env mode    mean field  critic    value target
 ``ctfde_mpc``  ``ctfde``   yes         central   world model, multi-step, adaptive ``N``
 ``dec_ddpg``   ``ctfde``   no          local     TD(0)
 =============  ==========  ==========  ========  ======================================
+
+``ifds_residual_search`` flies the CTFDE mode and observation with a linear residual actor
+around the tuned constant, and builds no critic (:mod:`torchrl_ctfde.training.residual_search`).
 """
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ import signal
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import torch
 from tensordict.nn import TensorDictSequential
@@ -33,7 +36,17 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, TD3Loss, ValueEstimators
 
 from omegaconf import OmegaConf
 
-from torchrl_ctfde.config import AlgoConfig, CollectorConfig, EnvConfig, ModelConfig, TrainConfig, env_kwargs, register_configs
+from torchrl_ctfde.config import (
+    AlgoConfig,
+    CollectorConfig,
+    EnvConfig,
+    ModelConfig,
+    TrainConfig,
+    actor_cells,
+    actor_head,
+    env_kwargs,
+    register_configs,
+)
 from torchrl_ctfde.envs.make import MEAN_FIELD_COUNT_SCALE
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 from torchrl_ctfde.modules import ObservationRewardModel, make_critic
@@ -60,8 +73,17 @@ __all__ = [
     "variant_defaults",
 ]
 
-#: The hydra configs, shipped in the package (``torchrl_ctfde/conf``): ``algo/<variant>.yaml`` defines each variant.
-CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+
+
+def _config_dir() -> Path:
+    """The repository's top-level ``conf/``, or in an installed wheel the copy its build put in the package."""
+    package = Path(__file__).resolve().parents[1]
+    source = package.parent / "conf"
+    return source if (source / "ctfde_mpc.yaml").is_file() else package / "conf"
+
+
+#: The hydra configs (the repository's ``conf/``): ``algo/<name>.yaml`` defines each algorithm.
+CONF_DIR = _config_dir()
 
 _AGENT_KEYS = dict(
     state_action_value=("agents", "state_action_value"),
@@ -126,11 +148,14 @@ def load_train_config(*overrides: str) -> TrainConfig:
     return OmegaConf.to_object(compose_config(*overrides))
 
 
-def policy_spec(env_cfg: EnvConfig, algo: AlgoConfig, model: Optional[ModelConfig] = None) -> PolicySpec:
-    """The :class:`~torchrl_ctfde.policy_spec.PolicySpec` of the actor a variant trains (written into its files).
+def policy_spec(env_cfg: EnvConfig, algo: AlgoConfig, model: Optional[ModelConfig] = None,
+                actor_center: Optional[Sequence[float]] = None) -> PolicySpec:
+    """The :class:`~torchrl_ctfde.policy_spec.PolicySpec` of the actor an algorithm trains (written into its files).
 
     The observation has ``k_max`` hazard slots; with ``algo.mean_field`` it is the CTFDE extended
     observation over the UAVs within ``algo.mean_field_radius`` (default the scenario's ``d_nei``).
+    A residual actor's center is ``actor_center`` when given (the run resolves it:
+    ``model.actor_center`` or the run's tuned constant), else ``model.actor_center``.
 
     Examples:
         >>> from torchrl_ctfde.config import EnvConfig
@@ -138,6 +163,8 @@ def policy_spec(env_cfg: EnvConfig, algo: AlgoConfig, model: Optional[ModelConfi
         >>> spec = policy_spec(EnvConfig(), variant_defaults("ctfde_mpc"))
         >>> spec.observation_dim, spec.mean_field.radius, spec.mode
         (65, 2.0, 'ctfde')
+        >>> policy_spec(EnvConfig(), variant_defaults("ifds_residual_search"), actor_center=[0.825, 3.0, 3.0]).num_cells
+        ()
     """
     k = int(max(env_cfg.n_hazards)) if not isinstance(env_cfg.n_hazards, int) else int(env_cfg.n_hazards)
     mean_field = None
@@ -145,19 +172,21 @@ def policy_spec(env_cfg: EnvConfig, algo: AlgoConfig, model: Optional[ModelConfi
         radius = algo.mean_field_radius if algo.mean_field_radius is not None else env_cfg.scenario.d_nei
         mean_field = MeanFieldSpec(radius=float(radius), weighting=algo.weighting, normalize_count=MEAN_FIELD_COUNT_SCALE)
     model = model or ModelConfig()
-    if model.actor_head == "residual" and model.actor_center is None:
-        raise ValueError("model.actor_center is null: the trainer sets it (the tuned constant) before building the "
-                         "policy spec of a residual actor.")
+    head = actor_head(algo, model)
+    center = actor_center if actor_center is not None else model.actor_center
+    if head == "residual" and center is None:
+        raise ValueError("policy_spec: a residual actor needs its center: model.actor_center, or actor_center= "
+                         "(a run passes its tuned constant).")
     return PolicySpec(
-        observation_dim=observation_dim(k, mean_field), num_cells=tuple(model.actor_cells), mode=algo.env_mode,
+        observation_dim=observation_dim(k, mean_field), num_cells=tuple(actor_cells(algo, model)), mode=algo.env_mode,
         mean_field=mean_field, scenario=env_cfg.scenario, n_observed_hazards=k, name=algo.name,
-        action_center=None if model.actor_head == "box" else tuple(model.actor_center),
+        action_center=None if head == "box" else tuple(float(c) for c in center),
         residual_scale=model.actor_residual_scale, shield_radius=model.shield_radius,
     )
 
 
 def build_env(env_cfg: EnvConfig, algo: AlgoConfig, *, num_envs: Optional[int] = None, seed: Optional[int] = None):
-    """The (transformed) training or evaluation env of a variant: :func:`make_policy_env` of its :func:`policy_spec`.
+    """The (transformed) training or evaluation env of an algorithm: :func:`make_policy_env` of its :func:`policy_spec`.
 
     ``algo.env_mode`` decides the planning mode; with ``algo.mean_field`` the observation is the
     CTFDE extended observation ``z_ext = (z^i, z~^i)``. A :class:`~torchrl.envs.RewardSum` keeps
@@ -168,9 +197,8 @@ def build_env(env_cfg: EnvConfig, algo: AlgoConfig, *, num_envs: Optional[int] =
         overrides["num_envs"] = num_envs
     if seed is not None:
         overrides["seed"] = seed
-    kwargs = env_kwargs(env_cfg, **overrides)
-    kwargs.pop("mode", None)  # the variant's (TrainConfig rejects a conflicting env.mode)
-    env = make_policy_env(policy_spec(env_cfg, algo), **kwargs)
+    spec = policy_spec(env_cfg, algo, ModelConfig(actor_head="box"))  # the observation does not depend on the actor
+    env = make_policy_env(spec, **env_kwargs(env_cfg, **overrides))
     env.append_transform(RewardSum(in_keys=[("agents", "reward")], out_keys=[("agents", "episode_reward")]))
     return env
 
@@ -286,8 +314,10 @@ class Components:
             self.world_model_optim.load_state_dict(state["world_model_optim"])
 
 
-def build_components(cfg: TrainConfig, env) -> Components:
-    """Actor, exploration, critic, loss (+ world model and multi-step estimator), optimisers, buffer.
+def build_components(cfg: TrainConfig, env, actor_center: Optional[Sequence[float]] = None) -> Components:
+    """A MADDPG variant's actor, exploration, critic, loss (+ world model and estimator), optimisers, buffer.
+
+    ``actor_center``: a residual actor's center (:func:`policy_spec`).
 
     Examples:
         >>> from torchrl_ctfde.config import TrainConfig, EnvConfig
@@ -305,7 +335,9 @@ def build_components(cfg: TrainConfig, env) -> Components:
     n_agents = env.base_env.n_uavs
     action_spec = env.full_action_spec["agents", "action"]
     # the actor of the variant's policy spec (what its files record and every consumer rebuilds)
-    spec = policy_spec(cfg.env, algo, model)
+    if algo.trainer != "maddpg":
+        raise ValueError(f"build_components builds MADDPG's parts; algo.trainer={algo.trainer!r} trains no critic.")
+    spec = policy_spec(cfg.env, algo, model, actor_center)
     if spec.observation_dim != obs_dim:
         raise ValueError(f"build_components: the env's observation is {obs_dim} wide, the policy spec of cfg reads "
                          f"{spec.observation_dim}: build the env from the same cfg (build_env).")

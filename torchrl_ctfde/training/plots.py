@@ -37,11 +37,10 @@ def plot_run(run_dir: str | Path, title: str = "") -> List[Path]:
     for ax, (key, label) in zip(axes, panels):
         if key in s:
             ax.plot(*s[key], marker="o" if key.startswith("eval") else None, markersize=3, label="learned")
-        for prefix, style, name in (("eval/fixed_ifds_", "--", "fixed IFDS"), ("eval/tuned_ifds_", ":", "tuned IFDS")):
-            base = key.replace("eval/", prefix)
-            if key.startswith("eval/") and base in s:
-                ax.axhline(s[base][1][-1], color="gray", linestyle=style, label=name)
-                ax.legend(fontsize=8)
+        base = key.replace("eval/", "eval/tuned_ifds_")
+        if key.startswith("eval/") and base in s:  # the bar a run must clear: the run's tuned constant
+            ax.axhline(s[base][1][-1], color="gray", linestyle="--", label="tuned constant")
+            ax.legend(fontsize=8)
         ax.set_xlabel("env steps")
         ax.set_title(label, fontsize=10)
     fig.suptitle(title)

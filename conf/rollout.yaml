@@ -1,4 +1,4 @@
-# python examples/rollout.py [env.n_uavs=6 env.change_interval=15 env.num_envs=8 ...]
+# python examples/rollout.py [mode=ctfde env.n_uavs=6 env.change_interval=15 env.num_envs=8 ...]
 defaults:
   - rollout_schema
   - env: default

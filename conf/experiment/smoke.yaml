@@ -18,6 +18,8 @@ model:
   actor_cells: [32, 32]
   critic_cells: [32, 32]
   world_model_cells: [32, 32]
+  tune_instances: 2
+  tune_points: 2
 exploration:
   anneal_frames: 400
 logger:

@@ -1,5 +1,6 @@
-"""Tests of the residual actor head and of CEM-RL (``search=cem``, torchrl_ctfde.training.actor_search)."""
+"""Tests of the residual actor head and of the IFDS residual search (``algo=ifds_residual_search``)."""
 import csv
+import json
 import math
 import signal
 import subprocess
@@ -16,9 +17,8 @@ from torchrl_ctfde.modules import make_actor
 from torchrl_ctfde.modules.actor_critic import ResidualHead, start_actor_at
 from torchrl_ctfde.policy_spec import PolicySpec
 from torchrl_ctfde.training import CHECKPOINT, build_components, build_env, load_train_config, train
-from torchrl_ctfde.training.actor_search import (
+from torchrl_ctfde.training.residual_search import (
     PopulationActor,
-    _gradient_steps,
     cem_refit,
     recombination_weights,
     sample_population,
@@ -27,9 +27,9 @@ from torchrl_ctfde.training.actor_search import (
 ROOT = Path(__file__).resolve().parents[1]
 TUNED = (0.825, 3.0, 3.0)
 # seconds: the smoke experiment, four candidates of two instances each, a short horizon
-SEARCH = ["experiment=smoke", "search=cem", "search.population=4", "search.elite=2", "search.instances=2",
-          "search.generations=3", "search.gradient_after=1", "search.gradient_fraction=0.5", "search.store_fraction=0.5",
-          "model.actor_center=[0.825,3.0,3.0]", "logger.eval_every=1"]
+SEARCH = ["algo=ifds_residual_search", "experiment=smoke", "model.actor_cells=[]", "search.population=4",
+          "search.elite=2", "search.instances=2", "search.generations=3", "model.actor_center=[0.825,3.0,3.0]",
+          "logger.eval_every=1"]
 
 
 def test_residual_head_flies_its_center_exactly_and_stays_in_box_and_radius():
@@ -73,13 +73,10 @@ def test_policy_spec_refuses_a_bad_residual(kwargs, message):
 
 
 @pytest.mark.parametrize("override, message", [
-    ("search.method=es", "search.method"),
-    ("search.elite=20", "search.elite"),
-    ("search.gradient_fraction=1.5", "search.gradient_fraction"),
-    ("search.store_fraction=0", "search.store_fraction"),
+    ("search.elite=40", "search.elite"),
     ("search.sigma_init=0", "search.sigma_init"),
-    ("search.collision_penalty=-1", "search.collision_penalty"),
     ("search.weights=rank", "search.weights"),
+    ("algo.trainer=es", "algo.trainer"),
     ("model.actor_center=[1.0,1.0,1.0]", "model.actor_center"),  # without the residual head
     ("model.actor_residual_scale=-1", "model.actor_residual_scale"),
 ])
@@ -159,21 +156,6 @@ def test_episode_summary_on_step_sees_every_step_and_the_flying_mask():
     assert all(bool(f.any()) for _, f in seen)
 
 
-def test_gradient_steps_move_a_candidate_along_the_actor_loss():
-    torch.manual_seed(0)
-    cfg = load_train_config(*SEARCH)
-    env = build_env(cfg.env, cfg.algo)
-    parts = build_components(cfg, env)
-    episode_summary(env, parts.actor, on_step=lambda td, flying: parts.buffer.extend(td[flying]))
-    params = list(parts.actor[0].module.parameters())
-    start = torch.nn.utils.parameters_to_vector(params).detach().clone() + 0.1 * torch.randn(sum(p.numel() for p in params))
-    kept = start.clone()
-    moved = _gradient_steps(cfg, parts, params, start)
-    assert torch.equal(start, kept), "the candidate passed in must not be changed in place"
-    assert (moved - start).norm() > 0
-    assert torch.equal(torch.nn.utils.parameters_to_vector(params).detach(), moved)
-
-
 def _steps(path):
     return [int(float(r[0])) for r in csv.reader(open(path)) if r]
 
@@ -184,13 +166,11 @@ def test_search_run_writes_a_loadable_actor_and_resumes_without_gaps(tmp_path):
     run = tmp_path / "run"
     assert final["iterations"] == 3 and final["frames"] > 0
     state = torch.load(run / CHECKPOINT, weights_only=False)
-    assert state["iteration"] == 3 and state["complete"] and set(state["search"]) == {"mu", "std"}
-    moves = [float(r[1]) for r in csv.reader(open(run / "scalars/search/gradient_move.csv")) if r]
-    assert len(moves) == 2 and all(m > 0 for m in moves)  # generations 1 and 2 take gradient steps
+    assert state["iteration"] == 3 and state["complete"] and set(state["components"]) == {"mu", "std", "generation"}
     method = load_actor_checkpoint(run / "actor.pt")
     assert method.spec.action_center == TUNED and method.spec.num_cells == ()
     # the saved mean flies like the search's own actor
-    mu = state["search"]["mu"]
+    mu = state["components"]["mu"]
     actor = method.spec.make_actor()
     actor.load_state_dict(torch.load(run / "actor_final.pt", weights_only=False)["actor"])
     torch.testing.assert_close(torch.nn.utils.parameters_to_vector(actor[0].module.parameters()).detach(), mu)
@@ -227,18 +207,25 @@ def test_search_stops_cleanly_on_sigterm_and_resumes(tmp_path):
     assert len(steps) == k + 1 and steps == sorted(set(steps))
 
 
-def test_plain_cem_trains_no_critic_and_stores_nothing(tmp_path):
-    cfg = load_train_config(*SEARCH, "search.gradient_fraction=0")
-    final = train(cfg, tmp_path / "run", seed=0)
+def test_search_builds_no_critic_and_saves_no_critic_state(tmp_path):
+    cfg = load_train_config(*SEARCH)
+    train(cfg, tmp_path / "run", seed=0)
     state = torch.load(tmp_path / "run" / CHECKPOINT, weights_only=False)
-    assert final["iterations"] == 3 and state["components"]["buffer"]["filled"] is None  # an empty buffer
+    assert set(state["components"]) == {"mu", "std", "generation"}
     assert not (tmp_path / "run" / "scalars" / "loss").exists()
     assert len(_steps(tmp_path / "run/scalars/search/mean_score.csv")) == 3
+    with pytest.raises(ValueError, match="trains no critic"):
+        build_components(cfg, build_env(cfg.env, cfg.algo))
 
 
-def test_search_scores_collisions_as_the_tuned_grid_and_the_validation_do_by_default():
-    from torchrl_ctfde.config import SearchConfig
-    from torchrl_ctfde.planners.tuned_ifds import COLLISION_PENALTY
-    from torchrl_ctfde.training.trainer import SELECTION_COLLISION_PENALTY
-
-    assert SearchConfig().collision_penalty == COLLISION_PENALTY == SELECTION_COLLISION_PENALTY == 2.0
+def test_search_defaults_to_a_linear_residual_actor_around_the_runs_tuned_constant(tmp_path):
+    cfg = load_train_config("algo=ifds_residual_search", "experiment=smoke", "model.actor_cells=null",
+                            "search.population=2", "search.elite=1", "search.instances=1", "search.generations=1",
+                            "logger.plots=false")
+    train(cfg, tmp_path, seed=0)
+    tuned = json.loads((tmp_path / "tuned_ifds.json").read_text())["action"]
+    spec = load_actor_checkpoint(tmp_path / "actor.pt").spec
+    assert spec.num_cells == () and spec.action_center == tuple(tuned) and spec.name == "ifds_residual_search"
+    # the run's config is saved as given: nothing rewrote it while the run went on
+    saved = (tmp_path / "config.yaml").read_text()
+    assert "actor_center: null" in saved and "actor_head: null" in saved
