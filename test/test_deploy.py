@@ -23,8 +23,9 @@ from torchrl_ctfde.deploy import (
 from torchrl_ctfde.deploy.closed_loop import run_closed_loop
 from torchrl_ctfde.deploy.serve import GroundStation
 from torchrl_ctfde.envs.planning import swarm_ifds_command
-from torchrl_ctfde.envs.uav_env import UAVPathfindingEnv
+from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW, UAVPathfindingEnv
 from torchrl_ctfde.modules.actor_critic import make_actor
+from torchrl_ctfde.policy_spec import PolicySpec, make_policy_env
 from torchrl_ctfde.transforms.mean_field import MeanFieldTransform
 
 N_SLOTS = 5
@@ -37,20 +38,44 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
+def _spread_weights(actor, spread):
+    """Redraws the actor's weights so that its actions cover the box, not only its mid-point (where
+    make_actor's small output layer puts an untrained actor)."""
+    with torch.no_grad():
+        for layer in actor.modules():
+            if isinstance(layer, torch.nn.Linear):
+                layer.weight.normal_(0.0, spread / layer.in_features ** 0.5)
+                layer.bias.normal_(0.0, 0.1)
+
+
 def _checkpoint(mean_field, seed=0, num_cells=(64, 64), mode="ctfde", spread=2.0):
     torch.manual_seed(seed)
     dim = OBS_MF if mean_field is not None else OBS_PLAIN
     actor = make_actor(dim, num_cells=num_cells)
     if spread is not None:
-        # redraw the weights so that the actions cover the box, not only its mid-point (where
-        # make_actor's small output layer puts an untrained actor)
-        with torch.no_grad():
-            for layer in actor.modules():
-                if isinstance(layer, torch.nn.Linear):
-                    layer.weight.normal_(0.0, spread / layer.in_features ** 0.5)
-                    layer.bias.normal_(0.0, 0.1)
+        _spread_weights(actor, spread)
     return make_checkpoint(actor, observation_dim=dim, num_cells=list(num_cells), mean_field=mean_field,
                            scenario={}, mode=mode)
+
+
+def _actor_file(path, seed=0):
+    """A CTFDE mean-field actor file as training writes it, ``{"actor": state_dict, "config": spec.to_config()}``,
+    with the shipped ``ctfde.pt``'s mean field and a seeded actor whose actions vary from state to state."""
+    spec = PolicySpec(observation_dim=OBS_MF, num_cells=(64, 64), mode="ctfde", name="varying",
+                      mean_field={"radius": 2.0, "weighting": "inverse_distance", "normalize_count": 4.0})
+    torch.manual_seed(seed)
+    actor = make_actor(spec.observation_dim, num_cells=spec.num_cells)
+    _spread_weights(actor, 2.0)
+    torch.save({"actor": actor.state_dict(), "config": spec.to_config()}, path)
+    return path
+
+
+def _assert_spread_over_the_box(actions, fraction=0.1):
+    """Each action component ranges over more than ``fraction`` of the box: a comparison of these actions is not
+    one of a constant."""
+    actions = actions.reshape(-1, 3)
+    assert bool(((actions.max(0).values - actions.min(0).values) > fraction * (ACTION_HIGH - ACTION_LOW)).all()), (
+        actions.min(0).values, actions.max(0).values)
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +132,11 @@ def test_residual_actor_exports_with_its_head(tmp_path):
 
 @pytest.mark.parametrize("name", sorted(p.stem for p in (Path(REPO) / "checkpoints").glob("*.pt")))
 def test_every_committed_checkpoint_exports_and_acts_as_in_the_tables(name, tmp_path):
-    """The tables' actors deploy: each file exports, and the exported actor gives the actor's actions."""
+    """The tables' actors deploy: each file exports, and the exported actor gives the actor's actions.
+
+    Some shipped actors are close to constant, so the comparison is made meaningful by
+    test_actor_file_with_varying_actions_exports_and_acts_as_in_the_tables; this test checks the files themselves.
+    """
     from torchrl_ctfde.evaluation import load_actor_checkpoint
 
     path = Path(REPO) / "checkpoints" / f"{name}.pt"
@@ -119,6 +148,40 @@ def test_every_committed_checkpoint_exports_and_acts_as_in_the_tables(name, tmp_
     with torch.no_grad():
         expected = method.policy(td)["agents", "action"]
     torch.testing.assert_close(runtime.policy(obs), expected, rtol=0, atol=1e-6)
+
+
+def test_actor_file_with_varying_actions_exports_and_acts_as_in_the_tables(tmp_path):
+    """An actor file as training writes it deploys: on random observations and on the states of the env the
+    tables fly it in, the exported actor's actions and the runtime's commands are the tables' ones."""
+    from torchrl_ctfde.evaluation import load_actor_checkpoint
+
+    path = _actor_file(tmp_path / "actor.pt")
+    method = load_actor_checkpoint(path)
+    runtime = SwarmRuntime.load(export_policy(path, tmp_path / "actor.pt2"))
+    obs = torch.randn(64, runtime.observation_dim, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        expected = method.policy(TensorDict({("agents", "observation"): obs}, batch_size=[64]))["agents", "action"]
+    _assert_spread_over_the_box(expected)
+    torch.testing.assert_close(runtime.policy(obs), expected, rtol=0, atol=1e-6)
+
+    env = make_policy_env(method.spec, num_envs=2, n_uavs=6, n_targets=4, change_interval=5, seed=3)
+    td = env.reset()
+    flown = []
+    for _ in range(20):
+        agents = td["agents"]
+        decision = runtime.act(
+            agents["position"], agents["velocity"], agents["start"], agents["goal"],
+            td["hazards", "position"], td["hazards", "mask"][..., 0], parked=agents["info", "reached"][..., 0],
+        )
+        with torch.no_grad():
+            td = method.policy(td)
+        torch.testing.assert_close(decision.observation, td["agents", "observation"], rtol=0, atol=1e-6)
+        torch.testing.assert_close(decision.action, td["agents", "action"], rtol=0, atol=1e-6)
+        out = env.step(td)
+        torch.testing.assert_close(decision.command, out["next", "agents", "position"], rtol=0, atol=1e-6)
+        flown.append(td["agents", "action"])
+        td = out["next"]
+    _assert_spread_over_the_box(torch.stack(flown))
 
 
 def test_exported_file_loads_with_torch_alone(policy_file):
