@@ -1,12 +1,12 @@
-"""Checkpoint size of the README's main job against the frames it holds, beside TorchRL's full-capacity state.
+"""Checkpoint size of the default (MADDPG) training against the frames it holds, beside TorchRL's full-capacity state.
 
     python benchmarks/checkpoint_size.py                  # 16,000 and 96,000 frames
     python benchmarks/checkpoint_size.py --frames 1600 8000
 
-Builds the main job's components (``examples/ctfde_mpc.py`` defaults: CTFDE-MPC, U6/V15,
-16 envs, a 200,000-frame replay buffer), fills the buffer with ``--frames`` frames of real
+Builds the default training's components (``examples/ctfde_mpc.py`` without overrides:
+CTFDE-MPC, U6/V15, 16 envs, a 200,000-frame replay buffer), fills the buffer with ``--frames`` frames of real
 rollouts of the exploring policy, and writes the checkpoint the trainer writes
-(``trainer._write_checkpoint`` of ``Components.state_dict()``, the buffer's filled part only). The
+(``harness.write_checkpoint`` of ``Components.state_dict()``, the buffer's filled part only). The
 baseline, in the same run, is the checkpoint TorchRL's own ``ReplayBuffer.state_dict()`` gives
 (the storage at its full capacity; what every checkpoint weighed before). Prints a table and
 writes ``benchmarks/results/checkpoint_size.json``.
@@ -26,7 +26,7 @@ from torchrl.collectors import Collector
 
 from torchrl_ctfde.training import load_train_config, build_components, build_env
 from torchrl_ctfde.training.builders import state_nbytes
-from torchrl_ctfde.training.trainer import CHECKPOINT, _write_checkpoint
+from torchrl_ctfde.training.harness import CHECKPOINT, write_checkpoint
 
 RESULTS = Path(__file__).parent / "results"
 MB = 1e6
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
                 filled = len(parts.buffer)
             state = parts.state_dict()
             t0 = time.perf_counter()
-            _write_checkpoint({"frames": filled, "components": state}, tmp, keep=1, previous_frames=None)
+            write_checkpoint({"frames": filled, "components": state}, tmp, keep=1, previous_frames=None)
             write_s = time.perf_counter() - t0
             size = (tmp / CHECKPOINT).stat().st_size
             frame_bytes = state_nbytes(parts.buffer[:filled])

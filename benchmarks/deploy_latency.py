@@ -1,40 +1,26 @@
 """Per-frame decision latency of the deployment runtime for 3, 12 and 48 UAVs, on one core.
 
-Measured, with ``torch.set_num_threads(1)`` and an exported random-weight CTFDE actor (256-256,
-mean field, 5 hazard slots) among 5 hazards:
+    python benchmarks/deploy_latency.py [--repeats 500] [--no-compile] [--baseline-rev REV | --no-baseline]
+
+An exported random-weight CTFDE actor (256-256, mean field, 5 hazard slots) among 5 hazards,
+``torch.set_num_threads(1)``, three runtimes: ``eager``, ``compiled`` (``SwarmRuntime(...,
+compile=True)``) and ``aot`` (``compile_decision``: the whole decision compiled ahead of time by
+AOTInductor; their commands are checked against the eager ones). Measured per runtime and size:
 
 * ``decision``: :meth:`SwarmRuntime.act` on tensors (observation, mean field, actor, IFDS step);
-* ``frame``: :meth:`GroundStation.handle_line`, one JSON motion-capture frame in, the JSON reply
-  out (what ``python -m torchrl_ctfde.deploy.serve`` spends per frame);
-* ``split``: where a frame's time goes, medians of each phase over the same repeats: ``json_in``
-  (``json.loads`` with the duplicate-detecting hook), ``validation`` (checking every value in and
-  every command out, and the station's bookkeeping: the frame's time less the other phases),
-  ``tensors`` (building the decision's input tensors), ``decision`` (:meth:`SwarmRuntime.act` as
-  the station calls it), ``guard`` (the commands rounded to 1e-6 and listed) and ``json_out``
-  (the reply written with ``allow_nan=False``);
-* ``baseline``: the frame of the station at ``--baseline-rev`` (by default the commit before the
-  float32 / duplicate / arena validation of issue 14), loaded from git and timed on the same line
-  in the same run, its calls alternating with those of ``frame`` so that both see the same load;
-  ``ratio`` = frame / baseline (medians);
-* ``per_uav``: :meth:`UAVRuntime.act` for one UAV from its neighbours' messages (on-board cost).
+* ``frame``: :meth:`GroundStation.handle_line`, one JSON motion-capture frame in, the JSON reply out;
+* ``split``: medians of each phase of a frame: ``json_in``, ``validation`` (every value in and
+  command out, and the station's bookkeeping: the rest of the frame), ``tensors``, ``decision``,
+  ``guard`` (commands rounded to 1e-6) and ``json_out``;
+* ``baseline``: the frame of the station at git revision ``--baseline-rev`` (default: the
+  station before the float32, duplicate-key and arena checks), timed on the same line with its
+  calls alternating with ``frame``'s so both see the same load; ``ratio`` = frame / baseline;
+* ``per_uav``: :meth:`UAVRuntime.act` for one UAV from its neighbours' messages (eager).
 
-Each for three runtimes: ``eager`` (the default), ``compiled`` (``SwarmRuntime(...,
-compile=True)``: ``torch.compile`` with dynamic shapes, compiled before timing) and ``aot``
-(``SwarmRuntime(..., decision=compile_decision(...))``: the whole decision compiled ahead of time
-by AOTInductor); the commands of the compiled ones are checked against the eager ones. The
-per-UAV runtime is eager in all three (``per_uav`` repeats it).
-
-Reference: the authors' trained CTFDE policy executes a 500-step 8-UAV instance in about 2.0 s on
-this machine (``DESIGN.md`` section 7), about 4 ms per 8-UAV step, quoted, not re-run. Measured
-beside it in the same run: one step of ``UAVPathfindingEnv`` (8 UAVs, 1 env, kinematic) with the
-same actor. Target: ``frame`` at most 1 ms for 12 UAVs. Timings are medians (and 90th
-percentiles) over repeats after a warm-up. On a shared, loaded machine absolute times drift
-between runs; compare the ratios measured within one run.
-
-Usage::
-
-    python benchmarks/deploy_latency.py [--repeats 500] [--no-compile] [--baseline-rev REV | --no-baseline]
-                                        [--out benchmarks/results/deploy_latency.json]
+Beside them, one step of an 8-UAV ``UAVPathfindingEnv`` with the same actor; the authors' CTFDE
+policy takes about 4 ms per 8-UAV step on this machine (quoted, not re-run). Target: ``frame`` at
+most 1 ms for 12 UAVs. Medians and 90th percentiles after a warm-up; on a loaded machine compare
+the ratios within a run. Writes ``benchmarks/results/deploy_latency.json``.
 """
 from __future__ import annotations
 
@@ -71,7 +57,7 @@ TARGET_MS = 1.0
 N_SLOTS, N_HAZARDS = 5, 5
 MEAN_FIELD = {"radius": 2.0}
 REPO = Path(__file__).resolve().parent.parent
-BASELINE_REV = "778efef262dde5e375f867c2827030f1b89243a3"  # the station before issue 14's validation
+BASELINE_REV = "778efef262dde5e375f867c2827030f1b89243a3"  # the station before the float32 / duplicate / arena checks
 PHASES = ("json_in", "validation", "tensors", "decision", "guard", "json_out")
 
 
@@ -179,7 +165,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="benchmarks/results/deploy_latency.json")
     parser.add_argument("--no-compile", action="store_true", help="skip the compiled runtimes")
     parser.add_argument("--baseline-rev", default=BASELINE_REV,
-                        help="git revision whose ground station is timed beside this one (default: before issue 14)")
+                        help="git revision whose ground station is timed beside this one")
     parser.add_argument("--no-baseline", action="store_true", help="skip the baseline station")
     args = parser.parse_args(argv)
     baseline = None if args.no_baseline else load_baseline(args.baseline_rev)
@@ -220,7 +206,7 @@ def main(argv=None) -> int:
             row = {"runtime": variant, "n_uavs": n, "decision": decision}
             if baseline is None:
                 row["frame"] = timed(lambda: serve._dumps(station.handle_line(line)), args.repeats, args.warmup)
-            else:  # the station before issue 14, same runtime, same line, timed alternately with this one
+            else:  # the baseline station, same runtime, same line, timed alternately with this one
                 old = baseline.GroundStation(runtime)
                 old.handle_frame(first)
                 assert old.handle_line(line)["ok"]

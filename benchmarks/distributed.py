@@ -3,7 +3,7 @@
     python benchmarks/distributed.py                          # about 6 minutes on the 2-core machine
     python benchmarks/distributed.py --iterations 2 --instances 2
 
-Part 1, training (the README's main job: CTFDE-MPC, U6/V15, 16 envs, 1,600 frames and 32
+Part 1, training (the default training: CTFDE-MPC, U6/V15, 16 envs, 1,600 frames and 32
 gradient steps per iteration, one torch thread per process), for each of the single collector,
 ``collector=multi`` (2 worker processes) and ``collector=ray`` (2 Ray actors on a local
 loopback-only Ray with 2 CPUs):
@@ -11,7 +11,7 @@ loopback-only Ray with 2 CPUs):
 * start-up: building the collector (for Ray: starting Ray too) and its first batch;
 * collection: frames per second of ``--iterations`` batches, the policy fixed;
 * a whole iteration, as ``torchrl_ctfde.training.train`` runs it: collect, extend the replay
-  buffer, the gradient steps (``_update``, the model-based targets on), the noise annealing and,
+  buffer, the gradient steps (``gradient_updates``, the model-based targets on), the noise annealing and,
   for multi and ray, ``update_policy_weights_()``; frames per second and the split.
 
 Part 2, the tables' runner on ``--instances`` U6/V15 instances of IFDS (fixed), ORCA-3D and ACO
@@ -40,7 +40,7 @@ from torchrl_ctfde.evaluation import EvaluationTask, PolicyMethod, evaluate_task
 from torchrl_ctfde.planners import ACOPlanner, FixedIFDSPolicy, ORCAPlanner
 from torchrl_ctfde.ray_runtime import init_local_ray, require_ray
 from torchrl_ctfde.training import load_train_config, build_collector, build_components, build_env
-from torchrl_ctfde.training.trainer import _update
+from torchrl_ctfde.training.maddpg import gradient_updates
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results"
@@ -88,7 +88,7 @@ def measure_training(kind: str, args) -> dict:
         t.append(time.perf_counter())
         parts.buffer.extend(batch.reshape(-1))
         t.append(time.perf_counter())
-        _update(cfg, parts, train_actor=True)
+        gradient_updates(cfg, parts, train_actor=True)
         t.append(time.perf_counter())
         parts.exploration.step(batch.numel())
         t.append(time.perf_counter())

@@ -37,6 +37,8 @@ from torch import nn
 from torchrl.modules import MultiAgentMLP
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
+from provenance import source_commit
+from torchrl_ctfde.envs import UAVPathfindingEnv
 from torchrl_ctfde.modules import ObservationRewardModel
 from torchrl_ctfde.objectives import (
     AdaptiveHorizon,
@@ -56,67 +58,28 @@ KEYS = dict(
 
 
 def make_data(n_samples: int, seed: int) -> tuple[TensorDict, str]:
-    """Transitions of the UAV env with random actions, or random tensors of its sizes."""
-    try:
-        from torchrl_ctfde.envs import UAVPathfindingEnv
-
-        env = UAVPathfindingEnv(num_envs=32, n_uavs=N_AGENTS, n_targets=4, seed=seed)
-        steps = max(1, n_samples // 32)
-        data = env.rollout(steps, break_when_any_done=False).reshape(-1)
-        keep = [
-            ("agents", "observation"), ("agents", "action"), ("next", "agents", "observation"),
-            ("next", "agents", "reward"), ("next", "agents", "done"), ("next", "agents", "terminated"),
-        ]
-        return data.select(*keep), "UAVPathfindingEnv rollout (random actions)"
-    except ImportError:
-        obs_dim, act_dim = 32, 3
-        g = torch.Generator().manual_seed(seed)
-        shape = (n_samples, N_AGENTS)
-        flags = torch.zeros(*shape, 1, dtype=torch.bool)
-        data = TensorDict(
-            {
-                "agents": {
-                    "observation": torch.randn(*shape, obs_dim, generator=g),
-                    "action": 0.1 + 2.9 * torch.rand(*shape, act_dim, generator=g),
-                },
-                "next": {
-                    "agents": {
-                        "observation": torch.randn(*shape, obs_dim, generator=g),
-                        "reward": torch.randn(*shape, 1, generator=g),
-                        "done": flags,
-                        "terminated": flags.clone(),
-                    }
-                },
-            },
-            [n_samples],
-        )
-        return data, "random tensors with the UAV env's sizes (env not importable)"
+    """Transitions of the UAV env with random actions."""
+    env = UAVPathfindingEnv(num_envs=32, n_uavs=N_AGENTS, n_targets=4, seed=seed)
+    data = env.rollout(max(1, n_samples // 32), break_when_any_done=False).reshape(-1)
+    keep = [("agents", "observation"), ("agents", "action"), ("next", "agents", "observation"),
+            ("next", "agents", "reward"), ("next", "agents", "done"), ("next", "agents", "terminated")]
+    return data.select(*keep), "UAVPathfindingEnv rollout (random actions)"
 
 
 def make_loss(loss_cls, obs_dim: int, act_dim: int, shared_critic: bool):
+    mlp = dict(depth=2, activation_class=nn.ReLU)
     actor = TensorDictModule(
-        nn.Sequential(
-            MultiAgentMLP(
-                obs_dim, act_dim, N_AGENTS, centralized=False, share_params=True,
-                depth=2, num_cells=256, activation_class=nn.ReLU,
-            ),
-            nn.Tanh(),
-        ),
-        in_keys=[("agents", "observation")],
-        out_keys=[("agents", "action")],
+        nn.Sequential(MultiAgentMLP(obs_dim, act_dim, N_AGENTS, centralized=False, share_params=True, num_cells=256, **mlp),
+                      nn.Tanh()),
+        in_keys=[("agents", "observation")], out_keys=[("agents", "action")],
     )
     critic = TensorDictModule(
-        MultiAgentMLP(
-            obs_dim + act_dim, 1, N_AGENTS, centralized=True, share_params=shared_critic,
-            depth=2, num_cells=512, activation_class=nn.ReLU,
-        ),
-        in_keys=[("agents", "observation"), ("agents", "action")],
-        out_keys=[("agents", "state_action_value")],
+        MultiAgentMLP(obs_dim + act_dim, 1, N_AGENTS, centralized=True, share_params=shared_critic, num_cells=512, **mlp),
+        in_keys=[("agents", "observation"), ("agents", "action")], out_keys=[("agents", "state_action_value")],
     )
     loss = loss_cls(actor, critic, delay_value=True)
     loss.set_keys(**KEYS)
-    updater = SoftUpdate(loss, tau=0.01)
-    return loss, updater
+    return loss, SoftUpdate(loss, tau=0.01)
 
 
 def time_interleaved(fns: list, warmup: int, repeats: int) -> list[tuple[float, float]]:
@@ -184,10 +147,8 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument(
-        "--critic", choices=["per-agent", "shared", "both"], default="both",
-        help="per-agent centralised critics (MADDPG, the authors) or one shared centralised critic",
-    )
+    parser.add_argument("--critic", choices=["per-agent", "shared", "both"], default="both",
+                        help="per-agent centralised critics (MADDPG, the authors) or one shared centralised critic")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "estimator.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -196,13 +157,8 @@ def main() -> None:
     obs_dim = data["agents", "observation"].shape[-1]
     act_dim = data["agents", "action"].shape[-1]
     adaptive = AdaptiveHorizon(n_base=6, n_max=5, eps1=0.25, eps2=0.66)
-    variants = [
-        ("td0", DDPGLoss, None),
-        ("N=5 (stock loss)", DDPGLoss, 5),
-        ("adaptive (stock loss)", DDPGLoss, adaptive),
-        ("N=5 (equ19 loss)", MultiStepDDPGLoss, 5),
-        ("adaptive (equ19 loss)", MultiStepDDPGLoss, adaptive),
-    ]
+    variants = [("td0", DDPGLoss, None), ("N=5 (stock loss)", DDPGLoss, 5), ("adaptive (stock loss)", DDPGLoss, adaptive),
+                ("N=5 (equ19 loss)", MultiStepDDPGLoss, 5), ("adaptive (equ19 loss)", MultiStepDDPGLoss, adaptive)]
     critics = {"per-agent": [False], "shared": [True], "both": [False, True]}[args.critic]
 
     rows = []
@@ -212,26 +168,15 @@ def main() -> None:
         for shared in critics:
             updates = [make_update(v, batch, obs_dim, act_dim, shared) for v in variants]
             wm_update = make_world_model_update(batch, obs_dim, act_dim)
-            seconds = time_interleaved(
-                [u for u, _ in updates] + [wm_update], args.warmup, args.repeats
-            )
+            seconds = time_interleaved([u for u, _ in updates] + [wm_update], args.warmup, args.repeats)
             base = seconds[0][0]
             names = [v[0] for v in variants] + ["world-model update (equ21)"]
             logs = [h for _, h in updates] + [None]
             for name, horizons, (median, fastest) in zip(names, logs, seconds):
-                rows.append(
-                    {
-                        "batch": batch_size,
-                        "critic": "shared" if shared else "per-agent",
-                        "estimator": name,
-                        "ms_per_update": 1e3 * median,
-                        "ms_min": 1e3 * fastest,
-                        "x_td0": median / base,
-                        "mean_horizon": (statistics.mean(horizons) if horizons else 1.0)
-                        if horizons is not None
-                        else None,
-                    }
-                )
+                mean_n = None if horizons is None else (statistics.mean(horizons) if horizons else 1.0)
+                rows.append({"batch": batch_size, "critic": "shared" if shared else "per-agent", "estimator": name,
+                             "ms_per_update": 1e3 * median, "ms_min": 1e3 * fastest, "x_td0": median / base,
+                             "mean_horizon": mean_n})
 
     header = "| batch | critic | estimator | ms / update (median) | min | x TD(0) | mean N |"
     print(f"data: {source}; n_agents={N_AGENTS}, obs_dim={obs_dim}, act_dim={act_dim}; "
@@ -240,10 +185,8 @@ def main() -> None:
     print("|---:|---|---|---:|---:|---:|---:|")
     for r in rows:
         mean_n = "-" if r["mean_horizon"] is None else f"{r['mean_horizon']:.2f}"
-        print(
-            f"| {r['batch']} | {r['critic']} | {r['estimator']} | {r['ms_per_update']:.1f} | "
-            f"{r['ms_min']:.1f} | {r['x_td0']:.2f} | {mean_n} |"
-        )
+        print(f"| {r['batch']} | {r['critic']} | {r['estimator']} | {r['ms_per_update']:.1f} | "
+              f"{r['ms_min']:.1f} | {r['x_td0']:.2f} | {mean_n} |")
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     meta = {
@@ -252,6 +195,7 @@ def main() -> None:
         "threads": args.threads, "warmup": args.warmup, "repeats": args.repeats,
         "torch": torch.__version__, "python": platform.python_version(),
         "machine": platform.machine(), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "commit": source_commit(),
     }
     args.out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     print(f"wrote {args.out}")

@@ -5,7 +5,7 @@ the paper), the IFDS baselines flown in CTFDE planning (fixed: the action-box mi
 the best constant of a 5x5x5 grid on ``--tune-instances`` instances disjoint from the table's,
 tuned per cell and cached under ``--out/tuned_ifds/``; tuned, margin: the same, tuned and flown
 with the IFDS keeping ``--ifds-margin`` beyond every contact radius, by default the margin that
-the IFDS residual search trains and flies with (``search=cem``); lookahead: the
+the IFDS residual search trains and flies with (``experiment=residual_search``); lookahead: the
 privileged per-step search, the ceiling), the gradient-trained Dec-DDPG, CTPDE, CTFDE and CTFDE-MPC
 and the IFDS residual search when their checkpoints exist
 (``<checkpoint-dir>/{dec_ddpg,ctpde,ctfde,ctfde_mpc,ifds_residual_search}.pt``, see
@@ -75,10 +75,10 @@ LEARNED = {"Dec-DDPG": "dec_ddpg", "CTPDE": "ctpde", "CTFDE": "ctfde", "CTFDE-MP
 
 @functools.lru_cache(maxsize=None)
 def search_margin() -> float:
-    """The IFDS margin that ``search=cem`` trains and flies with (its composed config's)."""
+    """The IFDS margin that the IFDS residual search trains and flies with (``experiment=residual_search``'s)."""
     from torchrl_ctfde.training import load_train_config
 
-    return float(load_train_config("search=cem").env.scenario.ifds_margin)
+    return float(load_train_config("algo=ifds_residual_search", "experiment=residual_search").env.scenario.ifds_margin)
 
 
 def add_common_args(p: argparse.ArgumentParser, instances: int, learned: List[str]) -> None:
@@ -96,7 +96,7 @@ def add_common_args(p: argparse.ArgumentParser, instances: int, learned: List[st
     p.add_argument("--tune-instances", type=int, default=32, help="tuning instances of IFDS (tuned)")
     p.add_argument("--tune-seed", type=int, default=20000, help="seed of the first tuning instance")
     p.add_argument("--ifds-margin", type=float, default=search_margin(),
-                   help="IFDS margin of the 'IFDS (tuned, margin)' row (default: conf/search/cem.yaml's)")
+                   help="IFDS margin of the 'IFDS (tuned, margin)' row (default: experiment=residual_search's)")
     p.add_argument("--out", type=Path, default=RESULTS)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--backend", choices=BACKENDS, default="serial",
@@ -177,8 +177,6 @@ def build_method(name: str, args, n_uavs: int = 6, V: int = 15):
 #: The arguments that shape the instance rows: a resumed table must have been run with the same.
 ROW_ARGS = ("seed", "max_steps", "rrt_budget", "aco_iterations", "aco_ants", "tune_instances", "tune_seed", "checkpoint_dir",
             "ifds_margin")
-#: Row-shaping arguments added later: a file made before one existed has no row that depends on it.
-ROW_ARGS_ADDED = ("ifds_margin",)
 
 
 def _row_args(args) -> Dict:
@@ -190,8 +188,7 @@ def _open_rows(args, rows_path: Path) -> RowLog:
     meta = rows_path.with_suffix(".json")
     if args.resume and rows_path.is_file() and meta.is_file():
         before = json.loads(meta.read_text())
-        changed = [k for k in ROW_ARGS if before.get(k) != _row_args(args)[k]
-                   and not (k in ROW_ARGS_ADDED and k not in before)]
+        changed = [k for k in ROW_ARGS if before.get(k) != _row_args(args)[k]]
         if changed:
             raise SystemExit(
                 f"--resume: {rows_path} was made with other " + ", ".join(f"--{k.replace('_', '-')}={before.get(k)!r}"
