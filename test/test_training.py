@@ -258,3 +258,68 @@ def test_td3_with_model_based_targets_is_refused():
 
     with pytest.raises(ValueError, match="algo.loss"):
         dataclasses.replace(variant_defaults("ctfde_mpc"), loss="td3")
+
+
+def test_a_run_says_it_tunes_its_constant_before_the_grid_search_starts(tmp_path, caplog, monkeypatch):
+    from torchrl_ctfde.planners import TunedIFDSPolicy
+    from torchrl_ctfde.training import load_train_config, train
+
+    said_before = []
+    tune = TunedIFDSPolicy.tune.__func__
+
+    def watched(cls, *args, **kwargs):
+        said_before.append("tuning the constant IFDS action: 8 grid points x 2 instances" in caplog.text)
+        return tune(cls, *args, **kwargs)
+
+    monkeypatch.setattr(TunedIFDSPolicy, "tune", classmethod(watched))
+    cfg = load_train_config(*SMOKE, "logger.progress=true", "logger.plots=false", "collector.total_frames=80")
+    with caplog.at_level("INFO", logger="torchrl"):
+        train(cfg, tmp_path, seed=0)
+    assert said_before == [True]
+
+
+def test_the_learning_curves_reference_is_the_runs_tuned_constant(tmp_path):
+    from torchrl_ctfde.planners import TunedIFDSPolicy
+    from torchrl_ctfde.training import build_env, evaluate_policy, load_train_config, train
+
+    cfg = load_train_config(*SMOKE, "logger.plots=false", "collector.total_frames=80")
+    train(cfg, tmp_path, seed=0)
+    tuned = TunedIFDSPolicy.load(tmp_path / "tuned_ifds.json")
+    assert tuned.scores["seeds"] == [50_000, 50_001]  # training-side instances, not the validation ones
+    env = build_env(cfg.env, cfg.algo, num_envs=cfg.logger.eval_instances, seed=cfg.logger.eval_seed)
+    want = evaluate_policy(env, tuned, cfg.logger.eval_seed)
+    for k in ("return", "success", "collisions"):
+        rows = [r for r in csv.reader(open(tmp_path / "scalars" / "eval" / f"tuned_ifds_{k}.csv")) if r]
+        assert [int(float(rows[0][0]))] == [0] and float(rows[0][1]) == pytest.approx(want[k])
+    assert not list((tmp_path / "scalars" / "eval").glob("fixed_ifds_*"))
+
+
+def test_a_resumed_search_restores_every_generator_and_continues_as_if_uninterrupted(tmp_path):
+    from torchrl_ctfde.training import load_train_config, train
+
+    base = ["algo=ifds_residual_search", *SMOKE, "model.actor_cells=[]", "search.population=4", "search.elite=2",
+            "search.instances=2", "model.actor_center=[0.825,3.0,3.0]", "logger.plots=false"]
+    train(load_train_config(*base, "search.generations=4"), tmp_path / "straight", seed=0)
+    train(load_train_config(*base, "search.generations=2"), tmp_path / "resumed", seed=0)
+    rng = torch.load(tmp_path / "resumed" / CHECKPOINT, weights_only=False)["rng"]
+    assert set(rng) == {"torch", "python", "numpy", "envs"} and len(rng["envs"]) == 1
+    train(load_train_config(*base, "search.generations=4"), tmp_path / "resumed", seed=0)
+    a, b = (torch.load(tmp_path / d / CHECKPOINT, weights_only=False)["components"] for d in ("straight", "resumed"))
+    torch.testing.assert_close(a["mu"], b["mu"])
+    torch.testing.assert_close(a["std"], b["std"])
+
+
+def test_the_hydra_configs_have_one_home_the_top_level_conf():
+    from torchrl_ctfde.training import CONF_DIR
+
+    assert CONF_DIR == ROOT / "conf" and (CONF_DIR / "algo" / "ifds_residual_search.yaml").is_file()
+    assert not (ROOT / "torchrl_ctfde" / "conf").exists()
+
+
+def test_a_checkpoint_of_the_older_loop_is_refused_naming_the_fix(tmp_path):
+    from torchrl_ctfde.training import load_train_config, train
+
+    torch.save({"rng": {"torch": torch.get_rng_state()}, "components": {}, "iteration": 1, "frames": 80,
+                "wall_time": 0.0}, tmp_path / CHECKPOINT)
+    with pytest.raises(ValueError, match="older training loop .* start a new run directory"):
+        train(load_train_config(*SMOKE, "logger.plots=false"), tmp_path, seed=0)

@@ -28,6 +28,7 @@ from typing import Dict, List, Optional
 import numpy as np
 import torch
 from omegaconf import OmegaConf
+from torchrl._utils import logger as torchrl_logger
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
@@ -85,6 +86,10 @@ def tuned_constant(cfg: TrainConfig, seed: int, path: Optional[Path] = None) -> 
     kwargs = dict(n_uavs=env.n_uavs, change_interval=env.change_interval, n_targets=env.n_targets,
                   mode=cfg.algo.env_mode, points=cfg.model.tune_points, max_steps=env.max_steps,
                   n_hazards=env.n_hazards, scenario=env.scenario, device=env.device, progress=cfg.logger.progress)
+    if cfg.logger.progress and (path is None or not Path(path).is_file()):
+        # the grid's first episode step comes only after its batched env is built: say what is coming
+        torchrl_logger.info(f"tuning the constant IFDS action: {cfg.model.tune_points ** 3} grid points x "
+                            f"{cfg.model.tune_instances} instances of {env.max_steps} steps")
     if path is None:
         return TunedIFDSPolicy.tune(seeds, **kwargs)
     return TunedIFDSPolicy.load_or_tune(path, seeds, **kwargs)
