@@ -100,27 +100,48 @@ def test_rollout_example_bad_override_fails_naming_it(tmp_path, override, messag
 
 # ----------------------------------------------------------------------------- committed tables reproduce
 _RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
-_REPLAYED = ("IFDS (fixed)", "IFDS (tuned)", "IFDS (tuned, margin)", "ORCA-3D", "CTFDE-MPC", "CTFDE-MPC (CEM)", "Dec-DDPG")
+_CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+_LEARNED = {"CTFDE-MPC": "ctfde_mpc", "IFDS residual search": "ifds_residual_search", "Dec-DDPG": "dec_ddpg"}
+_REPLAYED = ("IFDS (fixed)", "IFDS (tuned)", "IFDS (tuned, margin)", "ORCA-3D", *_LEARNED)
+
+
+def _table_method(name: str, n_uavs: int, V: int, row_args: dict):
+    """A table row's method, from the library and the committed files: a planner, a cell's tuned constant, an actor."""
+    from torchrl_ctfde.evaluation import load_actor_checkpoint
+    from torchrl_ctfde.planners import ORCAPlanner, TunedIFDSPolicy
+
+    if name == "IFDS (fixed)":
+        return PolicyMethod(FixedIFDSPolicy(), name=name, mode="ctfde")
+    if name == "ORCA-3D":
+        return ORCAPlanner()
+    if name in _LEARNED:
+        return load_actor_checkpoint(_CHECKPOINTS / f"{_LEARNED[name]}.pt", name=name)
+    margin = row_args["ifds_margin"] if name == "IFDS (tuned, margin)" else 0.0
+    tuned = TunedIFDSPolicy.load(_RESULTS / "tuned_ifds" / (f"u{n_uavs}_v{V}" + (f"_m{margin:g}" if margin else "") + ".json"))
+    # the cell's cache is the one the table tuned: its tuning instances and planner
+    first = row_args["tune_seed"]
+    assert tuned.scores["seeds"] == list(range(first, first + row_args["tune_instances"]))
+    assert tuned.scores.get("ifds_margin", 0.0) == margin
+    return PolicyMethod(tuned, name=name, mode="ctfde", policy_scenario={"ifds_margin": margin} if margin else None)
 
 
 @pytest.mark.parametrize("table", ["table1", "table2"])
 def test_committed_table_rows_replay_with_this_code(table):
     """A few committed instance rows of each table, flown again, give the committed numbers."""
-    sys.path.insert(0, str(_RESULTS.parent))
-    import table1 as script
+    import json
 
+    row_args = json.loads((_RESULTS / f"{table}_instances.json").read_text())  # the table's row-shaping arguments
     rows = [r for r in read_csv(_RESULTS / f"{table}_instances.csv") if r["method"] in _REPLAYED and not r["error"]]
     assert rows, f"{table}_instances.csv has none of {_REPLAYED}"
-    args = script.build_parser_defaults()
     size = min(int(r["n_uavs"]) for r in rows)
     picked = {}
     for r in rows:  # the first instance of each method in the smallest swarm, at V15
         if int(r["n_uavs"]) == size and int(r["V"]) == 15:
             picked.setdefault(r["method"], r)
-    assert len(picked) >= 3, sorted(picked)
+    assert set(picked) == set(_REPLAYED), sorted(picked)
     for name, r in picked.items():
-        method = script.build_method(name, args, size, 15)
-        spec = InstanceSpec(n_uavs=size, change_interval=15, seed=int(r["seed"]), max_steps=args.max_steps)
+        method = _table_method(name, size, 15, row_args)
+        spec = InstanceSpec(n_uavs=size, change_interval=15, seed=int(r["seed"]), max_steps=row_args["max_steps"])
         got = evaluate_instance(method, spec, name=name)
         assert got["error"] == "", got["error"]
         for key in ("steps", "collisions", "success"):
@@ -147,21 +168,18 @@ def test_policy_method_flies_its_policy_scenario_fields_on_the_instance():
         PolicyMethod(FixedIFDSPolicy(), mode="ctfde", policy_scenario={"ifds_margin": 0.7}).make_env(spec)
 
 
-def test_tables_tuned_margin_row_is_tuned_and_flown_with_the_margin(tmp_path):
-    sys.path.insert(0, str(_RESULTS.parent))
-    import table1 as script
+def test_tables_residual_search_checkpoint_and_preset_share_one_ifds_margin():
+    """The committed tables' margin rows, the committed searched actor and ``experiment=residual_search`` plan alike."""
+    import json
 
-    assert script.search_margin() == 0.15  # conf/search/cem.yaml's, what the searched actor flies with
-    args = script.build_parser_defaults(["--tune-instances", "2", "--max-steps", "30", "--out", str(tmp_path),
-                                         "--no-progress", "--ifds-margin", "0.1"])
-    method = script.build_method("IFDS (tuned, margin)", args, 2, 5)
-    assert method.policy_scenario == {"ifds_margin": 0.1}
-    assert method.policy.scores["ifds_margin"] == 0.1 and (tmp_path / "tuned_ifds" / "u2_v5_m0.1.json").is_file()
-    spec = InstanceSpec(n_uavs=2, change_interval=5, seed=1000, max_steps=30)
-    assert method.make_env(spec).scenario.ifds_margin == 0.1
-    for bad in ("0", "0.5"):
-        with pytest.raises(SystemExit, match="--ifds-margin"):
-            script.check_args(script.build_parser_defaults(["--ifds-margin", bad]))
+    from torchrl_ctfde.evaluation import load_actor_checkpoint
+    from torchrl_ctfde.training import load_train_config
+
+    preset = load_train_config("algo=ifds_residual_search", "experiment=residual_search").env.scenario.ifds_margin
+    actor = load_actor_checkpoint(_CHECKPOINTS / "ifds_residual_search.pt").spec.scenario.ifds_margin
+    tables = {json.loads((_RESULTS / f"{t}_instances.json").read_text())["ifds_margin"]
+              for t in ("table1", "table2", "table2_u12")}
+    assert preset == actor == 0.15 and tables == {0.15}
 
 
 _SCENE = dict(
@@ -271,24 +289,48 @@ def test_evaluate_instance_raise_errors_reraises():
         evaluate_instance(broken, spec, raise_errors=True)
 
 
-def test_every_benchmark_script_imports():
-    """A benchmark that cannot import fails here, not at the next person's run (main_job.py once did)."""
-    bench = Path(__file__).resolve().parents[1] / "benchmarks"
-    names = sorted(p.stem for p in bench.glob("*.py"))
-    assert "main_job" in names and len(names) >= 10
-    code = ("import importlib, sys; sys.path.insert(0, sys.argv[1]); "
-            "[importlib.import_module(n) for n in sys.argv[2:]]")
-    proc = subprocess.run([sys.executable, "-c", code, str(bench), *names], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+def test_benchmark_scripts_import_only_public_names_that_exist():
+    """Every name a benchmark imports exists, and none is private (read from the source, not imported).
+
+    A renamed library function fails here, not at the next person's run; a benchmark uses the
+    library's and the other benchmarks' public names only.
+    """
+    import ast
+    import importlib
+    import importlib.util
+
+    scripts = {p.stem: ast.parse(p.read_text(), str(p)) for p in sorted((ROOT / "benchmarks").glob("*.py"))}
+    assert {"learning", "main_job", "provenance", "table1"} <= set(scripts)
+    defined = {stem: {n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+               | {t.id for n in tree.body if isinstance(n, (ast.Assign, ast.AnnAssign))
+                  for t in (n.targets if isinstance(n, ast.Assign) else [n.target]) if isinstance(t, ast.Name)}
+               for stem, tree in scripts.items()}
+    bad = []
+    for stem, tree in scripts.items():
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                bad += [f"{stem}: import {a.name}" for a in node.names if a.name.split(".")[0] == "torchrl_ctfde"
+                        and importlib.util.find_spec(a.name) is None]
+            if not isinstance(node, ast.ImportFrom) or not node.module:
+                continue
+            for a in node.names:
+                if node.module in scripts:
+                    ok = a.name in defined[node.module]
+                elif node.module.split(".")[0] == "torchrl_ctfde":
+                    ok = (hasattr(importlib.import_module(node.module), a.name)
+                          or importlib.util.find_spec(f"{node.module}.{a.name}") is not None)
+                else:
+                    continue
+                if not ok or a.name.startswith("_"):
+                    bad.append(f"{stem}: from {node.module} import {a.name}")
+    assert not bad, bad
 
 
-def test_readme_main_job_is_the_one_main_job_py_measures():
-    """The README's first command and ``benchmarks/main_job.py`` run the same job."""
-    root = Path(__file__).resolve().parents[1]
-    first = (root / "README.md").read_text().split("```bash\n", 1)[1].split("```", 1)[0]
-    assert "python examples/ctfde_mpc.py" in first, first
-    readme = first.split("python examples/ctfde_mpc.py", 1)[1].split()
-    sys.path.insert(0, str(root / "benchmarks"))
-    import main_job
+def test_readme_main_job_composes_to_the_ifds_residual_search():
+    """The README's main job (``benchmarks/main_job.py`` reads its command there) is a valid config of the search."""
+    from torchrl_ctfde.training import load_train_config
 
-    assert tuple(readme) == main_job.MAIN_JOB
+    first = (ROOT / "README.md").read_text().split("```bash\n", 1)[1].split("```", 1)[0]
+    line = next(x for x in first.splitlines() if "python examples/ctfde_mpc.py" in x)
+    cfg = load_train_config(*line.split("python examples/ctfde_mpc.py", 1)[1].split("#", 1)[0].split())
+    assert cfg.algo.name == "ifds_residual_search" and cfg.env.scenario.ifds_margin == 0.15
