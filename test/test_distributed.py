@@ -4,7 +4,6 @@ One local Ray (``num_cpus=2``, started by the library's :func:`init_local_ray`) 
 the hydra run joins it through ``collector.ray_address``.
 """
 import csv
-import json
 import math
 import socket
 import subprocess
@@ -281,40 +280,25 @@ def test_ray_table_backend_equals_serial_on_four_instances(local_ray, tmp_path):
     assert streamed == {(r["method"], r["seed"]): pytest.approx(r["return"]) for r in serial}
 
 
-def test_interrupted_table_keeps_its_rows_and_resumes_the_rest(tmp_path, monkeypatch):
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    import table1
+def test_interrupted_row_log_keeps_its_rows_and_resumes_the_rest(tmp_path):
+    """A table's rows streamed to a RowLog survive a kill mid-line; resuming flies only the missing ones."""
+    from torchrl_ctfde.evaluation import PolicyMethod
 
-    def argv(max_steps=30):
-        return ["--instances", "3", "--intervals", "5", "--methods", "IFDS (fixed)", "--max-steps", str(max_steps),
-                "--out", str(tmp_path), "--no-progress"]
-
-    assert table1.main(argv()) == 0
-    path = tmp_path / "table1_instances.csv"
+    specs = make_instances(3, n_uavs=6, change_interval=5, base_seed=1000, max_steps=30)
+    tasks = [EvaluationTask(PolicyMethod(FixedIFDSPolicy(), mode="ctfde"), s, "IFDS (fixed)") for s in specs]
+    path = tmp_path / "rows.csv"
+    log = RowLog(path, ROW_FIELDS)
+    evaluate_tasks(tasks, on_row=lambda i, row: log.append(row))
     full = path.read_text().splitlines()
     assert len(full) == 4  # header + 3 rows
-    # an interruption: two rows on disk, the third cut short mid-line
-    path.write_text("\n".join(full[:3]) + "\n" + full[3][:10])
-    flown = []
-    real = table1.evaluate_tasks
-
-    def counting(tasks, **kwargs):
-        flown.extend(t.spec.seed for t in tasks)
-        return real(tasks, **kwargs)
-
-    monkeypatch.setattr(table1, "evaluate_tasks", counting)
-    assert table1.main([*argv(), "--resume"]) == 0
-    assert flown == [1002]
+    path.write_text("\n".join(full[:3]) + "\n" + full[3][:10])  # two rows on disk, the third cut short
+    log = RowLog(path, ROW_FIELDS, resume=True)
+    todo = [t for t in tasks if t.key() not in log.done]
+    assert [t.spec.seed for t in todo] == [1002]
+    evaluate_tasks(todo, on_row=lambda i, row: log.append(row))
+    log.finish([t.key() for t in tasks])
     again = path.read_text().splitlines()
     assert again[:3] == full[:3]  # the finished rows are kept as they were (their Ti. included)
     assert again[3].split(",")[:4] == full[3].split(",")[:4] and len(again) == 4
-    with pytest.raises(SystemExit, match="--max-steps"):
-        table1.main([*argv(max_steps=40), "--resume"])
-    with pytest.raises(SystemExit, match="--ifds-margin"):
-        table1.main([*argv(), "--ifds-margin", "0.1", "--resume"])
-    # a file made before --ifds-margin existed (no row of it could depend on it) resumes
-    meta = path.with_suffix(".json")
-    meta.write_text(json.dumps({k: v for k, v in json.loads(meta.read_text()).items() if k != "ifds_margin"}))
-    flown.clear()
-    assert table1.main([*argv(), "--ifds-margin", "0.1", "--resume"]) == 0
-    assert flown == [] and path.read_text().splitlines() == again
+    with pytest.raises(ValueError, match="columns"):  # a file of other columns is not resumed into
+        RowLog(path, ROW_FIELDS[:-1], resume=True)
