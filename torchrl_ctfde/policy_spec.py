@@ -2,7 +2,8 @@
 
 A trained actor is only usable with the observation it was trained on: the env's planning mode,
 the scenario (tangent frame and observation layout included), the hazard slots of the
-observation and, for CTFDE, the mean field's radius, weighting and count scale. The training
+observation and, for CTFDE, the mean field's radius, weighting and count scale
+(:class:`~torchrl_ctfde.envs.MeanFieldSpec`, re-exported here). The training
 loop writes a :class:`PolicySpec` into every actor file (``actor.pt``'s ``"config"``), the export
 writes the same into every ``.pt2``, and every consumer (training, evaluation, tables,
 deployment runtimes) builds its env or observation from it through :func:`make_policy_env` or
@@ -18,10 +19,17 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from dataclasses import dataclass
 from typing import Any, Mapping, Optional, Tuple
 
-from torchrl_ctfde.validation import MODES, WEIGHTINGS, check_choice, check_number, require
+import torch
+
+from torchrl_ctfde.envs.make import MeanFieldSpec, make_uav_env
+from torchrl_ctfde.envs.scenario import ScenarioConfig
+from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
+from torchrl_ctfde.modules.actor_critic import make_actor
+from torchrl_ctfde.validation import MODES, check_choice, check_number, require
 
 __all__ = [
     "ADDED_SINCE_LEGACY",
@@ -63,65 +71,12 @@ def saved_scenario(scenario: Mapping[str, Any]) -> dict:
         >>> saved_scenario(old)["tangent_frame"], saved_scenario({}).get("tangent_frame", "default")
         ('world', 'default')
     """
-    from torchrl_ctfde.envs.scenario import ScenarioConfig
-
     scenario = dict(scenario)
     older = [f.name for f in dataclasses.fields(ScenarioConfig)
              if f.name not in LEGACY_SCENARIO and f.name not in ADDED_SINCE_LEGACY]
     if all(k in scenario for k in older) and not any(k in scenario for k in LEGACY_SCENARIO):
         scenario.update(LEGACY_SCENARIO)
     return scenario
-
-
-@dataclass(frozen=True)
-class MeanFieldSpec:
-    """The CTFDE mean field a policy reads (:class:`~torchrl_ctfde.transforms.MeanFieldTransform` settings).
-
-    Args:
-        radius: neighbourhood radius in metres; ``None`` averages over every other UAV.
-        weighting: ``"inverse_distance"`` (the paper) or ``"uniform"`` (the ablation).
-        normalize_count: the neighbour count feature is divided by this (``True``: by ``n - 1``).
-        eps: distance regulariser of the inverse-distance weights.
-        count_feature: append the neighbour count to the mean field.
-    """
-
-    radius: Optional[float] = None
-    weighting: str = "inverse_distance"
-    normalize_count: Any = 4.0  # envs.make.MEAN_FIELD_COUNT_SCALE (kept literal: this module imports no TorchRL)
-    eps: float = 1e-3
-    count_feature: bool = True
-
-    def __post_init__(self):
-        check_choice("mean_field.weighting", self.weighting, WEIGHTINGS)
-        require(self.radius is None or (isinstance(self.radius, (int, float)) and self.radius > 0),
-                "mean_field.radius", "> 0 or None (every other UAV)", self.radius)
-
-    def transform(self, **overrides):
-        """The extended observation of these settings: the one place it is built.
-
-        A :class:`~torchrl_ctfde.transforms.MeanFieldTransform` writing only its out-key
-        (``("agents", "mean_field_observation")``: ``z~^i`` and the count) composed with
-        :class:`~torchrl.envs.transforms.CatTensors`, which writes ``(z^i, z~^i, count)`` in place
-        of ``("agents", "observation")`` (compose it once: it reads what it overwrites).
-        ``overrides`` changes any transform argument (``in_keys``, ``position_key``...).
-
-        Returns:
-            a :class:`~torchrl.envs.transforms.Compose`; ``[0]`` is the mean-field transform.
-
-        Examples:
-            >>> t = MeanFieldSpec(radius=2.0).transform()
-            >>> t[0].radius, t[1].out_keys
-            (2.0, [('agents', 'observation')])
-        """
-        from torchrl.envs.transforms import CatTensors, Compose
-
-        from torchrl_ctfde.transforms import MeanFieldTransform
-
-        mean_field = MeanFieldTransform(**{**dataclasses.asdict(self), **overrides})
-        # sort=False: z^i first, the order the actor was trained on
-        cats = [CatTensors([key, out], out_key=key, sort=False, del_keys=False)
-                for key, out in zip(mean_field.in_keys, mean_field.out_keys)]
-        return Compose(mean_field, *cats)
 
 
 def observation_dim(n_observed_hazards: int, mean_field: Optional[MeanFieldSpec]) -> int:
@@ -181,8 +136,6 @@ class PolicySpec:
     shield_radius: float = 0.0
 
     def __post_init__(self):
-        from torchrl_ctfde.envs.scenario import ScenarioConfig
-
         if self.scenario is None:
             self.scenario = ScenarioConfig()
         elif isinstance(self.scenario, Mapping):
@@ -199,8 +152,6 @@ class PolicySpec:
         self.num_cells = tuple(cells)
         check_choice("mode", self.mode, MODES)
         if self.action_center is not None:
-            from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
-
             center = tuple(float(c) for c in self.action_center)
             require(len(center) == 3 and all(ACTION_LOW <= c <= ACTION_HIGH for c in center), "action_center",
                     f"three values in [{ACTION_LOW}, {ACTION_HIGH}] or None", self.action_center)
@@ -264,8 +215,6 @@ class PolicySpec:
             else:
                 radius = env_kwargs.pop("radius", None)
                 if radius == "d_nei":
-                    from torchrl_ctfde.envs.scenario import ScenarioConfig
-
                     radius = float(ScenarioConfig(**saved_scenario(scenario)).d_nei)
                 kwargs = dict(env_kwargs.pop("mean_field_kwargs", {}) or {})
                 kwargs.setdefault("normalize_count", True)  # the transform's default of the time
@@ -304,14 +253,14 @@ class PolicySpec:
 
     def make_actor(self):
         """An untrained actor of this shape (:func:`~torchrl_ctfde.modules.make_actor`)."""
-        from torchrl_ctfde.modules.actor_critic import make_actor
-
         return make_actor(self.observation_dim, num_cells=self.num_cells, action_center=self.action_center,
                           residual_scale=self.residual_scale, shield_radius=self.shield_radius)
 
 
 def make_policy_env(spec: PolicySpec, *, scenario_overrides: Optional[Mapping[str, Any]] = None, **env_kwargs):
     """The env a policy of ``spec`` flies: its mode, scenario, hazard slots and mean field.
+
+    It is :func:`~torchrl_ctfde.envs.make_uav_env` of the spec's mode and :class:`MeanFieldSpec`.
 
     Args:
         spec: the policy's :class:`PolicySpec`.
@@ -328,10 +277,6 @@ def make_policy_env(spec: PolicySpec, *, scenario_overrides: Optional[Mapping[st
     Raises:
         ValueError: ``mode`` or ``n_observed_hazards`` given that disagree with the spec.
     """
-    from torchrl.envs import TransformedEnv
-
-    from torchrl_ctfde.envs import UAVPathfindingEnv
-
     for key in ("mode", "n_observed_hazards"):
         if key in env_kwargs and env_kwargs[key] != getattr(spec, key):
             raise ValueError(f"make_policy_env: {key}={env_kwargs[key]!r} disagrees with the policy's {getattr(spec, key)!r}.")
@@ -343,9 +288,8 @@ def make_policy_env(spec: PolicySpec, *, scenario_overrides: Optional[Mapping[st
         scenario = dataclasses.replace(scenario, **{k: getattr(spec.scenario, k) for k in POLICY_SCENARIO_FIELDS})
     if scenario_overrides:
         scenario = dataclasses.replace(scenario, **scenario_overrides)
-    base = UAVPathfindingEnv(mode=spec.mode, scenario=scenario, n_observed_hazards=spec.n_observed_hazards, **env_kwargs)
-    transform = spec.mean_field_transform()
-    env = TransformedEnv(base) if transform is None else TransformedEnv(base, transform)
+    env = make_uav_env(spec.mode, spec.mean_field, scenario=scenario, n_observed_hazards=spec.n_observed_hazards,
+                       **env_kwargs)
     width = env.observation_spec["agents", "observation"].shape[-1]
     if width != spec.observation_dim:
         raise ValueError(f"make_policy_env: the env's observation is {width} wide, the policy reads {spec.observation_dim}.")
@@ -365,10 +309,6 @@ def read_actor_file(path) -> tuple:
         FileNotFoundError: no such file. ValueError: not an actor file, or an inconsistent config
         (the field named, and what an actor file holds).
     """
-    import os
-
-    import torch
-
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no actor file at {os.fspath(path)!r}.")
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
@@ -398,8 +338,6 @@ def convert_actor_file(path, out=None):
         >>> torch.load(new, weights_only=False)["config"]["mean_field"]["radius"]
         2.0
     """
-    import torch
-
     state, spec = read_actor_file(path)
     out = path if out is None else out
     torch.save({"actor": state, "config": spec.to_config()}, out)

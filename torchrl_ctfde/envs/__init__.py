@@ -6,11 +6,12 @@ from torchrl_ctfde.envs.planning import swarm_ifds_command
 from torchrl_ctfde.envs.scenario import OBSERVATION_LAYOUTS, ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW, UAVPathfindingEnv
 from torchrl_ctfde.envs.position_command import PositionCommandEnv
-from torchrl_ctfde.envs.make import make_uav_env  # noqa: E402  (imports the transform lazily)
+from torchrl_ctfde.envs.make import MeanFieldSpec, make_uav_env
 
 __all__ = [
     "ACTION_HIGH",
     "ACTION_LOW",
+    "MeanFieldSpec",
     "OBSERVATION_LAYOUTS",
     "PointMassConfig",
     "PointMassDynamics",

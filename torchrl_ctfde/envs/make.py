@@ -1,23 +1,76 @@
-"""Factory wiring the CTFDE extended observation onto :class:`UAVPathfindingEnv`."""
+"""The one env factory: :class:`UAVPathfindingEnv` with the CTFDE extended observation (:class:`MeanFieldSpec`)."""
 
 from __future__ import annotations
 
-from typing import Any
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Optional
 
 from torchrl.envs import TransformedEnv
+from torchrl.envs.transforms import CatTensors, Compose
 
-from torchrl_ctfde.validation import require
+from torchrl_ctfde.envs.uav_env import UAVPathfindingEnv
+from torchrl_ctfde.transforms.mean_field import MeanFieldTransform
+from torchrl_ctfde.validation import WEIGHTINGS, check_choice, require
 
-__all__ = ["MEAN_FIELD_COUNT_SCALE", "make_uav_env"]
+__all__ = ["MEAN_FIELD_COUNT_SCALE", "MeanFieldSpec", "make_uav_env"]
 
 #: The mean field's neighbour count is divided by this fixed number (not by ``n_uavs - 1``), so
 #: the feature means the same at every swarm size: four neighbours read 1.0 at U6 as at U48.
 MEAN_FIELD_COUNT_SCALE = 4.0
 
 
+@dataclass(frozen=True)
+class MeanFieldSpec:
+    """The CTFDE mean field a policy reads (:class:`~torchrl_ctfde.transforms.MeanFieldTransform` settings).
+
+    Args:
+        radius: neighbourhood radius in metres; ``None`` averages over every other UAV.
+        weighting: ``"inverse_distance"`` (the paper) or ``"uniform"`` (the ablation).
+        normalize_count: the neighbour count feature is divided by this (``True``: by ``n - 1``);
+            defaults to :data:`MEAN_FIELD_COUNT_SCALE`.
+        eps: distance regulariser of the inverse-distance weights.
+        count_feature: append the neighbour count to the mean field.
+    """
+
+    radius: Optional[float] = None
+    weighting: str = "inverse_distance"
+    normalize_count: Any = MEAN_FIELD_COUNT_SCALE
+    eps: float = 1e-3
+    count_feature: bool = True
+
+    def __post_init__(self):
+        check_choice("mean_field.weighting", self.weighting, WEIGHTINGS)
+        require(self.radius is None or (isinstance(self.radius, (int, float)) and self.radius > 0),
+                "mean_field.radius", "> 0 or None (every other UAV)", self.radius)
+
+    def transform(self, **overrides) -> Compose:
+        """The extended observation of these settings: the one place it is built.
+
+        A :class:`~torchrl_ctfde.transforms.MeanFieldTransform` writing only its out-key
+        (``("agents", "mean_field_observation")``: ``z~^i`` and the count) composed with
+        :class:`~torchrl.envs.transforms.CatTensors`, which writes ``(z^i, z~^i, count)`` in place
+        of ``("agents", "observation")`` (compose it once: it reads what it overwrites).
+        ``overrides`` changes any transform argument (``in_keys``, ``position_key``...).
+
+        Returns:
+            a :class:`~torchrl.envs.transforms.Compose`; ``[0]`` is the mean-field transform.
+
+        Examples:
+            >>> t = MeanFieldSpec(radius=2.0).transform()
+            >>> t[0].radius, t[1].out_keys
+            (2.0, [('agents', 'observation')])
+        """
+        mean_field = MeanFieldTransform(**{**dataclasses.asdict(self), **overrides})
+        # sort=False: z^i first, the order the actor was trained on
+        cats = [CatTensors([key, out], out_key=key, sort=False, del_keys=False)
+                for key, out in zip(mean_field.in_keys, mean_field.out_keys)]
+        return Compose(mean_field, *cats)
+
+
 def make_uav_env(
     mode: str = "ctfde",
-    mean_field: bool = True,
+    mean_field: bool | MeanFieldSpec | None = True,
     weighting: str = "inverse_distance",
     radius: float | str | None = "d_nei",
     *,
@@ -26,26 +79,28 @@ def make_uav_env(
 ) -> TransformedEnv:
     """Builds a :class:`~torchrl_ctfde.envs.UAVPathfindingEnv`, with the CTFDE mean field if asked.
 
-    With ``mean_field=True`` the :class:`~torchrl.envs.TransformedEnv` carries the
-    extended observation of :meth:`~torchrl_ctfde.policy_spec.MeanFieldSpec.transform`
-    (neighbour count over :data:`MEAN_FIELD_COUNT_SCALE`) in place of
-    ``("agents", "observation")``, the CTFDE actor input of eq. (7.1); with
-    ``mean_field=False`` it has no transform (same return type either way).
+    With a mean field the :class:`~torchrl.envs.TransformedEnv` carries the extended observation
+    of :meth:`MeanFieldSpec.transform` (neighbour count over :data:`MEAN_FIELD_COUNT_SCALE`) in
+    place of ``("agents", "observation")``, the CTFDE actor input of eq. (7.1); with
+    ``mean_field=False`` (or ``None``) it has no transform (same return type either way).
 
     Args:
         mode (str, optional): ``"ctfde"`` (default) or ``"ctpde"``, passed to the env.
-        mean_field (bool, optional): append the mean-field transform. Defaults to ``True``.
+        mean_field (bool or MeanFieldSpec, optional): ``True`` (default) appends the mean field
+            of ``weighting``, ``radius`` and ``mean_field_kwargs``; a :class:`MeanFieldSpec`
+            appends that one (it carries its own settings; what
+            :func:`~torchrl_ctfde.policy_spec.make_policy_env` passes).
         weighting (str, optional): ``"inverse_distance"`` (the paper, default) or
             ``"uniform"`` (plain mean field, for the ablation).
         radius (float or str, optional): neighbourhood radius of the mean field;
             ``"d_nei"`` (default) uses the env's neighbourhood radius
-            ``env.scenario.d_nei`` (the UAVs a UAV communicates with: what training and
-            :func:`~torchrl_ctfde.policy_spec.make_policy_env` use); ``None`` uses every other UAV.
+            ``env.scenario.d_nei`` (the UAVs a UAV communicates with, as in training);
+            ``None`` uses every other UAV.
 
     Keyword Args:
         mean_field_kwargs (dict, optional): further
             :class:`~torchrl_ctfde.transforms.MeanFieldTransform` arguments
-            (``eps``, ``normalize_count``, ``count_feature``, keys...).
+            (``eps``, ``normalize_count``, ``count_feature``, keys...), with ``mean_field=True``.
         **env_kwargs: passed to :class:`~torchrl_ctfde.envs.UAVPathfindingEnv`
             (``num_envs``, ``n_uavs``, ``n_targets``, ``seed``, ``device``...).
 
@@ -65,21 +120,21 @@ def make_uav_env(
         >>> everyone = make_uav_env(radius=None, num_envs=4, n_uavs=6, n_targets=4)
         >>> ablation = make_uav_env(weighting="uniform", num_envs=4, n_uavs=6, n_targets=4)
         >>> ctpde = make_uav_env(mode="ctpde", mean_field=False, num_envs=4, n_uavs=6, n_targets=4)
+        >>> make_uav_env(mean_field=MeanFieldSpec(radius=1.5), num_envs=4).transform[0].radius
+        1.5
     """
-    # imported here: torchrl_ctfde.envs re-exports this module
-    from torchrl_ctfde.envs import UAVPathfindingEnv
-    from torchrl_ctfde.policy_spec import MeanFieldSpec
-
     require(not isinstance(radius, str) or radius == "d_nei", "make_uav_env: radius",
             "a positive float, None or 'd_nei'", radius)
-    if mean_field_kwargs and not mean_field:
-        raise ValueError("make_uav_env: mean_field_kwargs were given but mean_field=False.")
+    if mean_field_kwargs and mean_field is not True:
+        raise ValueError(f"make_uav_env: mean_field_kwargs were given but mean_field={mean_field!r}.")
+    if isinstance(mean_field, MeanFieldSpec) and (weighting, radius) != ("inverse_distance", "d_nei"):
+        raise ValueError("make_uav_env: weighting and radius go with mean_field=True; a MeanFieldSpec has its own.")
     base = UAVPathfindingEnv(mode=mode, **env_kwargs)
     if not mean_field:
         return TransformedEnv(base)
-    if radius == "d_nei":
-        radius = float(base.scenario.d_nei)
     extra = dict(mean_field_kwargs or {})
-    settings = {k: extra.pop(k) for k in MeanFieldSpec.__dataclass_fields__ if k in extra}
-    spec = MeanFieldSpec(**{"radius": radius, "weighting": weighting, "normalize_count": MEAN_FIELD_COUNT_SCALE, **settings})
-    return TransformedEnv(base, spec.transform(**extra))
+    if mean_field is True:
+        settings = {k: extra.pop(k) for k in MeanFieldSpec.__dataclass_fields__ if k in extra}
+        radius = float(base.scenario.d_nei) if radius == "d_nei" else radius
+        mean_field = MeanFieldSpec(**{"radius": radius, "weighting": weighting, **settings})
+    return TransformedEnv(base, mean_field.transform(**extra))
