@@ -22,6 +22,7 @@ __all__ = [
     "AlgoConfig",
     "CheckpointConfig",
     "CollectorConfig",
+    "DistillConfig",
     "EnvConfig",
     "ExplorationConfig",
     "LoggerConfig",
@@ -38,7 +39,7 @@ __all__ = [
 ]
 
 #: The training loops the run harness drives (``algo.trainer``).
-TRAINERS = ("maddpg", "residual_search")
+TRAINERS = ("maddpg", "residual_search", "lookahead_distillation")
 
 
 @dataclass
@@ -77,9 +78,10 @@ class AlgoConfig:
     """One training algorithm (``conf/algo/*.yaml``): a MADDPG variant or the IFDS residual search.
 
     ``trainer`` names the loop the run harness drives: ``"maddpg"`` (the paper's CTPDE, CTFDE,
-    CTFDE-MPC and Dec-DDPG, :mod:`torchrl_ctfde.training.maddpg`) or ``"residual_search"`` (the
+    CTFDE-MPC and Dec-DDPG, :mod:`torchrl_ctfde.training.maddpg`), ``"residual_search"`` (the
     cross-entropy search of a residual actor around the tuned constant, no critic and no world
-    model, :mod:`torchrl_ctfde.training.residual_search`). The flags that make a variant
+    model, :mod:`torchrl_ctfde.training.residual_search`) or ``"lookahead_distillation"`` (DAgger
+    with the lookahead as teacher, :mod:`torchrl_ctfde.training.lookahead_distillation`). The flags that make a variant
     (``name``, ``env_mode``, ``mean_field``, and for MADDPG ``critic``) have no default here: each
     ``conf/algo/<name>.yaml`` sets them, and :func:`~torchrl_ctfde.training.variant_defaults`
     reads them from there. ``name`` is a free label (``ctfde_uniform`` logs, plots and saves as
@@ -359,6 +361,41 @@ class SearchConfig:
 
 
 @dataclass
+class DistillConfig:
+    """The planner-guided learner (``algo=lookahead_distillation``, :mod:`torchrl_ctfde.training.lookahead_distillation`).
+
+    ``rounds`` DAgger rounds; each flies ``instances`` fresh training-side instances (seeds
+    ``seed_base + 100000 seed + 1000 round`` on) of every swarm size in ``sizes``, labels every
+    visited UAV-state with the lookahead's action (``horizon`` imagined steps; states whose two
+    best candidates score within ``tie_tolerance`` are not labelled), aggregates them in a replay
+    buffer of ``buffer_size`` UAV-states and fits the actor by ``epochs`` passes' worth of
+    ``batch_size`` minibatches at learning rate ``lr``.
+    """
+
+    rounds: int = 6
+    instances: int = 64
+    sizes: List[int] = field(default_factory=lambda: [6])
+    horizon: int = 10
+    tie_tolerance: float = 1e-4
+    epochs: float = 2.0
+    batch_size: int = 512
+    lr: float = 1e-3
+    buffer_size: int = 2_000_000
+    seed_base: int = 300_000
+
+    def __post_init__(self):
+        for key in ("rounds", "instances", "horizon", "batch_size", "buffer_size"):
+            check_int(f"distill.{key}", getattr(self, key))
+        sizes = list(self.sizes)
+        require(len(sizes) >= 1 and all(isinstance(n, int) and n >= 2 for n in sizes), "distill.sizes",
+                "a non-empty list of swarm sizes >= 2", sizes)
+        check_number("distill.tie_tolerance", self.tie_tolerance, 0)
+        check_number("distill.epochs", self.epochs, 0, low_open=True)
+        check_number("distill.lr", self.lr, 0, low_open=True)
+        check_int("distill.seed_base", self.seed_base, 0)
+
+
+@dataclass
 class TrainConfig:
     """``examples/ctfde_mpc.py``: train (and evaluate) one algorithm, for one or several seeds."""
 
@@ -371,6 +408,7 @@ class TrainConfig:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     search: SearchConfig = field(default_factory=SearchConfig)
+    distill: DistillConfig = field(default_factory=DistillConfig)
     seed: int = 0
     seeds: Optional[List[int]] = None  # several seeds: one run each, then mean +- std plots
     resume: Optional[str] = None  # a previous run directory to continue

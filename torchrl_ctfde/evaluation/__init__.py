@@ -11,7 +11,8 @@ from torchrl_ctfde.evaluation.instances import (
 )
 from torchrl_ctfde.evaluation.metrics import METRIC_NAMES, episode_metrics
 from torchrl_ctfde.evaluation.plots import plot_trajectories_3d
-from torchrl_ctfde.evaluation.runner import episode_summary, reset_instances, reset_scene, rollout_episodes
+from torchrl_ctfde.envs.episodes import episode_summary, reset_instances
+from torchrl_ctfde.evaluation.runner import reset_scene, rollout_episodes
 from torchrl_ctfde.evaluation.tables import (
     PAPER_TABLE1,
     PAPER_TABLE2,

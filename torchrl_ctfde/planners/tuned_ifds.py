@@ -14,16 +14,14 @@ from typing import Sequence
 
 import torch
 
+from torchrl_ctfde.envs.episodes import COLLISION_PENALTY, episode_summary, penalised_return, reset_instances
 from torchrl_ctfde.envs.scenario import ScenarioConfig
-from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
+from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW, UAVPathfindingEnv
 from torchrl_ctfde.planners.fixed_ifds import FixedIFDSPolicy
 from torchrl_ctfde.validation import MODES, check_choice, check_int, check_number
 
+# COLLISION_PENALTY is re-exported: its home is torchrl_ctfde.envs.episodes
 __all__ = ["COLLISION_PENALTY", "TunedIFDSPolicy", "action_grid"]
-
-#: Return per UAV that one collision per instance costs in a score (tuning, and the trainer's
-#: validation selection of the saved actor).
-COLLISION_PENALTY = 2.0
 
 
 def action_grid(points: int = 5, low: float = ACTION_LOW, high: float = ACTION_HIGH) -> torch.Tensor:
@@ -95,9 +93,9 @@ class TunedIFDSPolicy(FixedIFDSPolicy):
 
         Every grid point of :func:`action_grid` ``(points)`` flies every instance once, all in
         one batched env of ``points^3 x len(seeds)`` envs (each replaying its seeded instance,
-        :func:`~torchrl_ctfde.evaluation.reset_instances`); a point's score is its mean return per UAV minus
-        ``collision_penalty`` times its mean number of collisions per instance (Co.), and the
-        best point wins (the first of equal ones).
+        :func:`~torchrl_ctfde.envs.episodes.reset_instances`); a point's score is the
+        :func:`~torchrl_ctfde.envs.episodes.penalised_return` of its mean return per UAV and its
+        mean number of collisions per instance (Co.), and the best point wins (the first of equal ones).
 
         Args:
             seeds: the tuning instances (seeded as in the table runner; keep them disjoint from the
@@ -112,9 +110,6 @@ class TunedIFDSPolicy(FixedIFDSPolicy):
             the policy, with ``scores``: ``{"action": [[psi, theta, phi], ...], "return",
             "collisions", "success", "score", "seeds", "collision_penalty", "mode"}``.
         """
-        from torchrl_ctfde.envs import UAVPathfindingEnv
-        from torchrl_ctfde.evaluation.runner import episode_summary, reset_instances
-
         seeds = [int(s) for s in seeds]
         if not seeds:
             raise ValueError("seeds must name at least one tuning instance.")
@@ -129,7 +124,7 @@ class TunedIFDSPolicy(FixedIFDSPolicy):
         td = reset_instances(env, seeds * len(grid))
         out = episode_summary(env, policy, tensordict=td, progress=progress)
         per_point = {k: out[k].reshape(len(grid), len(seeds)).mean(-1).cpu() for k in ("return", "collisions", "success")}
-        score = per_point["return"] - collision_penalty * per_point["collisions"]
+        score = penalised_return(per_point["return"], per_point["collisions"], collision_penalty)
         best = int(score.argmax())
         scores = {
             "action": grid.tolist(),

@@ -24,12 +24,15 @@ class TrainingAlgorithm(abc.ABC):
         progress_unit: what the progress bar counts (``"frames"`` or ``"gen"``).
         checkpoint_every_iteration: a checkpoint after each iteration (else every
             ``checkpoint.interval_frames`` frames).
+        validate_every_iteration: a validation after each iteration (else every
+            ``logger.eval_every`` iterations).
     """
 
     actor: TensorDictModuleBase
     envs: List
     progress_unit: str = "frames"
     checkpoint_every_iteration: bool = False
+    validate_every_iteration: bool = False
 
     def start(self, frames: int) -> None:
         """Called once per process before the first iteration, after a resumed state is loaded."""

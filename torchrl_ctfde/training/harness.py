@@ -40,6 +40,7 @@ from torchrl_ctfde.evaluation import load_actor_checkpoint
 from torchrl_ctfde.planners import TunedIFDSPolicy
 from torchrl_ctfde.training.algorithm import TrainingAlgorithm
 from torchrl_ctfde.training.builders import build_env, policy_spec
+from torchrl_ctfde.training.lookahead_distillation import LookaheadDistillationTraining
 from torchrl_ctfde.training.maddpg import MADDPGTraining
 from torchrl_ctfde.training.plots import plot_run, plot_seeds
 from torchrl_ctfde.training.ray_collection import CollectorWorkerLost
@@ -49,7 +50,8 @@ __all__ = ["ALGORITHMS", "ACTOR_FILE", "CHECKPOINT", "TUNE_SEED_BASE", "evaluate
            "tuned_constant"]
 
 #: The training loops, by ``algo.trainer``.
-ALGORITHMS = {"maddpg": MADDPGTraining, "residual_search": ResidualSearchTraining}
+ALGORITHMS = {"maddpg": MADDPGTraining, "residual_search": ResidualSearchTraining,
+              "lookahead_distillation": LookaheadDistillationTraining}
 CHECKPOINT = "checkpoint.pt"
 ACTOR_FILE = "actor.pt"  # the selected actor (best validation score with logger.select_best)
 FINAL_ACTOR_FILE = "actor_final.pt"  # the actor at the end of training
@@ -256,7 +258,7 @@ class _Run:
                     bar.set_postfix(algorithm.postfix(stats))
                 if stopping.requested() is not None:
                     break
-                if self.iteration % cfg.logger.eval_every == 0:
+                if algorithm.validate_every_iteration or self.iteration % cfg.logger.eval_every == 0:
                     self.validate_and_select()
                 if algorithm.checkpoint_every_iteration or self.frames // interval > (self.saved["frames"] or 0) // interval:
                     self.checkpoint()
@@ -278,7 +280,8 @@ class _Run:
         # a finished run resumed (e.g. the seeds before a stopped one) logs nothing twice; one resumed
         # with a larger budget has run new iterations and is validated again
         if not (self.saved["complete"] and self.saved["frames"] == self.frames):
-            if self.iteration % self.cfg.logger.eval_every or self.best["actor"] is None:
+            just_validated = self.algorithm.validate_every_iteration or self.iteration % self.cfg.logger.eval_every == 0
+            if not just_validated or self.best["actor"] is None:
                 self.validate_and_select()  # else the loop has just validated this actor
             self.checkpoint(complete=True)
         actor = load_actor_checkpoint(self.run_dir / ACTOR_FILE).policy  # rebuilt as the tables load it
