@@ -1,10 +1,9 @@
 """Evaluation: the paper's metrics (Re., Co., success, path length), the table runner and plots."""
-from torchrl_ctfde.evaluation.backends import BACKENDS, EvaluationTask, RowLog, evaluate_tasks
+from torchrl_ctfde.evaluation.backends import BACKENDS, EvaluationTask, RowLog, evaluate, evaluate_tasks
 from torchrl_ctfde.evaluation.instances import (
     ROW_FIELDS,
     InstanceSpec,
     PolicyMethod,
-    evaluate,
     evaluate_instance,
     load_actor_checkpoint,
     make_instances,

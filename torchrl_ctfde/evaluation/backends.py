@@ -1,7 +1,8 @@
 """Run many (method, instance) evaluations, serially or as Ray tasks, streaming rows to a resumable CSV.
 
 The tables' runner: :func:`evaluate_tasks` flies a list of :class:`EvaluationTask` with
-:func:`~torchrl_ctfde.evaluation.evaluate_instance` and calls ``on_row`` as each row is ready;
+:func:`~torchrl_ctfde.evaluation.evaluate_instance` and calls ``on_row`` as each row is ready
+(:func:`evaluate`: one method on many instances);
 :class:`RowLog` appends every row to a CSV the moment it arrives (one flushed line per row) and,
 on ``resume=True``, reads the rows an interrupted run left and says which tasks are done, so a
 rerun flies only the rest.
@@ -27,9 +28,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Set, Tuple
 
-from torchrl_ctfde.evaluation.instances import InstanceSpec, _as_method, _method_name, evaluate_instance
+from torchrl_ctfde.evaluation.instances import InstanceSpec, evaluate_instance, method_name
+from torchrl_ctfde.evaluation.ray_backend import evaluate_tasks_ray
 
-__all__ = ["BACKENDS", "EvaluationTask", "RowLog", "evaluate_tasks", "row_key"]
+__all__ = ["BACKENDS", "EvaluationTask", "RowLog", "evaluate", "evaluate_tasks", "row_key"]
 
 #: The runners of :func:`evaluate_tasks`.
 BACKENDS = ("serial", "ray")
@@ -55,7 +57,7 @@ class EvaluationTask:
 
     def key(self) -> Tuple[str, int, int, int]:
         """``(method name, n_uavs, V, seed)``, the :func:`row_key` of its row."""
-        name = self.name or _method_name(_as_method(self.method))
+        name = self.name or method_name(self.method)
         return (str(name), int(self.spec.n_uavs), int(self.spec.change_interval), int(self.spec.seed))
 
 
@@ -202,6 +204,33 @@ def evaluate_tasks(
         if bar is not None:
             bar.close()
         return rows
-    from torchrl_ctfde.evaluation.ray_backend import evaluate_tasks_ray
-
     return evaluate_tasks_ray(tasks, on_row=on_row, planner_kwargs=planner_kwargs, progress=progress, **ray_options)
+
+
+def evaluate(
+    method,
+    specs: Sequence[InstanceSpec],
+    name: str | None = None,
+    progress: bool = True,
+    planner_kwargs=None,
+    backend: str = "serial",
+    ray_address: Optional[str] = None,
+    ray_num_cpus: Optional[int] = None,
+) -> List[Dict[str, Any]]:
+    """:func:`~torchrl_ctfde.evaluation.evaluate_instance` on every instance of ``specs`` (with a tqdm bar).
+
+    ``backend="ray"`` flies each instance as a Ray task, on a local loopback-only Ray with
+    ``ray_num_cpus`` CPUs or on the cluster at ``ray_address`` (:func:`evaluate_tasks`): the same
+    rows, in the same order, wall-clock ``time`` apart.
+
+    Examples:
+        >>> from torchrl_ctfde.evaluation import make_instances
+        >>> from torchrl_ctfde.planners import ORCAPlanner
+        >>> rows = evaluate(ORCAPlanner(), make_instances(2, n_uavs=2, change_interval=5, max_steps=20), progress=False)
+        >>> [r["seed"] for r in rows], rows[0]["n_plans"]
+        ([0, 1], 20)
+    """
+    label = name or method_name(method)
+    return evaluate_tasks([EvaluationTask(method, s, label) for s in specs], backend=backend,
+                          planner_kwargs=planner_kwargs, progress=progress, ray_address=ray_address,
+                          ray_num_cpus=ray_num_cpus)

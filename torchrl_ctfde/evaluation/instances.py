@@ -24,24 +24,29 @@ import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence
+from typing import Any, Callable, Dict, List, Optional
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import step_mdp
 
-from torchrl_ctfde.policy_spec import POLICY_SCENARIO_FIELDS, PolicySpec, make_policy_env, read_actor_file
+from torchrl_ctfde.envs.position_command import PositionCommandEnv
 from torchrl_ctfde.envs.scenario import ScenarioConfig
+from torchrl_ctfde.envs.uav_env import UAVPathfindingEnv
 from torchrl_ctfde.evaluation.metrics import METRIC_NAMES, episode_metrics
+from torchrl_ctfde.evaluation.runner import reset_scene
+from torchrl_ctfde.planners.base import Planner, PlannerController
+from torchrl_ctfde.policy_spec import POLICY_SCENARIO_FIELDS, PolicySpec, make_policy_env, read_actor_file
 
 __all__ = [
     "InstanceSpec",
     "PolicyMethod",
     "ROW_FIELDS",
-    "evaluate",
+    "as_method",
     "evaluate_instance",
     "load_actor_checkpoint",
     "make_instances",
+    "method_name",
 ]
 
 #: Keys of every per-instance row returned by :func:`evaluate_instance`.
@@ -90,8 +95,6 @@ class InstanceSpec:
         """The env's first tensordict for this instance (a reset, or the scripted scene through ``reset``)."""
         if self.instance is None:
             return env.reset()
-        from torchrl_ctfde.evaluation.runner import reset_scene
-
         return reset_scene(env, **self.instance, seeds=[self.seed] * env.batch_size.numel())
 
 
@@ -152,8 +155,6 @@ class PolicyMethod:
 
     def make_env(self, spec: InstanceSpec, **overrides):
         """The env that flies ``spec`` for this policy (``overrides``: env arguments, e.g. ``num_envs``)."""
-        from torchrl_ctfde.envs import UAVPathfindingEnv
-
         kwargs = {**spec.env_kwargs(), **overrides}
         if self.spec is None:
             if self.policy_scenario:
@@ -202,9 +203,12 @@ def load_actor_checkpoint(path: str | Path, name: str | None = None) -> PolicyMe
     return PolicyMethod(policy=actor, name=name, mode=spec.mode, spec=spec)
 
 
-def _as_method(method):
-    from torchrl_ctfde.planners.base import Planner
+def as_method(method):
+    """What :func:`evaluate_instance` flies for ``method``.
 
+    A :class:`~torchrl_ctfde.planners.Planner` or a :class:`PolicyMethod` as it is; a TensorDict
+    policy as a CTPDE-mode :class:`PolicyMethod` named after its class.
+    """
     if isinstance(method, (Planner, PolicyMethod)):
         return method
     if callable(method):
@@ -212,7 +216,9 @@ def _as_method(method):
     raise TypeError(f"method must be a Planner, a PolicyMethod or a TensorDict policy, got {type(method).__name__}.")
 
 
-def _method_name(method) -> str:
+def method_name(method) -> str:
+    """The name of ``method`` in rows: the ``name`` of :func:`as_method` ``(method)``, else its class name."""
+    method = as_method(method)
     return getattr(method, "name", type(method).__name__)
 
 
@@ -242,12 +248,9 @@ def evaluate_instance(
         >>> row["method"], row["n_uavs"], row["error"], row["time"] > 0
         ('FixedIFDSPolicy', 2, '', True)
     """
-    from torchrl_ctfde.planners.base import Planner, PlannerController
-    from torchrl_ctfde.envs.position_command import PositionCommandEnv
-
-    method = _as_method(method)
+    method = as_method(method)
     row: Dict[str, Any] = {
-        "method": name or _method_name(method), "n_uavs": spec.n_uavs, "V": spec.change_interval, "seed": spec.seed,
+        "method": name or method_name(method), "n_uavs": spec.n_uavs, "V": spec.change_interval, "seed": spec.seed,
         "time": 0.0, **{k: math.nan for k in METRIC_NAMES}, "n_plans": 0, "failed_plans": 0, "failure_kinds": "",
         "error": "",
     }
@@ -293,44 +296,3 @@ def evaluate_instance(
         if ctrl is not None:
             row["time"], row["n_plans"], row["failed_plans"] = ctrl.planning_time, ctrl.n_plans, len(ctrl.failures)
     return (row, rollout) if return_rollout else row
-
-
-def evaluate(
-    method,
-    specs: Sequence[InstanceSpec],
-    name: str | None = None,
-    progress: bool = True,
-    planner_kwargs=None,
-    backend: str = "serial",
-    ray_address: Optional[str] = None,
-    ray_num_cpus: Optional[int] = None,
-) -> List[Dict[str, Any]]:
-    """:func:`evaluate_instance` on every instance of ``specs`` (with a tqdm bar).
-
-    ``backend="ray"`` flies each instance as a Ray task, on a local loopback-only Ray with
-    ``ray_num_cpus`` CPUs or on the cluster at ``ray_address``
-    (:func:`~torchrl_ctfde.evaluation.backends.evaluate_tasks`): the same rows, in the same order,
-    wall-clock ``time`` apart.
-
-    Examples:
-        >>> from torchrl_ctfde.planners import ORCAPlanner
-        >>> rows = evaluate(ORCAPlanner(), make_instances(2, n_uavs=2, change_interval=5, max_steps=20), progress=False)
-        >>> [r["seed"] for r in rows], rows[0]["n_plans"]
-        ([0, 1], 20)
-    """
-    label = name or _method_name(_as_method(method))
-    if backend != "serial" or ray_address is not None or ray_num_cpus is not None:
-        from torchrl_ctfde.evaluation.backends import EvaluationTask, evaluate_tasks
-
-        return evaluate_tasks([EvaluationTask(method, s, label) for s in specs], backend=backend,
-                              planner_kwargs=planner_kwargs, progress=progress, ray_address=ray_address,
-                              ray_num_cpus=ray_num_cpus)
-    rows = []
-    it: Iterable[InstanceSpec] = specs
-    if progress:
-        from tqdm.auto import tqdm
-
-        it = tqdm(specs, desc=label, leave=False)
-    for spec in it:
-        rows.append(evaluate_instance(method, spec, name=label, planner_kwargs=planner_kwargs))
-    return rows
