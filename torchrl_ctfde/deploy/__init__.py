@@ -8,8 +8,8 @@ from torchrl_ctfde.deploy.export import (
     make_checkpoint,
     policy_config,
 )
-from torchrl_ctfde.deploy.runtime import Decision, SwarmRuntime, UAVRuntime
-from torchrl_ctfde.deploy.aot import compile_decision, load_decision
+from torchrl_ctfde.deploy.runtime import Decision, SwarmRuntime, UAVRuntime, load_decision
+from torchrl_ctfde.deploy.aot import compile_decision
 
 __all__ = [
     "FORMAT_VERSION",

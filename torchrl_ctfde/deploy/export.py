@@ -35,6 +35,7 @@ from typing import Any, Mapping, NamedTuple
 import torch
 from torch import nn
 
+from torchrl_ctfde.modules.actor_critic import unshielded
 from torchrl_ctfde.policy_spec import PolicySpec
 
 __all__ = [
@@ -164,8 +165,6 @@ def export_policy(checkpoint, path: str | os.PathLike) -> Path:
         >>> policy.actor(torch.zeros(5, 16)).shape, policy.config["n_observed_hazards"]
         (torch.Size([5, 3]), 1)
     """
-    from torchrl_ctfde.modules.actor_critic import unshielded
-
     actor, config = build_actor(checkpoint)
     # a shield reads positions: the runtime applies it (SwarmRuntime.shield), the file holds the rest
     wrapped = _ActorOnTensors(unshielded(actor), actor[0].in_keys[0], actor.out_keys[-1]).eval()

@@ -31,7 +31,7 @@ from torchrl_ctfde.envs.observation import scenario_observation
 from torchrl_ctfde.envs.planning import swarm_ifds_command
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 
-__all__ = ["Decision", "SwarmRuntime", "UAVRuntime"]
+__all__ = ["Decision", "SwarmRuntime", "UAVRuntime", "load_decision"]
 
 _OBS, _POS, _MF = ("agents", "observation"), ("agents", "position"), ("agents", "mean_field_observation")
 
@@ -70,6 +70,22 @@ def _check_finite(**tensors: torch.Tensor) -> None:
     for name, x in tensors.items():
         if not bool(torch.isfinite(x).all()):
             raise ValueError(f"{name} must be finite, got {int((~torch.isfinite(x)).sum())} non-finite entries.")
+
+
+def pad_hazards(position: torch.Tensor, mask: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pads the hazard slots to at least ``k`` with empty (masked) ones."""
+    missing = k - position.shape[-2]
+    if missing <= 0:
+        return position, mask
+    return (torch.cat([position, position.new_zeros(missing, 3)]),
+            torch.cat([mask, mask.new_zeros(missing)]))
+
+
+def example_swarm(n: int, speed: float) -> tuple[torch.Tensor, ...]:
+    """``(position, velocity, start, goal)`` of ``n`` UAVs on a line, as distinct tensors."""
+    x = torch.linspace(-1.0, 1.0, n)
+    p = torch.stack([x, 0.5 * x, torch.full_like(x, 2.0)], -1)
+    return p, torch.full_like(p, speed), p - 1.0, p + 3.0
 
 
 class SwarmRuntime:
@@ -133,8 +149,6 @@ class SwarmRuntime:
         self._decide_fn = torch.compile(self._decide, dynamic=True) if self.compiled else self._decide
         self._aot = None
         if decision is not None:
-            from torchrl_ctfde.deploy.aot import load_decision  # aot imports this module
-
             self._aot = load_decision(decision, self)
 
     # ------------------------------------------------------------------ construction
@@ -296,11 +310,9 @@ class SwarmRuntime:
         import time
 
         t0 = time.perf_counter()
-        x = torch.linspace(-1.0, 1.0, n_uavs)
-        position = torch.stack([x, 2.0 * x, torch.full_like(x, 2.0)], -1)
         hazards = torch.stack([torch.linspace(-2.0, 2.0, n_hazards), torch.zeros(n_hazards),
                                torch.full((n_hazards,), 2.0)], -1)
-        self.act(position, torch.zeros_like(position), position, position + 3.0, hazards)
+        self.act(*example_swarm(n_uavs, 0.0), hazards)
         return time.perf_counter() - t0
 
 
@@ -420,3 +432,35 @@ class UAVRuntime:
             parked=(torch.arange(m + 1) == 0) & bool(parked), hazard_radius=radii,
         )
         return Decision(command[0], ubar[0], action[0], obs)
+
+
+def load_decision(path: str | os.PathLike, runtime: SwarmRuntime) -> Callable[..., Decision]:
+    """The package of :func:`~torchrl_ctfde.deploy.compile_decision` at ``path`` as ``runtime``'s decision of one swarm.
+
+    The callable takes ``(position, velocity, start, goal, hazard_position, hazard_mask, parked)``
+    of 2 or more UAVs among hazards of the trained radius and returns a :class:`Decision`;
+    ``SwarmRuntime(..., decision=path)`` loads it. A package compiled for another policy,
+    scenario or mode (commands differing from ``runtime``'s on a test swarm) raises ``ValueError``.
+
+    Examples:
+        >>> from torchrl_ctfde.deploy import SwarmRuntime, load_decision
+        >>> decide = load_decision("decision.pt2", SwarmRuntime.load("policy.pt2"))  # doctest: +SKIP
+    """
+    from torch import _inductor
+
+    package = _inductor.aoti_load_package(os.fspath(path))
+
+    def decide(position, velocity, start, goal, hazard_position, hazard_mask, parked) -> Decision:
+        hazard_position, hazard_mask = pad_hazards(hazard_position, hazard_mask, runtime.n_slots + 1)
+        return Decision(*package(position, velocity, start, goal, hazard_position, hazard_mask, parked))
+
+    swarm, hz = example_swarm(5, 0.2), torch.tensor([[0.0, 0.6, 2.2], [1.0, -0.5, 1.8]])
+    parked = torch.zeros(5, dtype=torch.bool)
+    ref = runtime.act(*swarm, hz, parked=parked).command
+    got = decide(*swarm, hz, torch.ones(2, dtype=torch.bool), parked).command
+    if not torch.allclose(got, ref, atol=1e-4):
+        raise ValueError(
+            f"decision file {os.fspath(path)!r} does not match this policy (compiled for another policy, "
+            f"scenario or mode?): commands differ by {float((got - ref).abs().max()):.3g}."
+        )
+    return decide
