@@ -15,6 +15,7 @@ from typing import List, Optional
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from torchrl_ctfde.envs import ACTION_HIGH, ACTION_LOW, PointMassConfig, ScenarioConfig, UAVPathfindingEnv
+from torchrl_ctfde.ray_runtime import parse_ray_address
 from torchrl_ctfde.validation import MODES, WEIGHTINGS, check_choice, check_int, check_number, require
 
 __all__ = [
@@ -272,8 +273,6 @@ class CollectorConfig:
         require(self.kind in ("single", "multi", "ray"), "collector.kind", "'single', 'multi' or 'ray'", self.kind)
         require(self.num_workers >= 1, "collector.num_workers", ">= 1", self.num_workers)
         if self.ray_address is not None:
-            from torchrl_ctfde.ray_runtime import parse_ray_address
-
             parse_ray_address(self.ray_address, key="collector.ray_address")
         require(self.ray_num_cpus is None or (isinstance(self.ray_num_cpus, int) and self.ray_num_cpus >= 1),
                  "collector.ray_num_cpus", "null (all CPUs) or an integer >= 1", self.ray_num_cpus)

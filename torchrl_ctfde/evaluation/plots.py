@@ -8,10 +8,10 @@ from typing import Sequence
 import numpy as np
 from tensordict import TensorDictBase
 
-__all__ = ["plot_trajectories_3d"]
+__all__ = ["plot_trajectories_3d", "pyplot", "save_figure"]
 
 
-def _pyplot():
+def pyplot():
     """``matplotlib.pyplot`` on the file-only Agg backend (no display needed)."""
     import matplotlib
 
@@ -21,13 +21,13 @@ def _pyplot():
     return plt
 
 
-def _save(fig, path: str | Path, dpi: int) -> Path:
+def save_figure(fig, path: str | Path, dpi: int) -> Path:
     """Lays out ``fig``, writes it to ``path`` (creating the folder) and closes it."""
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=dpi)
-    _pyplot().close(fig)
+    pyplot().close(fig)
     return path
 
 
@@ -73,7 +73,7 @@ def plot_trajectories_3d(
         >>> out.exists()
         True
     """
-    plt = _pyplot()
+    plt = pyplot()
     td = rollout[env_index]
     done = td.get(("next", "done"))[..., 0].cpu().numpy()
     T = int(np.argmax(done)) + 1 if done.any() else done.shape[0]
@@ -107,4 +107,4 @@ def plot_trajectories_3d(
             ax.legend(loc="upper left", fontsize=8)
     if title:
         fig.suptitle(title)
-    return _save(fig, path, dpi=110)
+    return save_figure(fig, path, dpi=110)

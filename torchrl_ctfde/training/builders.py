@@ -47,7 +47,6 @@ from torchrl_ctfde.config import (
     env_kwargs,
     register_configs,
 )
-from torchrl_ctfde.envs.make import MEAN_FIELD_COUNT_SCALE
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 from torchrl_ctfde.modules import ObservationRewardModel, make_critic
 from torchrl_ctfde.objectives import (
@@ -170,7 +169,7 @@ def policy_spec(env_cfg: EnvConfig, algo: AlgoConfig, model: Optional[ModelConfi
     mean_field = None
     if algo.mean_field:
         radius = algo.mean_field_radius if algo.mean_field_radius is not None else env_cfg.scenario.d_nei
-        mean_field = MeanFieldSpec(radius=float(radius), weighting=algo.weighting, normalize_count=MEAN_FIELD_COUNT_SCALE)
+        mean_field = MeanFieldSpec(radius=float(radius), weighting=algo.weighting)
     model = model or ModelConfig()
     head = actor_head(algo, model)
     center = actor_center if actor_center is not None else model.actor_center

@@ -9,7 +9,7 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
-from torchrl_ctfde.evaluation.plots import _pyplot, _save
+from torchrl_ctfde.evaluation.plots import pyplot, save_figure
 
 __all__ = ["read_scalars", "plot_run", "plot_seeds"]
 
@@ -28,7 +28,7 @@ def read_scalars(run_dir: str | Path) -> Dict[str, Tuple[np.ndarray, np.ndarray]
 
 def plot_run(run_dir: str | Path, title: str = "") -> List[Path]:
     """Writes ``learning_curve.png`` (and ``world_model.png`` for model-based runs) into ``run_dir``."""
-    plt = _pyplot()
+    plt = pyplot()
     run_dir = Path(run_dir)
     s = read_scalars(run_dir)
     panels = [("eval/return", "evaluation return (per UAV)"), ("eval/success", "evaluation success rate"),
@@ -44,7 +44,7 @@ def plot_run(run_dir: str | Path, title: str = "") -> List[Path]:
         ax.set_xlabel("env steps")
         ax.set_title(label, fontsize=10)
     fig.suptitle(title)
-    written = [_save(fig, run_dir / "learning_curve.png", dpi=100)]
+    written = [save_figure(fig, run_dir / "learning_curve.png", dpi=100)]
     wm = [("loss/world_model_observation", r"$L_\lambda$"), ("loss/world_model_reward", r"$L_\mu$"),
           ("train/horizon_mean", "mean prediction step N")]
     if any(k in s for k, _ in wm):
@@ -56,13 +56,13 @@ def plot_run(run_dir: str | Path, title: str = "") -> List[Path]:
             if key.startswith("loss"):
                 ax.set_yscale("log")
         fig.suptitle(f"{title}: world model and horizon (Fig. 6)")
-        written.append(_save(fig, run_dir / "world_model.png", dpi=100))
+        written.append(save_figure(fig, run_dir / "world_model.png", dpi=100))
     return written
 
 
 def plot_seeds(run_dirs: Sequence[str | Path], path: str | Path, key: str = "eval/return", title: str = "") -> Path:
     """Mean +- std over seeds of ``key`` against env steps (steps shared by all runs)."""
-    plt = _pyplot()
+    plt = pyplot()
     curves = [read_scalars(d).get(key) for d in run_dirs]
     curves = [c for c in curves if c is not None]
     if not curves:
@@ -75,4 +75,4 @@ def plot_seeds(run_dirs: Sequence[str | Path], path: str | Path, key: str = "eva
     ax.fill_between(steps, mean - std, mean + std, alpha=0.3, label="± std")
     ax.set(xlabel="env steps", ylabel=key, title=title)
     ax.legend()
-    return _save(fig, path, dpi=100)
+    return save_figure(fig, path, dpi=100)
