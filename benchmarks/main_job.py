@@ -4,10 +4,11 @@
     python benchmarks/main_job.py --run outputs/<date>/<time>   # evaluate a finished run only
     python benchmarks/main_job.py search.generations=20         # hydra overrides instead of the README's
 
-Flies the run's ``seed_0/actor.pt`` (the best-validation actor) and ``actor_final.pt`` on
-``--instances`` held-out instances (seeds ``--eval-seed`` on) beside the tuned constant
-(:class:`~torchrl_ctfde.planners.TunedIFDSPolicy`, the cache of ``learning.py``), compared
-instance by instance (paired 95% interval). Writes ``results/main_job.json``.
+The job is the README's first ``python examples/ctfde_mpc.py`` command (read from README.md, so
+the two cannot drift). Flies the run's ``seed_0/actor.pt`` (the best-validation actor) and
+``actor_final.pt`` on ``--instances`` held-out instances (seeds ``--eval-seed`` on) beside the
+constant tuned with the run's IFDS margin (:func:`~torchrl_ctfde.evaluation.tuned_constant`),
+paired per instance. Writes ``results/main_job.json``.
 """
 from __future__ import annotations
 
@@ -20,13 +21,21 @@ from pathlib import Path
 
 import torch
 
-from learning import RESULTS, _fly, _heldout_spec, _reference_env, _tuned, ci95
 from provenance import source_commit
-from torchrl_ctfde.evaluation import load_actor_checkpoint
+from torchrl_ctfde.evaluation import PolicyMethod, fly, heldout_spec, load_actor_checkpoint, paired_row, tuned_constant
 
 ROOT = Path(__file__).resolve().parents[1]
-#: the hydra overrides of the README's main job (``python examples/ctfde_mpc.py <these>``; a test keeps them equal)
-MAIN_JOB = ("search=cem", "search.generations=30", "logger.eval_instances=100")
+RESULTS = Path(__file__).parent / "results"
+ENTRY = "python examples/ctfde_mpc.py"
+
+
+def readme_main_job(readme: Path = ROOT / "README.md") -> list:
+    """The hydra overrides of the main job: the README's first ``bash`` block's ``examples/ctfde_mpc.py`` command."""
+    block = readme.read_text().split("```bash\n", 1)[-1].split("```", 1)[0]
+    line = next((x for x in block.splitlines() if ENTRY in x), None)
+    if line is None:
+        raise SystemExit(f"{readme}: the first bash block has no '{ENTRY}' command")
+    return line.split(ENTRY, 1)[1].split("#", 1)[0].split()
 
 
 def main(argv=None) -> int:
@@ -40,9 +49,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.run is not None and args.overrides:
         p.error("overrides shape a new main job: leave them out with --run")
-    args.overrides = list(args.overrides or MAIN_JOB) if args.run is None else []
     if args.instances < 1:
         p.error("--instances must be >= 1")
+    args.overrides = [] if args.run is not None else list(args.overrides or readme_main_job())
     torch.set_num_threads(args.threads)
     wall = None
     if args.run is None:
@@ -54,25 +63,18 @@ def main(argv=None) -> int:
     run = args.run / "seed_0"
     state = torch.load(run / "checkpoint.pt", weights_only=False)
     seeds = list(range(args.eval_seed, args.eval_seed + args.instances))
-    spec = _heldout_spec(int(state["config"]["env"]["max_steps"]),
-                         float(state["config"]["env"]["scenario"].get("ifds_margin", 0.0)))
-    ref_env = _reference_env(spec, len(seeds))
-    tuned = _tuned(RESULTS / "tuned_ifds", spec)
-    base = _fly(ref_env, tuned, seeds)["return"]
+    env = state["config"]["env"]
+    spec = heldout_spec(int(env["max_steps"]), float(env["scenario"].get("ifds_margin", 0.0)))
+    tuned = tuned_constant(RESULTS / "tuned_ifds", spec)
+    base = fly(PolicyMethod(tuned, mode="ctfde"), spec, seeds)
     out = {"commit": source_commit(), "run": str(args.run), "overrides": args.overrides, "main_job_wall_s": wall,
            "train_wall_s": float(state["wall_time"]), "frames": int(state["frames"]),
-           "tuned": {"action": tuned.action.tolist(), "return": ci95(base)}}
+           "tuned": {"action": tuned.action.tolist(), **paired_row(base, base["return"])}}
     for name in ("actor.pt", "actor_final.pt"):
-        m = load_actor_checkpoint(run / name, name=name)
-        got = _fly(m.make_env(spec, num_envs=len(seeds)), m.policy, seeds, record_actions=True)
-        diff = got["return"] - base
-        out[name] = {"return": ci95(got["return"]), "success": float(got["success"].mean()),
-                     "collisions": float(got["collisions"].mean()), "paired_vs_tuned": ci95(diff),
-                     "relative_vs_tuned": float(diff.mean() / abs(base.mean())),
-                     "action_std": got["action_std"], "near_bound": got["near_bound"]}
-        print(f"{name}: return {got['return'].mean():.2f} against tuned {base.mean():.2f} "
-              f"(paired {diff.mean():+.2f} ± {ci95(diff)['ci95']:.2f}), success {got['success'].mean():.2f}, "
-              f"Co {got['collisions'].mean():.2f}", flush=True)
+        out[name] = row = paired_row(fly(load_actor_checkpoint(run / name), spec, seeds, record_actions=True), base["return"])
+        print(f"{name}: return {row['return']['mean']:.2f} against tuned {base['return'].mean():.2f} (paired "
+              f"{row['paired_vs_tuned']['mean']:+.2f} ± {row['paired_vs_tuned']['ci95']:.2f}), success "
+              f"{row['success']:.2f}, Co {row['collisions']:.2f}", flush=True)
     args.out.write_text(json.dumps(out, indent=2))
     print(f"main job {wall or float('nan'):.0f} s wall, {out['train_wall_s']:.0f} s training; wrote {args.out}")
     return 0
