@@ -1,9 +1,13 @@
-"""A privileged lookahead IFDS planner: the upper reference around every learned policy.
+"""A lookahead IFDS planner: an onboard MPC over the IFDS actions, the reference above every learned policy.
 
-It is *privileged*: it reads the full state (every UAV's position and velocity, every hazard) and
-the true flow to look ahead, so no decentralised policy can be expected to match it; a learned
-actor is measured by the share of the gap between the tuned constant
-(:class:`~torchrl_ctfde.planners.TunedIFDSPolicy`) and this planner that it closes.
+Each UAV plans from what it has onboard: its own state, the hazards it senses and, in CTFDE mode,
+the neighbours within ``d_nei`` (their positions and velocities, as communicated; in CTPDE mode
+the other UAVs' as the centralised planner has them, as in the env's own IFDS step); it searches
+the IFDS action grid by imagined rollouts of its own flow. It is the best planner of the library
+and the teacher of the planner-guided learner; a learned actor is measured by the share of the gap
+between the tuned constant (:class:`~torchrl_ctfde.planners.TunedIFDSPolicy`) and this planner
+that it closes, at what fraction of its decision time. The rollouts run in
+:func:`~torchrl_ctfde.planners.lookahead_kernels.lookahead_scores`.
 """
 from __future__ import annotations
 
@@ -13,10 +17,9 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_ctfde.envs.planning import obstacle_flow
-from torchrl_ctfde.envs.reward import path_reward
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
+from torchrl_ctfde.planners.lookahead_kernels import lookahead_scores
 from torchrl_ctfde.planners.tuned_ifds import action_grid
 from torchrl_ctfde.validation import MODES, check_choice, check_int, check_number
 
@@ -89,51 +92,15 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
     @torch.no_grad()
     def scores(self, td: TensorDictBase) -> torch.Tensor:
         """``[*B, n, A]``: the score of every candidate action of every UAV."""
-        cfg = self.scenario
-        p = td.get(("agents", "position"))
-        v = td.get(("agents", "velocity"))
-        start, goal = td.get(("agents", "start")), td.get(("agents", "goal"))
-        path = td.get(("agents", "info", "path_length"))[..., 0]
-        arrived = td.get(("agents", "info", "reached"))[..., 0]
-        hz, hz_mask = td.get(("hazards", "position")), td.get(("hazards", "mask"))[..., 0]
-        hz_radius = td.get(("hazards", "radius"))[..., 0]
-        n, A = p.shape[-2], self.actions.shape[0]
-        not_self = ~torch.eye(n, dtype=torch.bool, device=p.device)
-
-        def per_action(x):  # [*B, n, ...] -> [*B, n, A, ...]
-            return x.unsqueeze(p.dim() - 1).expand(*x.shape[: p.dim() - 1], A, *x.shape[p.dim() - 1:])
-
-        q = per_action(p)
-        start_a, goal_a, path_a, arrived_a = per_action(start), per_action(goal), per_action(path), per_action(arrived)
-        action = self.actions.to(p.device).expand(*q.shape[:-1], 3)
-        uav_mask = not_self.unsqueeze(-2)  # [n, 1, n]: UAV i's obstacles are the others
-        hz_pos, hz_in = hz.unsqueeze(-3).unsqueeze(-3), hz_mask.unsqueeze(-2).unsqueeze(-2)  # [*B, 1, 1, K, ...]
-        hz_r = hz_radius.unsqueeze(-2).unsqueeze(-2)
-        uav_v = v.unsqueeze(-3).unsqueeze(-3)  # [*B, 1, 1, n, 3]
-        hz_present = hz_in.expand(*q.shape[:-1], hz.shape[-2])
-        local = self.mode == "ctfde"
-        score = torch.zeros(q.shape[:-1], device=p.device)
-        discount = 1.0
-        for h in range(self.horizon):
-            others = (p + v * (h * cfg.dt)).unsqueeze(-3).unsqueeze(-3)  # [*B, 1, 1, n, 3]
-            ubar, _ = obstacle_flow(cfg, q, goal_a, action, others, uav_v, uav_mask, hz_pos, hz_in,
-                                    local=local, hazard_radius=hz_r)
-            ubar = torch.where(arrived_a.unsqueeze(-1), torch.zeros_like(ubar), ubar)
-            new_q = q + ubar * cfg.dt
-            segment = (new_q - q).norm(dim=-1)
-            path_a = path_a + segment
-            moved = (p + v * ((h + 1) * cfg.dt)).unsqueeze(-3).unsqueeze(-3)
-            uav_dist = (new_q.unsqueeze(-2) - moved).norm(dim=-1)
-            hz_dist = (new_q.unsqueeze(-2) - hz_pos).norm(dim=-1)
-            reward, arrived_a, _ = path_reward(cfg, new_q, start_a, goal_a, hz_dist, hz_present, uav_dist,
-                                               uav_mask.expand_as(uav_dist), segment, path_a, arrived_a)
-            score = score + discount * reward
-            discount *= self.gamma
-            q = new_q
-        d = (q - goal_a).norm(dim=-1)
-        d0 = (start_a - goal_a).norm(dim=-1).clamp(min=1e-6)
-        terminal = -d.square() / (2 * d0 * cfg.v0 * cfg.dt)
-        return score + discount * torch.where(arrived_a, torch.zeros_like(terminal), terminal)
+        return lookahead_scores(
+            self.scenario,
+            td.get(("agents", "position")), td.get(("agents", "velocity")),
+            td.get(("agents", "start")), td.get(("agents", "goal")),
+            td.get(("agents", "info", "path_length"))[..., 0], td.get(("agents", "info", "reached"))[..., 0],
+            td.get(("hazards", "position")), td.get(("hazards", "mask"))[..., 0],
+            td.get(("hazards", "radius"))[..., 0],
+            self.actions, self.horizon, self.gamma, local=self.mode == "ctfde",
+        )
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         best = self.scores(td).argmax(-1)  # the first of equal maxima
