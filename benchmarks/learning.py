@@ -11,7 +11,7 @@ settings (U6, V15) and ``--frames`` env steps, validated on ``logger.eval_instan
 ``actor_final.pt`` fly the ``--instances`` held-out instances from ``--eval-seed``, paired per
 instance against the tuned constant (:mod:`torchrl_ctfde.evaluation.paired`), beside the
 references on the same instances: the tuned constant, the fixed IFDS (box mid-point), ORCA-3D and
-the privileged lookahead, the IFDS ones planning with the runs' ``env.scenario.ifds_margin``.
+the lookahead (an onboard MPC), the IFDS ones planning with the runs' ``env.scenario.ifds_margin``.
 Writes ``learning.json`` (per variant the mean and 95% interval over seeds; per seed the paired
 difference, the share of the tuned-to-lookahead gap closed, the spread of the actions),
 ``learning_curves.png`` and, when the runs train a world model, ``fig6.png`` (L_lambda, L_mu and
@@ -42,7 +42,7 @@ from torchrl_ctfde.training.plots import read_scalars
 
 RESULTS = Path(__file__).parent / "results"
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
-TUNED, LOOKAHEAD = "IFDS (tuned)", "IFDS (lookahead, privileged)"
+TUNED, LOOKAHEAD = "IFDS (tuned)", "IFDS (lookahead, onboard MPC)"
 
 
 def references(spec, seeds, cache: Path) -> dict:

@@ -6,7 +6,7 @@ the best constant of a 5x5x5 grid on ``--tune-instances`` instances disjoint fro
 tuned per cell and cached under ``--out/tuned_ifds/``; tuned, margin: the same, tuned and flown
 with the IFDS keeping ``--ifds-margin`` beyond every contact radius, by default the margin that
 the IFDS residual search trains and flies with (``experiment=residual_search``); lookahead: the
-privileged per-step search, the ceiling), the gradient-trained Dec-DDPG, CTPDE, CTFDE and CTFDE-MPC
+per-step MPC over the IFDS actions, the best planner), the gradient-trained Dec-DDPG, CTPDE, CTFDE and CTFDE-MPC
 and the IFDS residual search when their checkpoints exist
 (``<checkpoint-dir>/{dec_ddpg,ctpde,ctfde,ctfde_mpc,ifds_residual_search}.pt``, see
 ``torchrl_ctfde.evaluation.load_actor_checkpoint``); otherwise those rows say "not trained yet".

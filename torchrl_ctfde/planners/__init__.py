@@ -3,7 +3,7 @@
 The IFDS baselines are TensorDict policies on :class:`~torchrl_ctfde.envs.UAVPathfindingEnv`:
 :class:`FixedIFDSPolicy` (the box mid-point), :class:`TunedIFDSPolicy` (the best constant of a grid
 search on tuning instances: the floor a learned policy must clear) and
-:class:`LookaheadIFDSPolicy` (privileged per-step search: the ceiling). The path planners implement
+:class:`LookaheadIFDSPolicy` (an onboard MPC over the IFDS actions: the best planner). The path planners implement
 :class:`Planner` (``plan(state) -> PlanResult``) and run in closed loop through
 :class:`PlannerController` on :class:`PositionCommandEnv`.
 """
