@@ -25,7 +25,7 @@ from torchrl_ctfde.evaluation import EvaluationTask, RowLog, ROW_FIELDS, evaluat
 from torchrl_ctfde.planners import FixedIFDSPolicy, ORCAPlanner  # noqa: E402
 from torchrl_ctfde.ray_runtime import init_local_ray, ray_listeners  # noqa: E402
 from torchrl_ctfde.training import CHECKPOINT, load_train_config, train  # noqa: E402
-from torchrl_ctfde.training import trainer as trainer_module  # noqa: E402
+from torchrl_ctfde.training import maddpg as trainer_module  # noqa: E402
 from torchrl_ctfde.training.ray_collection import CollectorWorkerLost  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
