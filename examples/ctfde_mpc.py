@@ -1,7 +1,9 @@
-"""Train and evaluate CTPDE, CTFDE, CTFDE-MPC or Dec-DDPG on UAVPathfindingEnv.
+"""Train and evaluate any algorithm of the run harness on UAVPathfindingEnv (configs: the repository's conf/).
 
     python examples/ctfde_mpc.py                                   # CTFDE-MPC, U6/V15, a few minutes
     python examples/ctfde_mpc.py algo=ctfde env.n_uavs=6 env.change_interval=15 seed=0
+    python examples/ctfde_mpc.py algo=ifds_residual_search experiment=residual_search   # the README's main job
+    python examples/ctfde_mpc.py algo=lookahead_distillation distill.sizes=[6,12,24]    # planner-guided
     python examples/ctfde_mpc.py algo=dec_ddpg seeds=[0,1,2]       # three seeds, mean +- std plot
     python examples/ctfde_mpc.py experiment=smoke                  # seconds
     python examples/ctfde_mpc.py experiment=paper                  # the paper's budget
