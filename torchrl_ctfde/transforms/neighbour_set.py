@@ -15,7 +15,7 @@ from torchrl.envs.transforms.utils import _set_missing_tolerance
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.validation import check_int, require
 
-__all__ = ["NeighbourSetTransform"]
+__all__ = ["NeighbourSetTransform", "neighbour_set"]
 
 _DEFAULT_IN_KEYS = (("agents", "position"), ("agents", "velocity"), ("agents", "info", "path_length"))
 _DEFAULT_OUT_KEYS = (("agents", "neighbour_set"), ("agents", "path_share"))
@@ -35,6 +35,62 @@ def _positive(key: str, value) -> float:
 
 def _missing(key: NestedKey, keys) -> KeyError:
     return KeyError(f"{_NAME}: {key!r} not found (keys: {sorted(map(str, keys))}).")
+
+
+def neighbour_set(position: torch.Tensor, velocity: torch.Tensor, *, k: int, radius: float, v0: float) -> torch.Tensor:
+    """The padded neighbour set of every agent, as :class:`NeighbourSetTransform` writes it.
+
+    The pure function behind :meth:`NeighbourSetTransform.neighbour_set`, for code that holds
+    tensors rather than tensordicts (a deployment runtime). No branch depends on the number of
+    agents ``n`` (``k`` never-present candidates follow the agents, so the ``k`` slots fill the
+    same way whether ``n - 1 < k`` or not), so it traces with a dynamic ``n`` (``torch.export``).
+
+    Args:
+        position (torch.Tensor): ``[*batch, n, d]`` with ``d`` in ``{2, 3}``.
+        velocity (torch.Tensor): same shape.
+
+    Keyword Args:
+        k (int): number of slots.
+        radius (float): neighbourhood radius (and relative-position scale).
+        v0 (float): relative-velocity scale.
+
+    Returns:
+        ``[*batch, n, k, 2 d + 1]``: nearest first, empty slots zero. Differentiable in the
+        positions and velocities (the neighbour choice itself is not).
+
+    Examples:
+        >>> import torch
+        >>> p = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.5, 1.0]])
+        >>> neighbour_set(p, torch.zeros_like(p), k=3, radius=1.6, v0=1.0)[0, :, -1]  # UAV 0 sees 1 and 2
+        tensor([1., 1., 0.])
+    """
+    dtype = position.dtype if position.dtype.is_floating_point else torch.get_default_dtype()
+    position, velocity = position.to(dtype), velocity.to(dtype)
+    n, d = position.shape[-2:]
+    batch = position.shape[:-2]
+    # the choice runs in at least float32 on detached positions; the difference-based cdist
+    # gives exact zeros for coincident agents
+    pos = position.detach().to(torch.promote_types(dtype, torch.float32))
+    dist = torch.cdist(pos, pos, compute_mode="donot_use_mm_for_euclid_dist")
+    others = ~torch.eye(n, dtype=torch.bool, device=dist.device)
+    keep = others & (dist < radius)  # NaN distances are never neighbours
+    dist = torch.where(keep, dist, torch.full_like(dist, math.inf))
+    # after the n agents, k candidates that are never present: the stable sort puts them last
+    keep = torch.cat([keep, keep.new_zeros(*batch, n, k)], dim=-1)
+    dist = torch.cat([dist, dist.new_full((*batch, n, k), math.inf)], dim=-1)
+    order = dist.argsort(dim=-1, stable=True)[..., :k]  # [*batch, n, k]
+    present = keep.gather(-1, order).unsqueeze(-1)
+    index = order.clamp(max=n - 1).unsqueeze(-1).expand(*batch, n, k, d)  # a padded candidate reads any agent
+
+    def relative(x):
+        # row i, slot s: x of the s-th nearest neighbour of i, minus x^i
+        return x.unsqueeze(-3).expand(*batch, n, n, d).gather(-2, index) - x.unsqueeze(-2)
+
+    features = torch.cat(
+        [relative(position) / radius, relative(velocity) / v0, torch.ones_like(present, dtype=dtype)],
+        dim=-1,
+    )
+    return torch.where(present, features, torch.zeros((), dtype=dtype, device=features.device))
 
 
 class NeighbourSetTransform(Transform):
@@ -213,34 +269,7 @@ class NeighbourSetTransform(Transform):
             ``[*batch, n, k, 2 d + 1]``: nearest first, empty slots zero. Differentiable in the
             positions and velocities (the neighbour choice itself is not).
         """
-        dtype = position.dtype if position.dtype.is_floating_point else torch.get_default_dtype()
-        position, velocity = position.to(dtype), velocity.to(dtype)
-        n, d = position.shape[-2:]
-        batch = position.shape[:-2]
-        # the choice runs in at least float32 on detached positions; the difference-based cdist
-        # gives exact zeros for coincident agents
-        pos = position.detach().to(torch.promote_types(dtype, torch.float32))
-        dist = torch.cdist(pos, pos, compute_mode="donot_use_mm_for_euclid_dist")
-        others = ~torch.eye(n, dtype=torch.bool, device=dist.device)
-        keep = others & (dist < self.radius)  # NaN distances are never neighbours
-        dist = torch.where(keep, dist, torch.full_like(dist, math.inf))
-        m = min(self.k, n)
-        order = dist.argsort(dim=-1, stable=True)[..., :m]  # [*batch, n, m]
-        present = keep.gather(-1, order).unsqueeze(-1)
-        index = order.unsqueeze(-1).expand(*batch, n, m, d)
-
-        def relative(x):
-            # row i, slot s: x of the s-th nearest neighbour of i, minus x^i
-            return x.unsqueeze(-3).expand(*batch, n, n, d).gather(-2, index) - x.unsqueeze(-2)
-
-        features = torch.cat(
-            [relative(position) / self.radius, relative(velocity) / self.v0, torch.ones_like(present, dtype=dtype)],
-            dim=-1,
-        )
-        features = torch.where(present, features, torch.zeros((), dtype=dtype, device=features.device))
-        if m < self.k:
-            features = torch.nn.functional.pad(features, (0, 0, 0, self.k - m))
-        return features
+        return neighbour_set(position, velocity, k=self.k, radius=self.radius, v0=self.v0)
 
     def path_share(self, path_length: torch.Tensor) -> torch.Tensor:
         """``path_length / max_path_length``, in the path length's (floating) dtype."""
