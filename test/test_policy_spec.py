@@ -150,3 +150,87 @@ def test_the_planning_mode_has_one_key_the_algorithms():
     assert OmegaConf.to_object(_compose("algo=ctfde")).algo.env_mode == "ctfde"
     env = build_env(OmegaConf.to_object(_compose("algo=ctpde", "env.num_envs=1")).env, variant_defaults("ctpde"))
     assert env.base_env.mode == "ctpde"
+
+
+# ---------------------------------------------------------------------- the neighbour-set layout
+def test_the_neighbour_set_layout_round_trips_and_older_files_read_zero():
+    spec = PolicySpec(observation_dim=32, num_cells=(16,), neighbours=4)
+    assert spec.to_config()["neighbours"] == 4 and PolicySpec.from_config(spec.to_config()) == spec
+    older = {k: v for k, v in spec.to_config().items() if k != "neighbours"}
+    assert PolicySpec.from_config(older).neighbours == 0
+    assert PolicySpec(observation_dim=32).neighbour_set_transform() is None
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"neighbours": -1}, "neighbours must be an int >= 0"),
+    ({"neighbours": 2.0}, "neighbours must be an int >= 0"),
+    ({"neighbours": True}, "neighbours must be an int >= 0"),
+    ({"neighbours": "4"}, "neighbours must be an int >= 0"),
+    ({"neighbours": 4, "action_center": (0.825, 3.0, 3.0)}, r"action_center must be None with neighbours=4"),
+    ({"neighbours": 4, "action_center": (0.825, 3.0, 3.0), "shield_radius": 0.5}, "action_center must be None"),
+])
+def test_a_bad_neighbour_set_spec_names_the_field(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        PolicySpec(observation_dim=32, **kwargs)
+    config = {**PolicySpec(observation_dim=32).to_config(), **kwargs}
+    with pytest.raises(ValueError, match=r"checkpoint\['config'\]: " + match):
+        PolicySpec.from_config(config)
+
+
+@pytest.mark.parametrize("mean_field", [None, MeanFieldSpec(radius=2.0)])
+def test_make_policy_env_appends_the_neighbour_set_after_the_mean_field(mean_field):
+    from torchrl.envs import check_env_specs
+
+    from torchrl_ctfde.envs import ScenarioConfig
+    from torchrl_ctfde.modules import NeighbourSetActor
+    from torchrl_ctfde.transforms import MeanFieldTransform, NeighbourSetTransform
+
+    spec = PolicySpec(observation_dim=observation_dim(5, mean_field), num_cells=(16,), mean_field=mean_field,
+                      neighbours=3)
+    env = make_policy_env(spec, num_envs=2, n_uavs=6, seed=0, scenario=ScenarioConfig(d_nei=1.5))
+    check_env_specs(env)
+    kinds = [type(t) for t in env.transform]
+    assert kinds[-1] is NeighbourSetTransform and (mean_field is None) == (MeanFieldTransform not in kinds)
+    neighbour_set = env.transform[-1]
+    assert neighbour_set.k == 3 and neighbour_set.radius == env.base_env.scenario.d_nei == 1.5  # the env's scenario
+    assert env.observation_spec["agents", "observation"].shape == (2, 6, spec.observation_dim)
+    assert env.observation_spec["agents", "neighbour_set"].shape == (2, 6, 3, 7)
+    actor = spec.make_actor()
+    assert isinstance(actor, NeighbourSetActor)
+    td = env.rollout(4, actor)
+    assert td["agents", "action"].shape == (2, 4, 6, 3)
+    torch.testing.assert_close(td["next", "agents", "path_share"],
+                               td["next", "agents", "info", "path_length"] / env.base_env.scenario.le_total)
+
+
+def test_make_uav_env_refuses_a_bad_neighbour_count():
+    from torchrl_ctfde.envs import make_uav_env
+
+    with pytest.raises(ValueError, match="make_uav_env: neighbours"):
+        make_uav_env(num_envs=1, neighbours=-1)
+    with pytest.raises(TypeError, match="make_uav_env: neighbours"):
+        make_uav_env(num_envs=1, neighbours=1.5)
+
+
+def test_an_actor_file_of_another_layout_fails_at_load_naming_both(tmp_path):
+    sets = PolicySpec(observation_dim=32, num_cells=(8,), neighbours=4)
+    flat = PolicySpec(observation_dim=32, num_cells=(8,))
+    mean_field = PolicySpec(observation_dim=65, num_cells=(8,), mean_field=MeanFieldSpec(radius=2.0))
+    for weights, config, found, wanted in [
+        (flat, sets, "flat observation layout (32 features)", "neighbour-set observation layout (32 features"),
+        (sets, flat, "neighbour-set observation layout (32 features", "flat observation layout (32 features)"),
+        (mean_field, flat, "flat observation layout (65 features)", "flat observation layout (32 features)"),
+    ]:
+        torch.save({"actor": weights.make_actor().state_dict(), "config": config.to_config()}, tmp_path / "a.pt")
+        with pytest.raises(ValueError, match="an observation layout this actor file does not match") as err:
+            load_actor_checkpoint(tmp_path / "a.pt")
+        message = str(err.value)
+        assert message.index(found) < message.index("but its config gives") < message.rindex(wanted)
+    # same layout, other widths: the actor's own error, with the layout named
+    torch.save({"actor": sets.make_actor().state_dict(),
+                "config": PolicySpec(observation_dim=32, num_cells=(16,), neighbours=4).to_config()}, tmp_path / "b.pt")
+    with pytest.raises(ValueError, match=r"does not fit make_neighbour_set_actor\(32, 4, num_cells=\[16\]\) "
+                                         r"\(neighbour-set observation layout"):
+        load_actor_checkpoint(tmp_path / "b.pt")
+    torch.save({"actor": sets.make_actor().state_dict(), "config": sets.to_config()}, tmp_path / "c.pt")
+    assert load_actor_checkpoint(tmp_path / "c.pt").spec == sets

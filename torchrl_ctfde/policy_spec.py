@@ -2,18 +2,21 @@
 
 A trained actor is only usable with the observation it was trained on: the env's planning mode,
 the scenario (tangent frame and observation layout included), the hazard slots of the
-observation and, for CTFDE, the mean field's radius, weighting and count scale
-(:class:`~torchrl_ctfde.envs.MeanFieldSpec`, re-exported here). The training
+observation, for CTFDE the mean field's radius, weighting and count scale
+(:class:`~torchrl_ctfde.envs.MeanFieldSpec`, re-exported here) and, for the neighbour-set layout,
+the number of neighbour slots. The training
 loop writes a :class:`PolicySpec` into every actor file (``actor.pt``'s ``"config"``), the export
 writes the same into every ``.pt2``, and every consumer (training, evaluation, tables,
-deployment runtimes) builds its env or observation from it through :func:`make_policy_env` or
-:meth:`PolicySpec.mean_field_transform`, so they cannot disagree.
+deployment runtimes) builds its env or observation from it through :func:`make_policy_env`,
+:meth:`PolicySpec.mean_field_transform` or :meth:`PolicySpec.neighbour_set_transform`, and its
+actor through :meth:`PolicySpec.load_actor`, so they cannot disagree.
 
 The dict form (:meth:`PolicySpec.to_config`, JSON-safe) is what files hold. Older actor files
 convert on load (:meth:`PolicySpec.from_config`): ``mean_field: true/false`` with ``env_kwargs``
 (``{"weighting", "radius": "d_nei" | float}``) becomes the mean-field settings, a scenario saved
 before ``tangent_frame`` / ``observation`` existed gets the world frame and absolute layout it was
-trained with, and a missing ``n_observed_hazards`` is inferred from ``observation_dim``.
+trained with, a missing ``n_observed_hazards`` is inferred from ``observation_dim``, and a missing
+``neighbours`` is ``0`` (the neighbour-set layout did not exist).
 """
 from __future__ import annotations
 
@@ -29,6 +32,8 @@ from torchrl_ctfde.envs.make import MeanFieldSpec, make_uav_env
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 from torchrl_ctfde.modules.actor_critic import make_actor
+from torchrl_ctfde.modules.set_actor import make_neighbour_set_actor
+from torchrl_ctfde.transforms.neighbour_set import NeighbourSetTransform
 from torchrl_ctfde.validation import MODES, check_choice, check_number, require
 
 __all__ = [
@@ -113,6 +118,14 @@ class PolicySpec:
             under which a UAV flies ``action_center`` itself
             (:class:`~torchrl_ctfde.modules.shield.ProximityShield`); at most the scenario's
             ``d_nei``, so a UAV decides it from its neighbours' broadcast positions.
+        neighbours: ``0`` (the actor reads ``("agents", "observation")`` alone) or ``k >= 1``, the
+            neighbour-set layout: the actor also reads the ``k`` nearest other UAVs within
+            ``d_nei`` and its path-length share
+            (:class:`~torchrl_ctfde.transforms.NeighbourSetTransform`), through the size-free
+            :func:`~torchrl_ctfde.modules.make_neighbour_set_actor`. ``observation_dim`` stays the
+            width of ``("agents", "observation")``, the mean-field extension included when
+            ``mean_field`` is also given (both layouts together are allowed). The set actor has
+            no residual head: ``action_center`` (hence ``shield_radius``) must be left out.
 
     Examples:
         >>> from torchrl_ctfde.policy_spec import MeanFieldSpec, PolicySpec, make_policy_env
@@ -122,6 +135,13 @@ class PolicySpec:
         (65, 2.0)
         >>> PolicySpec.from_config(spec.to_config()) == spec
         True
+
+        The neighbour-set layout: the same observation, plus the 4 nearest UAVs and the path share.
+
+        >>> spec = PolicySpec(observation_dim=32, num_cells=(32,), neighbours=4)
+        >>> env = make_policy_env(spec, num_envs=2, n_uavs=6, seed=0)
+        >>> env.observation_spec["agents", "neighbour_set"].shape, spec.make_actor().in_keys[1:]
+        (torch.Size([2, 6, 4, 7]), [('agents', 'neighbour_set'), ('agents', 'path_share')])
     """
 
     observation_dim: int
@@ -134,6 +154,7 @@ class PolicySpec:
     action_center: Optional[Tuple[float, ...]] = None
     residual_scale: float = 0.75
     shield_radius: float = 0.0
+    neighbours: int = 0
 
     def __post_init__(self):
         if self.scenario is None:
@@ -160,6 +181,11 @@ class PolicySpec:
         self.shield_radius = check_number("shield_radius", self.shield_radius, 0, self.scenario.d_nei)
         require(not self.shield_radius or self.action_center is not None, "shield_radius",
                 "0 unless action_center is given (the action flown near another UAV)", self.shield_radius)
+        k = self.neighbours
+        require(isinstance(k, int) and not isinstance(k, bool) and k >= 0, "neighbours",
+                "an int >= 0 (0: no neighbour set; k: the k nearest UAVs within d_nei)", k)
+        require(not k or self.action_center is None, "action_center",
+                f"None with neighbours={k} (the neighbour-set actor has no residual head)", self.action_center)
         if self.n_observed_hazards is None:
             extra = 0 if mf is None else int(bool(mf.count_feature))
             slots = ((obs - extra) / (1 if mf is None else 2) - 12) / 4
@@ -198,7 +224,7 @@ class PolicySpec:
             if key not in config:
                 raise ValueError(f"checkpoint['config'] is missing {key!r} (has {sorted(config)}).")
         known = {"name", "observation_dim", "num_cells", "mode", "mean_field", "scenario", "n_observed_hazards",
-                 "action_center", "residual_scale", "shield_radius", "env_kwargs", "frames"}
+                 "action_center", "residual_scale", "shield_radius", "neighbours", "env_kwargs", "frames"}
         unknown = sorted(set(config) - known)
         if unknown:
             raise ValueError(f"checkpoint['config'] has unknown keys {unknown} (allowed: {sorted(known)}).")
@@ -242,6 +268,7 @@ class PolicySpec:
                 action_center=config.get("action_center"),
                 residual_scale=config.get("residual_scale", 0.75),
                 shield_radius=config.get("shield_radius", 0.0),
+                neighbours=config.get("neighbours", 0),
             )
         except (TypeError, ValueError) as err:
             raise ValueError(f"checkpoint['config']: {err}") from err
@@ -251,16 +278,113 @@ class PolicySpec:
         """The extended observation's transforms (:meth:`MeanFieldSpec.transform`), or ``None`` without a mean field."""
         return None if self.mean_field is None else self.mean_field.transform(**overrides)
 
+    def neighbour_set_transform(self, **overrides) -> Optional[NeighbourSetTransform]:
+        """The neighbour-set layout's transform on the policy's scenario, or ``None`` with ``neighbours=0``.
+
+        ``overrides`` changes any :class:`~torchrl_ctfde.transforms.NeighbourSetTransform` argument
+        (``scenario`` included: an env's own, as :func:`make_policy_env` passes).
+
+        Examples:
+            >>> t = PolicySpec(observation_dim=32, neighbours=3).neighbour_set_transform()
+            >>> t.k, t.radius, PolicySpec(observation_dim=32).neighbour_set_transform()
+            (3, 2.0, None)
+        """
+        if not self.neighbours:
+            return None
+        return NeighbourSetTransform(**{"k": self.neighbours, "scenario": self.scenario, **overrides})
+
+    @property
+    def layout(self) -> str:
+        """The observation layout in words, as errors name it."""
+        return _layout_words(self.neighbours > 0, self.observation_dim, self.neighbours)
+
     def make_actor(self):
-        """An untrained actor of this shape (:func:`~torchrl_ctfde.modules.make_actor`)."""
+        """An untrained actor of this shape.
+
+        :func:`~torchrl_ctfde.modules.make_neighbour_set_actor` with ``neighbours``, else
+        :func:`~torchrl_ctfde.modules.make_actor` (with its residual head and shield when asked).
+        """
+        if self.neighbours:
+            return make_neighbour_set_actor(self.observation_dim, self.neighbours, num_cells=self.num_cells)
         return make_actor(self.observation_dim, num_cells=self.num_cells, action_center=self.action_center,
                           residual_scale=self.residual_scale, shield_radius=self.shield_radius)
+
+    def load_actor(self, state_dict: Mapping[str, Any], *, source: str = "the actor file"):
+        """:meth:`make_actor` with ``state_dict`` loaded (strictly), in eval mode.
+
+        Args:
+            state_dict: the actor's weights (an actor file's ``"actor"``).
+            source: what holds them, for the error message.
+
+        Raises:
+            ValueError: weights of another observation layout (a neighbour-set actor's under a
+                spec without ``neighbours``, or the other way round, or an observation of another
+                width), naming both layouts; or weights that do not fit the actor otherwise.
+
+        Examples:
+            >>> spec = PolicySpec(observation_dim=32, num_cells=(8,), neighbours=4)
+            >>> spec.load_actor(spec.make_actor().state_dict()).in_keys[1]
+            ('agents', 'neighbour_set')
+            >>> flat = PolicySpec(observation_dim=32, num_cells=(8,)).make_actor().state_dict()
+            >>> import textwrap
+            >>> try:
+            ...     spec.load_actor(flat)
+            ... except ValueError as err:
+            ...     print(textwrap.fill(str(err), 96))
+            the actor file holds the weights of an actor of the flat observation layout (32 features), but
+            its config gives the neighbour-set observation layout (32 features, the 4 nearest UAVs within
+            d_nei and the path share): an observation layout this actor file does not match.
+        """
+        found = _state_layout(state_dict)
+        wanted = (self.neighbours > 0, self.observation_dim)
+        if found is not None and found != wanted:
+            raise ValueError(
+                f"{source} holds the weights of an actor of the {_layout_words(*found, None)}, but its config gives "
+                f"the {self.layout}: an observation layout this actor file does not match."
+            )
+        actor = self.make_actor()
+        try:
+            actor.load_state_dict(state_dict, strict=True)
+        except RuntimeError as err:
+            cells = list(self.num_cells)
+            what = (f"make_neighbour_set_actor({self.observation_dim}, {self.neighbours}, num_cells={cells})"
+                    if self.neighbours else
+                    f"make_actor({self.observation_dim}, num_cells={cells}, action_center={self.action_center})")
+            raise ValueError(f"{source}'s actor does not fit {what} ({self.layout}): {err}") from err
+        return actor.eval()
+
+
+def _layout_words(neighbour_set: bool, width: int, k: Optional[int]) -> str:
+    if not neighbour_set:
+        return f"flat observation layout ({width} features)"
+    nearest = "nearest UAVs" if k is None else f"{k} nearest UAVs"
+    return f"neighbour-set observation layout ({width} features, the {nearest} within d_nei and the path share)"
+
+
+def _state_layout(state_dict: Mapping[str, Any]) -> Optional[Tuple[bool, int]]:
+    """``(neighbour_set, observation width)`` of an actor's weights, or ``None`` when they are of neither actor.
+
+    A :class:`~torchrl_ctfde.modules.NeighbourSetNet` has a per-neighbour encoder ``phi``; its head
+    ``rho`` reads the observation, the mean and max codes and two scalars (count, path share).
+    The number of slots is not in the weights (it only scales the count).
+    """
+    def weights(prefix):
+        return [v for name, v in state_dict.items()
+                if name.startswith(prefix) and name.endswith(".weight") and isinstance(v, torch.Tensor) and v.dim() == 2]
+
+    phi, rho = weights("module.0.module.phi."), weights("module.0.module.rho.")
+    if phi and rho:
+        return True, int(rho[0].shape[1]) - 2 * int(phi[-1].shape[0]) - 2
+    flat = weights("module.0.module.0.")
+    return (False, int(flat[0].shape[1])) if flat else None
 
 
 def make_policy_env(spec: PolicySpec, *, scenario_overrides: Optional[Mapping[str, Any]] = None, **env_kwargs):
     """The env a policy of ``spec`` flies: its mode, scenario, hazard slots and mean field.
 
-    It is :func:`~torchrl_ctfde.envs.make_uav_env` of the spec's mode and :class:`MeanFieldSpec`.
+    It is :func:`~torchrl_ctfde.envs.make_uav_env` of the spec's mode, :class:`MeanFieldSpec` and
+    ``neighbours`` (the :class:`~torchrl_ctfde.transforms.NeighbourSetTransform` after the mean
+    field, on the env's own scenario).
 
     Args:
         spec: the policy's :class:`PolicySpec`.
@@ -272,7 +396,8 @@ def make_policy_env(spec: PolicySpec, *, scenario_overrides: Optional[Mapping[st
             observation layout, IFDS margin) replace its own.
 
     Returns:
-        a :class:`~torchrl.envs.TransformedEnv` (with the mean-field transform when the spec has one).
+        a :class:`~torchrl.envs.TransformedEnv` (with the mean-field and neighbour-set transforms
+        when the spec has them).
 
     Raises:
         ValueError: ``mode`` or ``n_observed_hazards`` given that disagree with the spec.
@@ -289,7 +414,7 @@ def make_policy_env(spec: PolicySpec, *, scenario_overrides: Optional[Mapping[st
     if scenario_overrides:
         scenario = dataclasses.replace(scenario, **scenario_overrides)
     env = make_uav_env(spec.mode, spec.mean_field, scenario=scenario, n_observed_hazards=spec.n_observed_hazards,
-                       **env_kwargs)
+                       neighbours=spec.neighbours, **env_kwargs)
     width = env.observation_spec["agents", "observation"].shape[-1]
     if width != spec.observation_dim:
         raise ValueError(f"make_policy_env: the env's observation is {width} wide, the policy reads {spec.observation_dim}.")

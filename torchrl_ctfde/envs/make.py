@@ -1,4 +1,5 @@
-"""The one env factory: :class:`UAVPathfindingEnv` with the CTFDE extended observation (:class:`MeanFieldSpec`)."""
+"""The one env factory: :class:`UAVPathfindingEnv` with the CTFDE extended observation (:class:`MeanFieldSpec`)
+and the neighbour-set layout (:class:`~torchrl_ctfde.transforms.NeighbourSetTransform`)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from torchrl.envs.transforms import CatTensors, Compose
 
 from torchrl_ctfde.envs.uav_env import UAVPathfindingEnv
 from torchrl_ctfde.transforms.mean_field import MeanFieldTransform
-from torchrl_ctfde.validation import WEIGHTINGS, check_choice, require
+from torchrl_ctfde.validation import WEIGHTINGS, check_choice, check_int, require
 
 __all__ = ["MEAN_FIELD_COUNT_SCALE", "MeanFieldSpec", "make_uav_env"]
 
@@ -75,14 +76,19 @@ def make_uav_env(
     radius: float | str | None = "d_nei",
     *,
     mean_field_kwargs: dict[str, Any] | None = None,
+    neighbours: int = 0,
     **env_kwargs: Any,
 ) -> TransformedEnv:
-    """Builds a :class:`~torchrl_ctfde.envs.UAVPathfindingEnv`, with the CTFDE mean field if asked.
+    """Builds a :class:`~torchrl_ctfde.envs.UAVPathfindingEnv`, with the CTFDE mean field and the neighbour set if asked.
 
     With a mean field the :class:`~torchrl.envs.TransformedEnv` carries the extended observation
     of :meth:`MeanFieldSpec.transform` (neighbour count over :data:`MEAN_FIELD_COUNT_SCALE`) in
-    place of ``("agents", "observation")``, the CTFDE actor input of eq. (7.1); with
-    ``mean_field=False`` (or ``None``) it has no transform (same return type either way).
+    place of ``("agents", "observation")``, the CTFDE actor input of eq. (7.1). With
+    ``neighbours=k`` a :class:`~torchrl_ctfde.transforms.NeighbourSetTransform` of ``k`` slots on
+    the env's scenario comes after it, writing ``("agents", "neighbour_set")`` and
+    ``("agents", "path_share")`` next to the observation (the input of
+    :func:`~torchrl_ctfde.modules.make_neighbour_set_actor`). With neither the env has no
+    transform (same return type either way).
 
     Args:
         mode (str, optional): ``"ctfde"`` (default) or ``"ctpde"``, passed to the env.
@@ -101,6 +107,8 @@ def make_uav_env(
         mean_field_kwargs (dict, optional): further
             :class:`~torchrl_ctfde.transforms.MeanFieldTransform` arguments
             (``eps``, ``normalize_count``, ``count_feature``, keys...), with ``mean_field=True``.
+        neighbours (int, optional): neighbour slots of the neighbour-set layout; ``0`` (default):
+            no neighbour set.
         **env_kwargs: passed to :class:`~torchrl_ctfde.envs.UAVPathfindingEnv`
             (``num_envs``, ``n_uavs``, ``n_targets``, ``seed``, ``device``...).
 
@@ -122,6 +130,9 @@ def make_uav_env(
         >>> ctpde = make_uav_env(mode="ctpde", mean_field=False, num_envs=4, n_uavs=6, n_targets=4)
         >>> make_uav_env(mean_field=MeanFieldSpec(radius=1.5), num_envs=4).transform[0].radius
         1.5
+        >>> sets = make_uav_env(mean_field=False, neighbours=3, num_envs=4, n_uavs=6, n_targets=4)
+        >>> sets.observation_spec["agents", "neighbour_set"].shape, sets.transform[0].radius
+        (torch.Size([4, 6, 3, 7]), 2.0)
     """
     require(not isinstance(radius, str) or radius == "d_nei", "make_uav_env: radius",
             "a positive float, None or 'd_nei'", radius)
@@ -129,12 +140,19 @@ def make_uav_env(
         raise ValueError(f"make_uav_env: mean_field_kwargs were given but mean_field={mean_field!r}.")
     if isinstance(mean_field, MeanFieldSpec) and (weighting, radius) != ("inverse_distance", "d_nei"):
         raise ValueError("make_uav_env: weighting and radius go with mean_field=True; a MeanFieldSpec has its own.")
+    neighbours = check_int("make_uav_env: neighbours", neighbours, minimum=0)
     base = UAVPathfindingEnv(mode=mode, **env_kwargs)
-    if not mean_field:
-        return TransformedEnv(base)
-    extra = dict(mean_field_kwargs or {})
-    if mean_field is True:
-        settings = {k: extra.pop(k) for k in MeanFieldSpec.__dataclass_fields__ if k in extra}
-        radius = float(base.scenario.d_nei) if radius == "d_nei" else radius
-        mean_field = MeanFieldSpec(**{"radius": radius, "weighting": weighting, **settings})
-    return TransformedEnv(base, mean_field.transform(**extra))
+    env = TransformedEnv(base)
+    if mean_field:
+        extra = dict(mean_field_kwargs or {})
+        if mean_field is True:
+            settings = {k: extra.pop(k) for k in MeanFieldSpec.__dataclass_fields__ if k in extra}
+            radius = float(base.scenario.d_nei) if radius == "d_nei" else radius
+            mean_field = MeanFieldSpec(**{"radius": radius, "weighting": weighting, **settings})
+        env.append_transform(mean_field.transform(**extra))
+    if neighbours:
+        # imported here: transforms.neighbour_set imports envs.scenario, whose package imports this module
+        from torchrl_ctfde.transforms.neighbour_set import NeighbourSetTransform
+
+        env.append_transform(NeighbourSetTransform(k=neighbours, scenario=base.scenario))
+    return env

@@ -177,8 +177,10 @@ def load_actor_checkpoint(path: str | Path, name: str | None = None) -> PolicyMe
         name: table name (default ``config["name"]`` or the file stem).
 
     Raises:
-        FileNotFoundError: no such file. ValueError: the file lacks an actor or its config, or the
-        config is inconsistent (the field named, and how to convert).
+        FileNotFoundError: no such file. ValueError: the file lacks an actor or its config, the
+        config is inconsistent (the field named, and how to convert), or the weights are of
+        another observation layout than the config's or do not fit its actor
+        (:meth:`~torchrl_ctfde.policy_spec.PolicySpec.load_actor`).
 
     Examples:
         >>> import os, tempfile, torch
@@ -194,12 +196,7 @@ def load_actor_checkpoint(path: str | Path, name: str | None = None) -> PolicyMe
     state, spec = read_actor_file(path)
     if name is None:
         name = spec.name if spec.name != "policy" else path.stem
-    actor = spec.make_actor()
-    try:
-        actor.load_state_dict(state)
-    except RuntimeError as err:
-        raise ValueError(f"load_actor_checkpoint: {path}'s actor does not fit its config {spec.to_config()}: {err}") from err
-    actor.eval()
+    actor = spec.load_actor(state, source=f"load_actor_checkpoint: {path}")  # weights of another layout refused
     return PolicyMethod(policy=actor, name=name, mode=spec.mode, spec=spec)
 
 
