@@ -19,20 +19,22 @@ class _Decide(torch.nn.Module):
         self.runtime = runtime
         self.actor = runtime.actor if isinstance(runtime.actor, torch.nn.Module) else None
 
-    def forward(self, position, velocity, start, goal, hazard_position, hazard_mask, parked):
+    def forward(self, position, velocity, start, goal, hazard_position, hazard_mask, parked, path_length=None):
         rt = self.runtime
-        return rt._decide(rt.scenario, position, velocity, start, goal, hazard_position, hazard_mask, parked)
+        return rt._decide(rt.scenario, position, velocity, start, goal, hazard_position, hazard_mask, parked,
+                          path_length=path_length)
 
 
 def compile_decision(policy: str | os.PathLike, path: str | os.PathLike, *, local: bool | None = None,
                      max_uavs: int = 4096, max_hazards: int = 1024) -> str:
     """Compiles a policy file's whole decision ahead of time (AOTInductor) for this machine.
 
-    The decision of :meth:`SwarmRuntime.act` (observation, mean field, actor, IFDS step) for a
-    swarm ``[n, 3]`` with ``2 <= n <= max_uavs`` among up to ``max_hazards`` hazards of the trained
-    radius is exported with dynamic sizes and compiled to native code, about a minute once; the
-    package loads with torch alone (``SwarmRuntime.load(policy, decision=path)``). It is built for
-    the CPU it was compiled on: compile it on the ground station.
+    The decision of :meth:`SwarmRuntime.act` (observation, mean field or neighbour set, actor,
+    IFDS step) for a swarm ``[n, 3]`` with ``2 <= n <= max_uavs`` among up to ``max_hazards``
+    hazards of the trained radius is exported with dynamic sizes (the neighbour-set layout's path
+    lengths are one more input) and compiled to native code, about a minute once; the package
+    loads with torch alone (``SwarmRuntime.load(policy, decision=path)``). It is built for the CPU
+    it was compiled on: compile it on the ground station.
 
     Args:
         policy: a file of :func:`~torchrl_ctfde.deploy.export_policy`.
@@ -57,6 +59,8 @@ def compile_decision(policy: str | os.PathLike, path: str | os.PathLike, *, loca
     # distinct tensors: an input passed twice would be traced as one (start "is" position)
     example = (*example_swarm(6, 0.1), hz, hm, torch.zeros(6, dtype=torch.bool))
     shapes = ({0: n}, {0: n}, {0: n}, {0: n}, {0: k}, {0: k}, {0: n})
+    if rt.neighbour_set is not None:
+        example, shapes = (*example, torch.linspace(0.0, 5.0, 6)), (*shapes, {0: n})
     from torch import _inductor
 
     with torch.no_grad():

@@ -13,6 +13,7 @@ Checkpoint (what training saves, what :func:`export_policy` reads): a dict, or a
                                                    # included (absent: policy_spec.LEGACY_SCENARIO)
             "n_observed_hazards": 5,               # optional: inferred from observation_dim
             "mode": "ctfde",                       # optional: "ctfde" (default) or "ctpde"
+            "neighbours": 0,                       # optional: k >= 1 for the neighbour-set layout
         },
     }
 
@@ -23,7 +24,10 @@ the plain observation ``z^i`` (CTPDE, or CTFDE without mean field).
 
 The exported file is a ``torch.export`` program (``.pt2``) of the actor, ``[n, observation_dim]``
 observations to ``[n, 3]`` actions with ``n`` dynamic, plus the config as the extra file
-``ctfde_policy.json``. Loading it needs torch only (:func:`load_exported_policy`).
+``ctfde_policy.json``. For the neighbour-set layout (``neighbours = k``) the program takes
+``(observation [n, observation_dim], neighbour_set [n, k, 7], path_share [n, 1])``, what
+:meth:`SwarmRuntime.observe_neighbours <torchrl_ctfde.deploy.SwarmRuntime.observe_neighbours>`
+builds. Loading it needs torch only (:func:`load_exported_policy`).
 """
 from __future__ import annotations
 
@@ -52,8 +56,12 @@ __all__ = [
 FORMAT_VERSION = 1
 _META_FILE = "ctfde_policy.json"
 _MAX_UAVS = 1 << 16
+_SET_FEATURES = 7  # a neighbour slot of 3-D UAVs: relative position, relative velocity, presence
+
+
 class ExportedPolicy(NamedTuple):
-    """A loaded policy file: the actor (``[n, observation_dim] -> [n, 3]``) and its config."""
+    """A loaded policy file: the actor (``[n, observation_dim] -> [n, 3]``, with the neighbour set
+    and path share for that layout) and its config."""
 
     actor: nn.Module
     config: dict
@@ -101,26 +109,29 @@ def make_checkpoint(actor: nn.Module, **config) -> dict:
 
 
 class _ActorOnTensors(nn.Module):
-    """The checkpoint's TensorDict actor as a tensor-in, tensor-out module (what gets exported)."""
+    """The checkpoint's TensorDict actor as a tensors-in, tensor-out module (what gets exported):
+    one tensor per in-key of its network, in order."""
 
-    def __init__(self, actor: nn.Module, observation_key, action_key):
+    def __init__(self, actor: nn.Module, in_keys, action_key):
         super().__init__()
         self.actor = actor
-        self.observation_key, self.action_key = observation_key, action_key
+        self.in_keys, self.action_key = list(in_keys), action_key
 
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         from tensordict import TensorDict
 
-        td = TensorDict(batch_size=observation.shape[:-1])
-        td.set(self.observation_key, observation)
+        td = TensorDict(batch_size=inputs[0].shape[:1])
+        for key, x in zip(self.in_keys, inputs):
+            td.set(key, x)
         return self.actor(td).get(self.action_key)
 
 
 def build_actor(checkpoint) -> tuple[nn.Module, dict]:
     """The checkpoint's actor (a ``TensorDictSequential``) with its weights loaded, and its config.
 
-    The actor is :meth:`PolicySpec.make_actor <torchrl_ctfde.policy_spec.PolicySpec.make_actor>` of
-    the checkpoint's config, so a residual actor (``action_center``) gets its residual head.
+    The actor is :meth:`PolicySpec.load_actor <torchrl_ctfde.policy_spec.PolicySpec.load_actor>` of
+    the checkpoint's config, so a residual actor (``action_center``) gets its residual head, a
+    neighbour-set policy its set actor, and weights of another observation layout are refused.
     """
     if isinstance(checkpoint, (str, os.PathLike)):
         checkpoint = torch.load(checkpoint, map_location="cpu", weights_only=True)
@@ -129,16 +140,8 @@ def build_actor(checkpoint) -> tuple[nn.Module, dict]:
     for key in ("actor", "config"):
         if key not in checkpoint:
             raise ValueError(f"checkpoint is missing {key!r} (has {sorted(checkpoint)}).")
-    config = policy_config(checkpoint["config"])
-    actor = PolicySpec.from_config(config).make_actor()
-    try:
-        actor.load_state_dict(checkpoint["actor"], strict=True)
-    except RuntimeError as err:
-        raise ValueError(
-            f"checkpoint['actor'] does not fit make_actor({config['observation_dim']}, "
-            f"num_cells={config['num_cells']}, action_center={config.get('action_center')}): {err}"
-        ) from err
-    return actor.eval(), config
+    spec = PolicySpec.from_config(checkpoint["config"])
+    return spec.load_actor(checkpoint["actor"], source="checkpoint['actor']"), spec.to_config()
 
 
 def export_policy(checkpoint, path: str | os.PathLike) -> Path:
@@ -167,11 +170,15 @@ def export_policy(checkpoint, path: str | os.PathLike) -> Path:
     """
     actor, config = build_actor(checkpoint)
     # a shield reads positions: the runtime applies it (SwarmRuntime.shield), the file holds the rest
-    wrapped = _ActorOnTensors(unshielded(actor), actor[0].in_keys[0], actor.out_keys[-1]).eval()
-    example = torch.zeros(2, config["observation_dim"])
+    wrapped = _ActorOnTensors(unshielded(actor), actor[0].in_keys, actor.out_keys[-1]).eval()
+    example = (torch.zeros(2, config["observation_dim"]),)
+    if config["neighbours"]:
+        example += (torch.zeros(2, config["neighbours"], _SET_FEATURES), torch.zeros(2, 1))
     n = torch.export.Dim("n_uavs", min=1, max=_MAX_UAVS)
     with torch.no_grad():
-        program = torch.export.export(wrapped, (example,), dynamic_shapes=({0: n},), strict=False)
+        # one dynamic-shape spec per tensor of forward's *inputs
+        program = torch.export.export(wrapped, example, dynamic_shapes=(tuple({0: n} for _ in example),),
+                                      strict=False)
     meta = {"format_version": FORMAT_VERSION, "torch": torch.__version__, **config}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -187,7 +194,8 @@ def load_exported_policy(path: str | os.PathLike) -> ExportedPolicy:
 
     Returns:
         :class:`ExportedPolicy` ``(actor, config)``; ``actor`` maps ``[n, observation_dim]`` to
-        ``[n, 3]`` for any ``n >= 1``.
+        ``[n, 3]`` for any ``n >= 1`` (for the neighbour-set layout ``[n, observation_dim]``,
+        ``[n, k, 7]`` and ``[n, 1]``: see the module docstring).
 
     Raises:
         ValueError: the file is not a policy export (no metadata) or of an unknown format version.

@@ -3,7 +3,10 @@
 One decision is the env's planning step without the env: the observation ``z^i`` of eq. (7)
 (:func:`~torchrl_ctfde.envs.observation.build_observation`), in CTFDE extended by the
 distance-weighted mean field of the neighbours' observations
-(:class:`~torchrl_ctfde.transforms.MeanFieldTransform`), the actor's ``(psi, theta, phi)``, and
+(:class:`~torchrl_ctfde.transforms.MeanFieldTransform`), for the neighbour-set layout the
+nearest neighbours and the path-length share
+(:class:`~torchrl_ctfde.transforms.NeighbourSetTransform`; the path length is accumulated by the
+runtime from successive positions, as the env does), the actor's ``(psi, theta, phi)``, and
 the IFDS step around the neighbouring UAVs and hazards
 (:func:`~torchrl_ctfde.envs.planning.swarm_ifds_command`), ``command = p + ubar dt``. No
 collector, buffer, loss or config system is involved.
@@ -18,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from typing import Callable, Mapping, NamedTuple
+from typing import Callable, Mapping, NamedTuple, Optional
 
 import torch
 from tensordict import TensorDict
@@ -38,12 +41,16 @@ _OBS, _POS, _MF = ("agents", "observation"), ("agents", "position"), ("agents", 
 
 class Decision(NamedTuple):
     """One decision: ``command`` (next position), ``velocity`` (``ubar``, the command's
-    feed-forward velocity), ``action`` ``(psi, theta, phi)`` and the actor's ``observation``."""
+    feed-forward velocity), ``action`` ``(psi, theta, phi)`` and the actor's ``observation``;
+    for the neighbour-set layout also its ``neighbour_set`` ``[..., k, 7]`` and ``path_share``
+    ``[..., 1]`` (``None`` otherwise)."""
 
     command: torch.Tensor
     velocity: torch.Tensor
     action: torch.Tensor
     observation: torch.Tensor
+    neighbour_set: Optional[torch.Tensor] = None
+    path_share: Optional[torch.Tensor] = None
 
 
 def _as_tensor(name: str, x, shape_tail: tuple, dtype=torch.float32) -> torch.Tensor:
@@ -72,6 +79,16 @@ def _check_finite(**tensors: torch.Tensor) -> None:
             raise ValueError(f"{name} must be finite, got {int((~torch.isfinite(x)).sum())} non-finite entries.")
 
 
+def _path_lengths(path_length, shape: tuple, validate: bool = True) -> torch.Tensor:
+    """``path_length`` as a float32 tensor of ``shape`` (``[*B, n]``), checked finite and ``>= 0``."""
+    x = torch.as_tensor(path_length, dtype=torch.float32)
+    if tuple(x.shape) != tuple(shape):
+        raise ValueError(f"path_length must have shape {tuple(shape)} (one per UAV), got {tuple(x.shape)}.")
+    if validate and not bool((torch.isfinite(x) & (x >= 0)).all()):
+        raise ValueError(f"path_length must be finite and >= 0, got {x.flatten()[:8].tolist()}.")
+    return x
+
+
 def pad_hazards(position: torch.Tensor, mask: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Pads the hazard slots to at least ``k`` with empty (masked) ones."""
     missing = k - position.shape[-2]
@@ -94,8 +111,17 @@ class SwarmRuntime:
     For the same state and actor the commands are the ``UAVPathfindingEnv``'s next positions
     (kinematic dynamics): same observation builder, same mean field, same IFDS step.
 
+    For the neighbour-set layout (``config["neighbours"] = k``) the runtime also builds each UAV's
+    ``k`` nearest neighbours within ``d_nei`` and its path-length share with the functions of
+    :class:`~torchrl_ctfde.transforms.NeighbourSetTransform`. The path length is the runtime's
+    state: every :meth:`act` adds each UAV's move since the previous call (as the env adds each
+    step's segment), from ``0`` at the first call after construction or :meth:`reset`; an ``act``
+    given ``path_length`` uses it instead and leaves the state alone.
+
     Args:
-        actor: a callable ``[N, observation_dim] -> [N, 3]`` (the exported actor).
+        actor: a callable ``[N, observation_dim] -> [N, 3]`` (the exported actor); for the
+            neighbour-set layout ``(observation [N, observation_dim], neighbour_set [N, k, 7],
+            path_share [N, 1]) -> [N, 3]``.
         config: the policy config (:func:`~torchrl_ctfde.deploy.policy_config`).
         local: UAVs see only the UAVs within ``d_nei`` (CTFDE, default when ``config["mode"]``
             is ``"ctfde"``) or every other UAV (the CTPDE centralised planner).
@@ -124,6 +150,18 @@ class SwarmRuntime:
         (torch.Size([3, 3]), torch.Size([3, 3]), torch.Size([3, 57]))
         >>> (d.command - p).norm(dim=-1)  # free flight, V0 dt
         tensor([0.1000, 0.1000, 0.1000])
+
+        A policy of the neighbour-set layout; the runtime counts the path flown between calls:
+
+        >>> from torchrl_ctfde.policy_spec import PolicySpec
+        >>> spec = PolicySpec(observation_dim=32, num_cells=(16,), neighbours=2)
+        >>> rt = SwarmRuntime.from_checkpoint({"actor": spec.make_actor().state_dict(), "config": spec.to_config()})
+        >>> goal = p + torch.tensor([8.0, 0.0, 0.0])
+        >>> d = rt.act(p, torch.zeros_like(p), p, goal)
+        >>> d.neighbour_set.shape, d.neighbour_set[0, :, -1]  # UAV 0: UAVs 1 and 2 (1 m and 2 m away: only 1)
+        (torch.Size([3, 2, 7]), tensor([1., 0.]))
+        >>> rt.act(d.command, d.velocity, p, goal).path_share[:, 0] * rt.scenario.le_total  # V0 dt flown
+        tensor([0.1000, 0.1000, 0.1000])
     """
 
     def __init__(
@@ -144,6 +182,8 @@ class SwarmRuntime:
         self._fallback = None if not self.spec.shield_radius else torch.tensor(self.spec.action_center)
         self.local = self.spec.mode == "ctfde" if local is None else bool(local)
         self.mean_field = self.spec.mean_field_transform(in_keys=[_OBS], out_keys=[_MF], position_key=_POS)
+        self.neighbour_set = self.spec.neighbour_set_transform()
+        self._path = None  # neighbour-set layout: (last positions [*B, n, 3], path lengths [*B, n], fresh [*B])
         self._scenarios = {self.scenario.rho_o: self.scenario}
         self.compiled = bool(compile)
         self._decide_fn = torch.compile(self._decide, dynamic=True) if self.compiled else self._decide
@@ -163,12 +203,41 @@ class SwarmRuntime:
         """A runtime on a training checkpoint (dict or file), running the TensorDict actor eagerly."""
         actor, config = build_actor(checkpoint)
         actor = unshielded(actor)  # the runtime applies the shield itself (SwarmRuntime.shield)
-        obs_key, act_key = actor[0].in_keys[0], actor.out_keys[-1]
+        in_keys, act_key = actor[0].in_keys, actor.out_keys[-1]
 
-        def run(observation: torch.Tensor) -> torch.Tensor:
-            return actor(TensorDict({obs_key: observation}, batch_size=observation.shape[:-1])).get(act_key)
+        def run(*inputs: torch.Tensor) -> torch.Tensor:
+            return actor(TensorDict(dict(zip(in_keys, inputs)), batch_size=inputs[0].shape[:1])).get(act_key)
 
         return cls(run, config, **kwargs)
+
+    def reset(self, mask=None) -> None:
+        """Starts the flown path anew (a new episode): the next :meth:`act` counts it from ``0``.
+
+        Args:
+            mask: ``[*B]`` bool, the swarms of a batch that start anew (default: all of them).
+        """
+        if mask is None or self._path is None:
+            self._path = None
+            return
+        last, length, fresh = self._path
+        mask = torch.as_tensor(mask, dtype=torch.bool).expand(fresh.shape)
+        self._path = last, torch.where(mask.unsqueeze(-1), torch.zeros_like(length), length), fresh | mask
+
+    def _flown(self, position: torch.Tensor) -> tuple:
+        """The path lengths ``[*B, n]`` at ``position`` and the state that records them."""
+        lead = position.shape[:-1]
+        if self._path is None:
+            length = position.new_zeros(lead)
+        else:
+            last, length, fresh = self._path
+            if last.shape != position.shape:
+                raise ValueError(
+                    f"position has shape {tuple(position.shape)}, the previous call's {tuple(last.shape)}: the path "
+                    "length is accumulated per UAV; call reset() for a new swarm, or pass path_length."
+                )
+            segment = (position - last).norm(dim=-1)  # as the env adds each step's segment
+            length = length + torch.where(fresh.unsqueeze(-1), torch.zeros_like(segment), segment)
+        return length, (position.clone(), length, torch.zeros(lead[:-1], dtype=torch.bool))
 
     def scenario_for(self, hazard_radius: float | None) -> ScenarioConfig:
         """The scenario with hazard radius ``hazard_radius`` (cached; ``None``: the trained one)."""
@@ -226,16 +295,43 @@ class SwarmRuntime:
         td = TensorDict({_OBS: z, _POS: position}, batch_size=position.shape[:-1])
         return self.mean_field(td).get(_OBS)
 
-    def policy(self, observation: torch.Tensor) -> torch.Tensor:
-        """Actions ``[*B, n, 3]`` for observations ``[*B, n, observation_dim]``."""
+    def observe_neighbours(self, position, velocity, path_length) -> tuple[torch.Tensor, torch.Tensor]:
+        """The neighbour-set layout's inputs: ``neighbour_set`` ``[*B, n, k, 7]`` and ``path_share`` ``[*B, n, 1]``.
+
+        The functions of the policy's :class:`~torchrl_ctfde.transforms.NeighbourSetTransform`
+        on positions and velocities ``[*B, n, 3]`` and path lengths ``[*B, n]``.
+        """
+        ns = self.neighbour_set
+        return ns.neighbour_set(position, velocity), ns.path_share(path_length.unsqueeze(-1))
+
+    def policy(self, observation: torch.Tensor, neighbour_set: torch.Tensor | None = None,
+               path_share: torch.Tensor | None = None) -> torch.Tensor:
+        """Actions ``[*B, n, 3]`` for observations ``[*B, n, observation_dim]``.
+
+        The neighbour-set layout also takes ``neighbour_set`` ``[*B, n, k, 7]`` and ``path_share``
+        ``[*B, n, 1]`` (:meth:`observe_neighbours`); a policy without it takes neither.
+        """
         if observation.shape[-1] != self.observation_dim:
             raise ValueError(
                 f"observation has {observation.shape[-1]} features, the actor takes {self.observation_dim}."
             )
-        lead = observation.shape[:-1]
+        lead, k = observation.shape[:-1], self.spec.neighbours
+        if not k and (neighbour_set is not None or path_share is not None):
+            raise ValueError("this policy reads the flat observation layout: no neighbour_set or path_share.")
+        if k and (neighbour_set is None or path_share is None):
+            raise ValueError(f"this policy reads the neighbour-set layout (neighbours={k}): give neighbour_set "
+                             "and path_share (SwarmRuntime.observe_neighbours).")
+        if k and (neighbour_set.shape != (*lead, k, 7) or path_share.shape != (*lead, 1)):
+            raise ValueError(
+                f"neighbour_set must be {(*lead, k, 7)} and path_share {(*lead, 1)} for observations "
+                f"{tuple(observation.shape)}, got {tuple(neighbour_set.shape)} and {tuple(path_share.shape)}."
+            )
         if observation.numel() == 0:
             return observation.new_zeros(*lead, 3)
-        return self.actor(observation.reshape(-1, self.observation_dim)).reshape(*lead, 3)
+        inputs = (observation.reshape(-1, self.observation_dim),)
+        if k:
+            inputs += (neighbour_set.reshape(-1, k, 7), path_share.reshape(-1, 1))
+        return self.actor(*inputs).reshape(*lead, 3)
 
     def shield(self, action: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
         """The policy's proximity shield: ``action`` with the UAVs near another flying its fallback.
@@ -250,7 +346,7 @@ class SwarmRuntime:
 
     @torch.no_grad()
     def act(self, position, velocity, start, goal, hazard_position=None, hazard_mask=None, *,
-            hazard_radius: float | None = None, parked=None, validate: bool = True) -> Decision:
+            hazard_radius: float | None = None, parked=None, path_length=None, validate: bool = True) -> Decision:
         """Decides for every UAV.
 
         Args:
@@ -261,6 +357,9 @@ class SwarmRuntime:
                 ``[*B, K]``, one radius per hazard.
             parked: ``[*B, n]`` bool, UAVs that hold their position (arrived). Default: the UAVs
                 within ``d_com`` of their goal now; pass the latched flags to match an env.
+            path_length: ``[*B, n]``, the path each UAV has flown (the neighbour-set layout's path
+                share; unused otherwise). Default: the runtime's own count (class docstring),
+                which this call advances; given, it is used and the count is left alone.
             validate: check shapes and finiteness (one host sync).
 
         Returns:
@@ -287,23 +386,38 @@ class SwarmRuntime:
             parked = (position - goal).norm(dim=-1) < cfg.d_com
         else:
             parked = torch.as_tensor(parked, dtype=torch.bool).expand(lead)
+        flown = None
+        if self.neighbour_set is not None:
+            if path_length is None:
+                path_length, flown = self._flown(position)
+            else:
+                path_length = _path_lengths(path_length, lead, validate)
+        else:
+            path_length = None
         if position.shape[-2] == 0:
-            return Decision(position.clone(), position.clone(), position.clone(),
-                            position.new_zeros(*lead, self.observation_dim))
-        if (self._aot is not None and cfg is self.scenario and radii is None
+            decision = Decision(position.clone(), position.clone(), position.clone(),
+                                position.new_zeros(*lead, self.observation_dim))
+        elif (self._aot is not None and cfg is self.scenario and radii is None
                 and position.dim() == 2 and position.shape[0] >= 2):
-            return self._aot(position, velocity, start, goal, hazard_position, hazard_mask, parked)
-        return Decision(*self._decide_fn(cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked,
-                                         radii))
+            decision = self._aot(position, velocity, start, goal, hazard_position, hazard_mask, parked, path_length)
+        else:
+            decision = Decision(*self._decide_fn(cfg, position, velocity, start, goal, hazard_position, hazard_mask,
+                                                 parked, radii, path_length))
+        if flown is not None:  # counted once the decision is made
+            self._path = flown
+        return decision
 
-    def _decide(self, cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked, hazard_radius=None):
-        observation = self.observe(position, start, goal, velocity, hazard_position, hazard_mask)
-        action = self.shield(self.policy(observation), position)
+    def _decide(self, cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked, hazard_radius=None,
+                path_length=None):
+        inputs = (self.observe(position, start, goal, velocity, hazard_position, hazard_mask),)
+        if self.neighbour_set is not None:
+            inputs += self.observe_neighbours(position, velocity, path_length)
+        action = self.shield(self.policy(*inputs), position)
         command, ubar, _ = swarm_ifds_command(
             cfg, position, velocity, goal, action, hazard_position, hazard_mask, local=self.local, parked=parked,
             hazard_radius=hazard_radius,
         )
-        return command, ubar, action, observation
+        return command, ubar, action, *inputs
 
     def warmup(self, n_uavs: int = 4, n_hazards: int = 3) -> float:
         """Runs one decision on a dummy swarm (compiling it when ``compile=True``); returns seconds."""
@@ -312,7 +426,7 @@ class SwarmRuntime:
         t0 = time.perf_counter()
         hazards = torch.stack([torch.linspace(-2.0, 2.0, n_hazards), torch.zeros(n_hazards),
                                torch.full((n_hazards,), 2.0)], -1)
-        self.act(*example_swarm(n_uavs, 0.0), hazards)
+        self.act(*example_swarm(n_uavs, 0.0), hazards, path_length=torch.zeros(n_uavs))  # the count stays
         return time.perf_counter() - t0
 
 
@@ -325,6 +439,11 @@ class UAVRuntime:
     runtime (and the env) gives, the messages must come from every UAV within ``d_nei`` and,
     with a mean field, within its radius (every UAV when that radius is ``None``); messages from
     farther UAVs are filtered out like the env does.
+
+    For the neighbour-set layout the UAV's ``k`` nearest neighbours are taken from the messages
+    (their positions and velocities) and its path length is this runtime's state, accumulated
+    from the successive positions given to :meth:`act` (from ``0`` after construction or
+    :meth:`reset`), unless ``act`` is given ``path_length``.
 
     Args:
         runtime: a :class:`SwarmRuntime` (its actor, config and scenario are shared).
@@ -347,6 +466,11 @@ class UAVRuntime:
 
     def __init__(self, runtime: SwarmRuntime):
         self.runtime = runtime
+        self._path = None  # neighbour-set layout: (last position [3], path length [])
+
+    def reset(self) -> None:
+        """Starts the flown path anew (a new flight): the next :meth:`act` counts it from ``0``."""
+        self._path = None
 
     def observe(self, position, start, goal, velocity, hazard_position=None, hazard_mask=None) -> torch.Tensor:
         """This UAV's observation ``z^i`` (``[12 + 4 k]``): its message to its neighbours."""
@@ -360,7 +484,7 @@ class UAVRuntime:
     def act(self, position, velocity, start, goal, neighbour_position=None, neighbour_velocity=None,
             neighbour_observation=None, hazard_position=None, hazard_mask=None, *,
             hazard_radius: float | None = None, parked: bool | None = None,
-            swarm_size: int | None = None) -> Decision:
+            swarm_size: int | None = None, path_length: float | None = None) -> Decision:
         """Decides for this UAV.
 
         Args:
@@ -373,6 +497,9 @@ class UAVRuntime:
             parked: hold position (arrived); default: within ``d_com`` of the goal now.
             swarm_size: number of UAVs in the swarm, for the mean field's normalised neighbour
                 count (default: ``m + 1``, every UAV heard from).
+            path_length: the path this UAV has flown (the neighbour-set layout's path share;
+                unused otherwise). Default: this runtime's own count, which the call advances;
+                given, it is used and the count is left alone.
 
         Returns:
             :class:`Decision` of ``[3]`` tensors (``observation``: ``[observation_dim]``).
@@ -421,8 +548,19 @@ class UAVRuntime:
                 obs = torch.cat([obs[:-1], obs[-1:] * (m / max(size - 1, 1))])
         else:
             obs = z
+        group_pos, inputs, flown = torch.cat([position[None], nb_pos]), (obs[None],), None
+        if rt.neighbour_set is not None:
+            if path_length is None:
+                last = self._path
+                length = position.new_zeros(()) if last is None else last[1] + (position - last[0]).norm()
+                flown = position.clone(), length
+            else:
+                length = _path_lengths(path_length, ())
+            # row 0's set among the UAVs heard from (the function keeps those within d_nei)
+            nset, share = rt.observe_neighbours(group_pos, torch.cat([velocity[None], nb_vel]), length.expand(m + 1))
+            inputs += (nset[:1], share[:1])
         # the shield of the UAV's row among its neighbours (row 0)
-        action = rt.shield(rt.policy(obs[None]).expand(m + 1, 3), torch.cat([position[None], nb_pos]))[:1]
+        action = rt.shield(rt.policy(*inputs).expand(m + 1, 3), group_pos)[:1]
         if parked is None:
             parked = bool((position - goal).norm() < cfg.d_com)
         # row 0 is this UAV; the neighbours' rows are only there as its obstacles
@@ -431,14 +569,17 @@ class UAVRuntime:
             torch.cat([goal[None], nb_pos]), action.expand(m + 1, 3), hz, hz_mask, local=rt.local,
             parked=(torch.arange(m + 1) == 0) & bool(parked), hazard_radius=radii,
         )
-        return Decision(command[0], ubar[0], action[0], obs)
+        if flown is not None:
+            self._path = flown
+        return Decision(command[0], ubar[0], action[0], obs, *(x[0] for x in inputs[1:]))
 
 
 def load_decision(path: str | os.PathLike, runtime: SwarmRuntime) -> Callable[..., Decision]:
     """The package of :func:`~torchrl_ctfde.deploy.compile_decision` at ``path`` as ``runtime``'s decision of one swarm.
 
-    The callable takes ``(position, velocity, start, goal, hazard_position, hazard_mask, parked)``
-    of 2 or more UAVs among hazards of the trained radius and returns a :class:`Decision`;
+    The callable takes ``(position, velocity, start, goal, hazard_position, hazard_mask, parked,
+    path_length)`` (``path_length`` ``[n]``: the neighbour-set layout's, ignored otherwise) of 2
+    or more UAVs among hazards of the trained radius and returns a :class:`Decision`;
     ``SwarmRuntime(..., decision=path)`` loads it. A package compiled for another policy,
     scenario or mode (commands differing from ``runtime``'s on a test swarm) raises ``ValueError``.
 
@@ -450,14 +591,17 @@ def load_decision(path: str | os.PathLike, runtime: SwarmRuntime) -> Callable[..
 
     package = _inductor.aoti_load_package(os.fspath(path))
 
-    def decide(position, velocity, start, goal, hazard_position, hazard_mask, parked) -> Decision:
+    sets = runtime.neighbour_set is not None
+
+    def decide(position, velocity, start, goal, hazard_position, hazard_mask, parked, path_length=None) -> Decision:
         hazard_position, hazard_mask = pad_hazards(hazard_position, hazard_mask, runtime.n_slots + 1)
-        return Decision(*package(position, velocity, start, goal, hazard_position, hazard_mask, parked))
+        extra = (path_length,) if sets else ()
+        return Decision(*package(position, velocity, start, goal, hazard_position, hazard_mask, parked, *extra))
 
     swarm, hz = example_swarm(5, 0.2), torch.tensor([[0.0, 0.6, 2.2], [1.0, -0.5, 1.8]])
-    parked = torch.zeros(5, dtype=torch.bool)
-    ref = runtime.act(*swarm, hz, parked=parked).command
-    got = decide(*swarm, hz, torch.ones(2, dtype=torch.bool), parked).command
+    parked, flown = torch.zeros(5, dtype=torch.bool), torch.linspace(0.0, 40.0, 5)
+    ref = runtime.act(*swarm, hz, parked=parked, path_length=flown).command
+    got = decide(*swarm, hz, torch.ones(2, dtype=torch.bool), parked, flown).command
     if not torch.allclose(got, ref, atol=1e-4):
         raise ValueError(
             f"decision file {os.fspath(path)!r} does not match this policy (compiled for another policy, "

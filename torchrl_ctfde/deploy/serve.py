@@ -26,6 +26,11 @@ Frame (input)::
 * Velocities: a UAV's ``velocity`` when given (e.g. the mocap rigid-body or the Crazyflie's
   state estimate), otherwise the finite difference of its last two fixes over their ``t``
   (``dt`` of the trained scenario per frame when frames carry no ``t``).
+* A policy of the neighbour-set layout (``neighbours = k``) also reads each UAV's ``k`` nearest
+  UAVs within ``d_nei`` (from the fixes and velocities above; every UAV of the frame counts,
+  held and unknown ones included) and its path-length share. The station counts each UAV's path
+  from its fixes: the length of the polyline of its successive valid fixes, from ``0`` at its
+  first fix and again whenever a frame gives it a new target (a new leg, as the arrival latch).
 
 Reply (output)::
 
@@ -313,6 +318,7 @@ class GroundStation:
         self.starts: dict[str, list[float]] = {}
         self.last_fix: dict[str, tuple[list[float], float]] = {}  # id -> (position, time)
         self.arrived: dict[str, bool] = {}
+        self.path_length: dict[str, float] = {}  # id -> path flown (the neighbour-set layout reads it)
         self.hazards: list[tuple[list[float], float]] = []
         self._clock = 0.0
         self.frames = 0  # lines answered (not part of the state a refused frame leaves alone)
@@ -320,17 +326,19 @@ class GroundStation:
 
     # ------------------------------------------------------------------ state
     def snapshot(self) -> dict:
-        """The station's state: roster targets, starts, last fixes, arrival latches, hazards, clock.
+        """The station's state: roster targets, starts, last fixes, arrival latches, path lengths, hazards, clock.
 
         A refused frame leaves it unchanged. The objects are the live ones (frames replace them
         rather than mutate them); deep-copy the result to keep it.
         """
         return {"targets": self.targets, "starts": self.starts, "last_fix": self.last_fix,
-                "arrived": self.arrived, "hazards": self.hazards, "clock": self._clock}
+                "arrived": self.arrived, "path_length": self.path_length, "hazards": self.hazards,
+                "clock": self._clock}
 
     def _restore(self, state: dict) -> None:
         self.targets, self.starts, self.last_fix = state["targets"], state["starts"], state["last_fix"]
         self.arrived, self.hazards, self._clock = state["arrived"], state["hazards"], state["clock"]
+        self.path_length = state["path_length"]
 
     # ------------------------------------------------------------------ parsing
     def _parse_hazards(self, value) -> list[tuple[list[float], float]]:
@@ -520,6 +528,15 @@ class GroundStation:
                 foreign.append(i)
                 errors.append(f"uavs.{i} is an unknown id (no target); not commanded, treated as an obstacle")
 
+        lengths = self.path_length
+        if self.runtime.neighbour_set is not None:
+            lengths = dict(lengths)
+            for i, (pos, _) in fixes.items():
+                lengths[i] = (lengths.get(i, 0.0) + math.dist(pos, last_fix[i][0])) if i in last_fix else 0.0
+            for i, goal in new_targets.items():
+                if self.targets.get(i) != goal:
+                    lengths[i] = 0.0
+
         d_com = self.runtime.scenario.d_com
         for i in planned:  # latched, as in the env: a UAV parks on the frame it is first seen inside
             if not arrived.get(i, False) and math.dist(fixes[i][0], targets[i]) < d_com:
@@ -536,11 +553,14 @@ class GroundStation:
         start_rows = [starts[i] for i in planned + held] + pos_rows[len(planned) + len(held):]
         goal_rows = [targets[i] for i in planned + held] + pos_rows[len(planned) + len(held):]
         parked_rows = [arrived.get(i, False) for i in planned] + [True] * (len(held) + len(foreign))
+        extra = {}  # the neighbour-set layout's path lengths (a keyword: the hook's signature is kept otherwise)
+        if self.runtime.neighbour_set is not None:
+            extra["path_length"] = [lengths.get(i, 0.0) for i in planned + held + foreign]
 
         commands = {}
         if planned:
             try:
-                decision = self._decide(pos_rows, vel_rows, start_rows, goal_rows, parked_rows, hazards)
+                decision = self._decide(pos_rows, vel_rows, start_rows, goal_rows, parked_rows, hazards, **extra)
                 rows = self._guard(decision, len(planned))
             except Exception as err:  # noqa: BLE001 -- refused: nothing of this frame is kept
                 why = f"planning failed: {type(err).__name__}: {_message(err)}; holding every UAV"
@@ -570,6 +590,7 @@ class GroundStation:
         if fixes:
             self.last_fix = {**last_fix, **{i: (p, now) for i, (p, _) in fixes.items()}}
         self.targets, self.starts, self.arrived, self.hazards, self._clock = targets, starts, arrived, hazards, now
+        self.path_length = lengths
         return {"frame": frame_id, "t": t, "ok": not errors, "commands": commands, "errors": errors}
 
     def _guard(self, decision, n: int) -> list:
@@ -577,7 +598,7 @@ class GroundStation:
         double (float32 printed in full is mostly noise digits), vectorised."""
         return torch.round(torch.cat([decision.command[:n], decision.velocity[:n]], -1).double(), decimals=6).tolist()
 
-    def _decide(self, pos, vel, start, goal, parked, hazards):
+    def _decide(self, pos, vel, start, goal, parked, hazards, path_length=None):
         rt = self.runtime
         if hazards:  # numpy builds tensors from lists several times faster than torch.tensor
             hz = torch.from_numpy(np.array([h[0] for h in hazards], dtype=np.float32))
@@ -590,8 +611,10 @@ class GroundStation:
         else:
             hz, radius = torch.zeros(0, 3), None
         p, v, s, g = torch.from_numpy(np.array([pos, vel, start, goal], dtype=np.float32)).unbind(0)
+        if path_length is not None:  # the station's count, never the runtime's (its rows change per frame)
+            path_length = torch.from_numpy(np.array(path_length, dtype=np.float32))
         return rt.act(p, v, s, g, hz, hazard_radius=radius, parked=torch.from_numpy(np.array(parked, dtype=bool)),
-                      validate=False)
+                      path_length=path_length, validate=False)
 
     def serve(self, lines: Iterable[str | bytes], out: TextIO, log: TextIO | None = None) -> int:
         """Answers every non-blank line of ``lines`` on ``out`` (flushed per frame); returns the count.
