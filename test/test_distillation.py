@@ -84,6 +84,7 @@ def test_a_teacher_of_another_scenario_or_mode_is_refused():
 
 @pytest.mark.parametrize("override, key", [
     ("distill.sizes=[6,1]", "distill.sizes"), ("distill.sizes=[]", "distill.sizes"),
+    ("algo.neighbours=-1", "algo.neighbours"), ("model.actor_head=residual", "algo.neighbours"),
     ("distill.rounds=0", "distill.rounds"), ("distill.tie_tolerance=-1", "distill.tie_tolerance"),
     ("distill.epochs=0", "distill.epochs"),
 ])
@@ -100,6 +101,7 @@ def test_dagger_rounds_aggregate_labelled_states_of_every_size_and_resume(tmp_pa
     assert first["iterations"] == 2 and state["components"]["round"] == 2
     assert rows["agents", "teacher_weight"].eq(1).all()  # ties are not stored
     assert rows["agents", "observation"].shape[1:] == (1, 65)  # one row per UAV-state, the CTFDE observation
+    assert rows["agents", "neighbour_set"].shape[1:] == (1, 4, 7)  # and its 4 nearest neighbours
     # the harness validated after every round and saved the best round's actor
     assert len([r for r in open(tmp_path / "scalars" / "eval" / "return.csv") if r.strip()]) == 2
     again = train(load_train_config(*SMOKE, "distill.rounds=3", "distill.sizes=[4,6]"), tmp_path, seed=0)

@@ -76,20 +76,23 @@ class RolloutConfig:
 
 @dataclass
 class AlgoConfig:
-    """One training algorithm (``conf/algo/*.yaml``): a MADDPG variant or the IFDS residual search.
+    """One training algorithm (``conf/algo/*.yaml``): what it trains, on which observation.
 
     ``trainer`` names the loop the run harness drives: ``"maddpg"`` (the paper's CTPDE, CTFDE,
     CTFDE-MPC and Dec-DDPG, :mod:`torchrl_ctfde.training.maddpg`), ``"residual_search"`` (the
     cross-entropy search of a residual actor around the tuned constant, no critic and no world
     model, :mod:`torchrl_ctfde.training.residual_search`) or ``"lookahead_distillation"`` (DAgger
-    with the lookahead as teacher, :mod:`torchrl_ctfde.training.lookahead_distillation`). The flags that make a variant
+    with the lookahead as teacher, :mod:`torchrl_ctfde.training.lookahead_distillation`). The
+    flags that make a variant
     (``name``, ``env_mode``, ``mean_field``, and for MADDPG ``critic``) have no default here: each
     ``conf/algo/<name>.yaml`` sets them, and :func:`~torchrl_ctfde.training.variant_defaults`
     reads them from there. ``name`` is a free label (``ctfde_uniform`` logs, plots and saves as
     ``ctfde_uniform``).
 
-    ``env_mode`` sets the env's planning mode (the one key for it in training), ``mean_field`` the CTFDE extended observation
-    (``weighting``, ``mean_field_radius``: default the scenario's ``d_nei``), ``critic`` MADDPG's
+    ``env_mode`` sets the env's planning mode (the one key for it in training), ``mean_field`` the
+    CTFDE extended observation (``weighting``, ``mean_field_radius``: default the scenario's
+    ``d_nei``), ``neighbours`` the neighbour-set layout (the ``k`` nearest UAVs within ``d_nei``,
+    read by a permutation-invariant actor; ``0``: not observed), ``critic`` MADDPG's
     centralised critic or Dec-DDPG's local one, ``model_based`` the world model with the
     multi-step estimator (``horizon: null`` = the adaptive horizon of eq. 23 with ``n_base``,
     ``n_max``, ``eps1``, ``eps2``). ``gamma = 0.99`` and ``tau = 0.01`` (``zeta = 0.99``) are the
@@ -104,6 +107,8 @@ class AlgoConfig:
     model_based: bool = False
     weighting: str = "inverse_distance"
     mean_field_radius: Optional[float] = None
+    # the neighbour-set layout: the k nearest UAVs within d_nei read by a set encoder (0: not observed)
+    neighbours: int = 0
     horizon: Optional[int] = None
     # TD(0) targets until the world model has seen this many frames of training (0: none, the
     # paper: with F on the scale of eq. (21) an untrained model's error gives N = 1, i.e. TD(0),
@@ -135,6 +140,7 @@ class AlgoConfig:
                     self.critic)
         require(self.mean_field_radius is None or self.mean_field_radius > 0, "algo.mean_field_radius",
                 "> 0 or null", self.mean_field_radius)
+        check_int("algo.neighbours", self.neighbours, 0)
         require(self.horizon is None or self.horizon >= 1, "algo.horizon", ">= 1 or null (adaptive)", self.horizon)
         check_int("algo.n_max", self.n_max)
         check_number("algo.n_base", self.n_base, 1)
@@ -427,6 +433,8 @@ class TrainConfig:
                 "null unless the actor is residual (model.actor_head)", self.model.actor_center)
         require(not (head == "residual" and self.model.actor_init == "tuned"), "model.actor_init",
                 "'mid' with a residual actor (it starts at its center)", self.model.actor_init)
+        require(not (head == "residual" and self.algo.neighbours), "algo.neighbours",
+                "0 with a residual actor (the neighbour-set actor has a tanh head over the box)", self.algo.neighbours)
         search = self.algo.trainer == "residual_search"
         require(not search or head == "residual", "model.actor_head",
                 "'residual' or null for algo.trainer=residual_search (it searches a residual around a constant)",

@@ -180,7 +180,7 @@ def policy_spec(env_cfg: EnvConfig, algo: AlgoConfig, model: Optional[ModelConfi
         observation_dim=observation_dim(k, mean_field), num_cells=tuple(actor_cells(algo, model)), mode=algo.env_mode,
         mean_field=mean_field, scenario=env_cfg.scenario, n_observed_hazards=k, name=algo.name,
         action_center=None if head == "box" else tuple(float(c) for c in center),
-        residual_scale=model.actor_residual_scale, shield_radius=model.shield_radius,
+        residual_scale=model.actor_residual_scale, shield_radius=model.shield_radius, neighbours=algo.neighbours,
     )
 
 
