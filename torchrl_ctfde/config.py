@@ -378,7 +378,7 @@ class DistillConfig:
     """
 
     rounds: int = 6
-    instances: int = 64
+    instances: int = 256
     sizes: List[int] = field(default_factory=lambda: [6])
     horizon: int = 10
     tie_tolerance: float = 1e-4
