@@ -326,11 +326,11 @@ def test_benchmark_scripts_import_only_public_names_that_exist():
     assert not bad, bad
 
 
-def test_readme_main_job_composes_to_the_ifds_residual_search():
-    """The README's main job (``benchmarks/main_job.py`` reads its command there) is a valid config of the search."""
+def test_readme_main_job_composes_to_the_planner_guided_learner():
+    """The README's main job (``benchmarks/main_job.py`` reads its command there) is a valid config of the learner."""
     from torchrl_ctfde.training import load_train_config
 
     first = (ROOT / "README.md").read_text().split("```bash\n", 1)[1].split("```", 1)[0]
     line = next(x for x in first.splitlines() if "python examples/ctfde_mpc.py" in x)
     cfg = load_train_config(*line.split("python examples/ctfde_mpc.py", 1)[1].split("#", 1)[0].split())
-    assert cfg.algo.name == "ifds_residual_search" and cfg.env.scenario.ifds_margin == 0.15
+    assert cfg.algo.trainer == "lookahead_distillation" and cfg.algo.neighbours >= 1
