@@ -7,7 +7,9 @@ same seeded instances; the scores must agree to ``rtol=1e-4, atol=1e-3`` and the
 must be the same, except where the reference's two best candidates tie: a UAV-state ties when
 its best and second-best reference scores are within ``TIE = 2 * (1e-3 + 1e-4 |best|)`` (twice
 the score tolerance: scores that close can swap order under float rounding alone), and then the
-new choice must still score within ``TIE`` of the reference's best.
+new choice must still score within ``TIE`` of the reference's best. (A candidate whose imagined
+distance lands within float rounding of a threshold can differ by that term's jump, see
+``planners/lookahead_kernels.py``; the seeded instances here have none.)
 """
 import pytest
 import torch
