@@ -7,8 +7,8 @@ over ``[*B, n, A, ...]`` candidate tensors gives, up to float rounding
 another order), so an imagined distance that lands within rounding of a threshold (a threat-zone
 edge, ``d_nei``, ``d_com``) can fall on the other side of it, and that candidate's score then
 differs by the term's jump (``r_a = 0.3`` at a threat-zone edge): one candidate of the 83,000 of
-``benchmarks/lookahead_speed.py``'s two U24 decisions, none of its U6 and U12 ones or the tests'. It does less work because most (UAV, obstacle)
-pairs are out of reach:
+``benchmarks/lookahead_speed.py``'s two U24 decisions, none of its U6 and U12 ones or the tests'.
+It does less work because most (UAV, obstacle) pairs are out of reach:
 
 * per imagined step, the obstacles (the ``n`` UAVs at their predicted positions, then the ``K``
   hazard slots) near the box around each UAV's ``A`` imagined points are found first, and
