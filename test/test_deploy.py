@@ -481,6 +481,56 @@ def test_closed_loop_counts_collisions():
     assert sum(res.collisions) > 0
 
 
+class _Recording(GroundStation):
+    """A ground station that keeps its last decision (the actions are not in the reply)."""
+
+    def _decide(self, *args, **kwargs):
+        self.decision = super()._decide(*args, **kwargs)
+        return self.decision
+
+
+@pytest.mark.parametrize("n_uavs, seed", [(6, 3), (12, 5)])
+def test_station_flies_the_lookahead_as_the_env(n_uavs, seed):
+    # the station, fed the episode's frames, picks the actions LookaheadIFDSPolicy picks in the env
+    # (path lengths and arrival latches counted by the station itself) and commands its next positions
+    from torchrl_ctfde.planners import LookaheadIFDSPolicy
+
+    env = make_policy_env(PolicySpec(observation_dim=OBS_PLAIN), num_envs=1, n_uavs=n_uavs, n_targets=4,
+                          change_interval=5, seed=seed)
+    cfg = env.base_env.scenario
+    policy = LookaheadIFDSPolicy(cfg, "ctfde", horizon=6)
+    station = _Recording(SwarmRuntime.lookahead(cfg, horizon=6))
+    ids = [f"uav{i}" for i in range(n_uavs)]
+    td = env.reset()
+    flown, redraws = [], 0
+    for k in range(25):
+        agents = td["agents"]
+        hz, mask = td["hazards", "position"][0], td["hazards", "mask"][0, :, 0]
+        frame = {"frame": k, "uavs": {i: {"position": p, "velocity": v} for i, p, v in
+                                      zip(ids, agents["position"][0].tolist(), agents["velocity"][0].tolist())},
+                 "hazards": [{"position": h, "radius": cfg.rho_o} for h in hz[mask].tolist()]}
+        if k == 0:
+            frame["targets"] = dict(zip(ids, agents["goal"][0].tolist()))
+        reply = station.handle_line(json.dumps(frame))
+        assert reply["ok"], reply["errors"]
+        td = policy(td)
+        out = env.step(td)
+        nxt = out["next", "agents", "position"][0]
+        torch.testing.assert_close(station.decision.action, td["agents", "action"][0], rtol=0, atol=1e-5)
+        commands = torch.tensor([reply["commands"][i]["position"] for i in ids])
+        torch.testing.assert_close(commands, nxt, rtol=0, atol=1e-5)
+        flown.append(td["agents", "action"][0])
+        redraws += bool((out["next", "hazards", "position"] != td["hazards", "position"]).any())
+        td = out["next"]
+    assert len({tuple(a) for a in torch.cat(flown).tolist()}) > 3 and redraws > 0  # a comparison of choices
+
+
+def test_closed_loop_point_mass_flies_the_lookahead():
+    rt = SwarmRuntime.lookahead()
+    res = run_closed_loop(lambda: GroundStation(rt), seeds=[0, 1], n_uavs=6, n_targets=4, max_steps=200)
+    assert res.summary()["frame_errors"] == 0 and res.collisions == [0, 0] and all(res.reached), res.steps
+
+
 @pytest.mark.slow  # compiles for ~2 min: python -m pytest -m slow
 def test_compiled_runtimes_match_eager(policy_file, tmp_path):
     eager = SwarmRuntime.load(policy_file[1])

@@ -17,7 +17,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from torchrl_ctfde.deploy import Decision, SwarmRuntime, export_policy, make_checkpoint
+from torchrl_ctfde.deploy import Decision, SwarmRuntime, UAVRuntime, export_policy, make_checkpoint
 from torchrl_ctfde.deploy.serve import GroundStation
 from torchrl_ctfde.modules.actor_critic import make_actor
 
@@ -411,6 +411,67 @@ def test_serve_process_keeps_answering_malformed_lines(policy_file):
     assert all(by_frame[100 + k]["commands"]["cf0"]["mode"] == "plan" for k in range(1, 8))  # it kept planning
     assert by_frame[107]["ok"], by_frame[107]["errors"]
     assert by_frame[None]["errors"][0].startswith(("frame is NaN", "frame is Infinity", "malformed", "line is not"))
+
+
+# ---------------------------------------------------------------------- the lookahead planner
+@pytest.mark.parametrize("argv, named", [
+    (["--planner", "astar"], "argument --planner: invalid choice: 'astar'"),
+    (["--planner", "lookahead", "--horizon", "0"], "argument --horizon: must be an integer >= 1"),
+    (["--planner", "lookahead", "--horizon", "2.5"], "argument --horizon: must be an integer >= 1"),
+    (["--planner", "lookahead", "--actions", "0.1,1,3.5"],
+     "argument --actions: action 0 [0.1, 1.0, 3.5] is outside the action box [0.1, 3]^3"),
+    (["--planner", "lookahead", "--actions", "1,1,1;0.05,1,1"], "argument --actions: action 1 [0.05, 1.0, 1.0]"),
+    (["--planner", "lookahead", "--actions", "1,1,nan"], "argument --actions: action 0 [1.0, 1.0, nan] is outside"),
+    (["--planner", "lookahead", "--actions", "1,1;2,2,2"], "argument --actions: must be 'psi,theta,phi;"),
+    (["--planner", "lookahead", "--actions", "a,b,c"], "argument --actions: must be 'psi,theta,phi;"),
+    (["--planner", "lookahead", "--actions", ""], "argument --actions: must be 'psi,theta,phi;"),
+    (["--planner", "lookahead", "--gamma", "0"], "argument --gamma: must be a number in (0, 1]"),
+    (["--planner", "lookahead", "--policy", "policy.pt2"], "argument --policy: not allowed with argument --planner"),
+    (["--policy", "policy.pt2", "--horizon", "3"], "argument --horizon: only with --planner lookahead"),
+    (["--planner", "lookahead", "--decision", "decision.pt2"], "argument --decision: compiles a policy file's"),
+    ([], "one of the arguments --policy --planner is required"),
+])
+def test_bad_lookahead_option_is_refused_before_the_station_starts(monkeypatch, capsys, argv, named):
+    from torchrl_ctfde.deploy import serve
+
+    def never(*args, **kwargs):
+        raise AssertionError("the station started")
+
+    monkeypatch.setattr(serve, "GroundStation", never)
+    monkeypatch.setattr(serve.SwarmRuntime, "load", never)
+    with pytest.raises(SystemExit) as exit_:
+        serve.main(argv)
+    assert exit_.value.code == 2
+    assert named in capsys.readouterr().err
+
+
+def test_lookahead_runtime_refuses_what_it_cannot_fly():
+    with pytest.raises(ValueError, match="horizon"):
+        SwarmRuntime.lookahead(horizon=0)
+    with pytest.raises(ValueError, match=r"actions must lie in \[0.1, 3.0\]\^3"):
+        SwarmRuntime.lookahead(actions=[[0.1, 0.1, 4.0]])
+    with pytest.raises(ValueError, match="a planner runs eagerly"):
+        SwarmRuntime(SwarmRuntime.lookahead().planner, SwarmRuntime.lookahead().config, compile=True)
+    with pytest.raises(ValueError, match="UAVRuntime runs an actor"):
+        UAVRuntime(SwarmRuntime.lookahead())
+
+
+def test_lookahead_cli_answers_as_the_station(monkeypatch, capsys):
+    from torchrl_ctfde.deploy import serve
+
+    actions = [[0.1, 0.1, 0.1], [3.0, 3.0, 3.0], [1.55, 1.55, 1.55]]
+    lines = [json.dumps({"frame": 0, "t": 0.0, "uavs": START, "targets": GOAL, "hazards": HAZARDS}), "{not json"]
+    lines += [json.dumps({"frame": k, "t": 0.1 * k, "uavs": {i: [p[0] + 0.1 * k, p[1], p[2]] for i, p in START.items()}})
+              for k in range(1, 6)]
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(("\n".join(lines) + "\n").encode())))
+    argv = ["--planner", "lookahead", "--horizon", "3", "--gamma", "0.9", "--actions",
+            ";".join(",".join(map(str, a)) for a in actions)]
+    assert serve.main(argv) == 0
+    replies = [_strict(text) for text in capsys.readouterr().out.splitlines()]
+    station = GroundStation(SwarmRuntime.lookahead(horizon=3, gamma=0.9, actions=actions))
+    assert replies == [_strict(json.dumps(station.handle_line(line))) for line in lines]
+    assert [r["ok"] for r in replies] == [True, False] + [True] * 5
+    assert {r["commands"]["cf0"]["mode"] for r in replies if r["ok"]} == {"plan"}
 
 
 # ---------------------------------------------------------------------- property test

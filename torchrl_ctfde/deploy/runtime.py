@@ -8,7 +8,8 @@ nearest neighbours and the path-length share
 (:class:`~torchrl_ctfde.transforms.NeighbourSetTransform`; the path length is accumulated by the
 runtime from successive positions, as the env does), the actor's ``(psi, theta, phi)``, and
 the IFDS step around the neighbouring UAVs and hazards
-(:func:`~torchrl_ctfde.envs.planning.swarm_ifds_command`), ``command = p + ubar dt``. No
+(:func:`~torchrl_ctfde.envs.planning.swarm_ifds_command`), ``command = p + ubar dt``. A planner
+(:meth:`SwarmRuntime.lookahead`) takes the actor's place: it reads the swarm's state itself. No
 collector, buffer, loss or config system is involved.
 
 * :class:`SwarmRuntime` decides for a whole swarm (or a batch of swarms) at once, vectorised;
@@ -19,12 +20,14 @@ collector, buffer, loss or config system is involved.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 from typing import Callable, Mapping, NamedTuple, Optional
 
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
 
 from torchrl_ctfde.deploy.export import ExportedPolicy, build_actor, load_exported_policy
 from torchrl_ctfde.modules.actor_critic import unshielded
@@ -118,10 +121,17 @@ class SwarmRuntime:
     step's segment), from ``0`` at the first call after construction or :meth:`reset`; an ``act``
     given ``path_length`` uses it instead and leaves the state alone.
 
+    A planner flies the same way (:meth:`lookahead`): each decision hands it the env's keys it
+    reads (positions, velocities, starts, goals, the path lengths counted as above, the ``parked``
+    flags as ``("agents", "info", "reached")`` and the hazards with their radii), batched over
+    the swarm, and its actions go through the same IFDS step. Its :class:`Decision` has a
+    zero-width ``observation``.
+
     Args:
         actor: a callable ``[N, observation_dim] -> [N, 3]`` (the exported actor); for the
             neighbour-set layout ``(observation [N, observation_dim], neighbour_set [N, k, 7],
-            path_share [N, 1]) -> [N, 3]``.
+            path_share [N, 1]) -> [N, 3]``; or a planner, a ``TensorDictModuleBase`` with a
+            ``scenario`` that reads the env's keys above and writes ``("agents", "action")``.
         config: the policy config (:func:`~torchrl_ctfde.deploy.policy_config`).
         local: UAVs see only the UAVs within ``d_nei`` (CTFDE, default when ``config["mode"]``
             is ``"ctfde"``) or every other UAV (the CTPDE centralised planner).
@@ -162,6 +172,13 @@ class SwarmRuntime:
         (torch.Size([3, 2, 7]), tensor([1., 0.]))
         >>> rt.act(d.command, d.velocity, p, goal).path_share[:, 0] * rt.scenario.le_total  # V0 dt flown
         tensor([0.1000, 0.1000, 0.1000])
+
+        The lookahead planner, served like an actor:
+
+        >>> rt = SwarmRuntime.lookahead(horizon=4)
+        >>> d = rt.act(p, torch.zeros_like(p), p, goal, hazard_position=torch.tensor([[-3.0, 0.0, 2.0]]))
+        >>> d.command.shape, d.observation.shape
+        (torch.Size([3, 3]), torch.Size([3, 0]))
     """
 
     def __init__(
@@ -177,13 +194,18 @@ class SwarmRuntime:
         self.spec = PolicySpec.from_config(config)  # the observation as every other consumer builds it
         self.config = self.spec.to_config()
         self.scenario = self.spec.scenario
+        self.planner = actor if isinstance(actor, TensorDictModuleBase) else None
+        if self.planner is not None and (compile or decision is not None):
+            raise ValueError("a planner runs eagerly: compile and decision compile an actor's decision.")
+        self._planners = {self.scenario.rho_o: actor}  # a planner per hazard radius (scenario_for)
         self.n_slots = self.spec.n_observed_hazards
-        self.observation_dim = self.spec.observation_dim
+        self.observation_dim = 0 if self.planner is not None else self.spec.observation_dim
         self._fallback = None if not self.spec.shield_radius else torch.tensor(self.spec.action_center)
         self.local = self.spec.mode == "ctfde" if local is None else bool(local)
         self.mean_field = self.spec.mean_field_transform(in_keys=[_OBS], out_keys=[_MF], position_key=_POS)
         self.neighbour_set = self.spec.neighbour_set_transform()
-        self._path = None  # neighbour-set layout: (last positions [*B, n, 3], path lengths [*B, n], fresh [*B])
+        self.counts_path = self.neighbour_set is not None or self.planner is not None  # reads path lengths
+        self._path = None  # (last positions [*B, n, 3], path lengths [*B, n], fresh [*B])
         self._scenarios = {self.scenario.rho_o: self.scenario}
         self.compiled = bool(compile)
         self._decide_fn = torch.compile(self._decide, dynamic=True) if self.compiled else self._decide
@@ -197,6 +219,26 @@ class SwarmRuntime:
         """A runtime on a file written by :func:`~torchrl_ctfde.deploy.export_policy`."""
         policy: ExportedPolicy = load_exported_policy(path)
         return cls(policy.actor, policy.config, **kwargs)
+
+    @classmethod
+    def lookahead(cls, scenario: ScenarioConfig | None = None, *, mode: str = "ctfde", horizon: int = 10,
+                  actions=None, gamma: float = 1.0) -> "SwarmRuntime":
+        """A runtime flying :class:`~torchrl_ctfde.planners.LookaheadIFDSPolicy` (its arguments).
+
+        The IFDS step and the planner's rollouts follow ``mode``: ``"ctfde"`` (the UAVs within
+        ``d_nei``) or ``"ctpde"`` (every other UAV). Hazards of another radius than the
+        scenario's ``rho_o`` are planned, flow and reward, in the scenario of
+        :meth:`scenario_for`; a frame of mixed radii in the scenario's, each hazard's flow at its
+        own radius.
+
+        Raises:
+            ValueError, TypeError: an argument the planner refuses (named).
+        """
+        from torchrl_ctfde.planners.lookahead_ifds import LookaheadIFDSPolicy
+
+        planner = LookaheadIFDSPolicy(scenario, mode, actions, horizon, gamma)
+        config = PolicySpec(observation_dim=12, mode=mode, scenario=planner.scenario, name="lookahead").to_config()
+        return cls(planner, config)
 
     @classmethod
     def from_checkpoint(cls, checkpoint, **kwargs) -> "SwarmRuntime":
@@ -357,9 +399,9 @@ class SwarmRuntime:
                 ``[*B, K]``, one radius per hazard.
             parked: ``[*B, n]`` bool, UAVs that hold their position (arrived). Default: the UAVs
                 within ``d_com`` of their goal now; pass the latched flags to match an env.
-            path_length: ``[*B, n]``, the path each UAV has flown (the neighbour-set layout's path
-                share; unused otherwise). Default: the runtime's own count (class docstring),
-                which this call advances; given, it is used and the count is left alone.
+            path_length: ``[*B, n]``, the path each UAV has flown (read by the neighbour-set
+                layout and planners; unused otherwise). Default: the runtime's own count (class
+                docstring), which this call advances; given, it is used and the count is left alone.
             validate: check shapes and finiteness (one host sync).
 
         Returns:
@@ -387,7 +429,7 @@ class SwarmRuntime:
         else:
             parked = torch.as_tensor(parked, dtype=torch.bool).expand(lead)
         flown = None
-        if self.neighbour_set is not None:
+        if self.counts_path:
             if path_length is None:
                 path_length, flown = self._flown(position)
             else:
@@ -407,12 +449,34 @@ class SwarmRuntime:
             self._path = flown
         return decision
 
+    def plan(self, cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked, hazard_radius,
+             path_length) -> torch.Tensor:
+        """The planner's actions ``[*B, n, 3]`` in scenario ``cfg``, from the state of :meth:`act` (``[*B, n, 3]``,
+        ``[*B, K, 3]``, ``[*B, K]``, ``[*B, n]``; ``hazard_radius``: ``[*B, K]`` or ``None``, ``cfg.rho_o``)."""
+        planner = self._planners.get(cfg.rho_o)
+        if planner is None:  # the same planner in the scenario of another hazard radius
+            planner = self._planners[cfg.rho_o] = copy.copy(self.planner)
+            planner.scenario = cfg
+        radius = torch.full(hazard_mask.shape, cfg.rho_o) if hazard_radius is None else hazard_radius
+        agents = TensorDict({"position": position, "velocity": velocity, "start": start, "goal": goal,
+                             "info": {"path_length": path_length.unsqueeze(-1), "reached": parked.unsqueeze(-1)}},
+                            batch_size=position.shape[:-1])
+        hazards = TensorDict({"position": hazard_position, "mask": hazard_mask.unsqueeze(-1),
+                              "radius": radius.to(position.dtype).unsqueeze(-1)}, batch_size=hazard_mask.shape)
+        state = TensorDict({"agents": agents, "hazards": hazards}, batch_size=position.shape[:-2])
+        return planner(state).get(("agents", "action"))
+
     def _decide(self, cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked, hazard_radius=None,
                 path_length=None):
-        inputs = (self.observe(position, start, goal, velocity, hazard_position, hazard_mask),)
-        if self.neighbour_set is not None:
-            inputs += self.observe_neighbours(position, velocity, path_length)
-        action = self.shield(self.policy(*inputs), position)
+        if self.planner is not None:
+            inputs = (position.new_zeros(*position.shape[:-1], 0),)
+            action = self.plan(cfg, position, velocity, start, goal, hazard_position, hazard_mask, parked,
+                               hazard_radius, path_length)
+        else:
+            inputs = (self.observe(position, start, goal, velocity, hazard_position, hazard_mask),)
+            if self.neighbour_set is not None:
+                inputs += self.observe_neighbours(position, velocity, path_length)
+            action = self.shield(self.policy(*inputs), position)
         command, ubar, _ = swarm_ifds_command(
             cfg, position, velocity, goal, action, hazard_position, hazard_mask, local=self.local, parked=parked,
             hazard_radius=hazard_radius,
@@ -465,6 +529,8 @@ class UAVRuntime:
     """
 
     def __init__(self, runtime: SwarmRuntime):
+        if runtime.planner is not None:
+            raise ValueError("UAVRuntime runs an actor; a planner runtime decides for the swarm (SwarmRuntime.act).")
         self.runtime = runtime
         self._path = None  # neighbour-set layout: (last position [3], path length [])
 

@@ -4,6 +4,12 @@ Run::
 
     python -m torchrl_ctfde.deploy.serve --policy policy.pt2 < frames.jsonl > commands.jsonl
 
+or, flying the lookahead planner (:meth:`~torchrl_ctfde.deploy.SwarmRuntime.lookahead`, in the
+default scenario) instead of an actor file::
+
+    python -m torchrl_ctfde.deploy.serve --planner lookahead [--horizon 10] [--gamma 1.0] \
+        [--actions "psi,theta,phi;psi,theta,phi;..."] < frames.jsonl > commands.jsonl
+
 ``--decision FILE`` (from :func:`~torchrl_ctfde.deploy.compile_decision`, compiled once on the
 ground station) or ``--compile`` (``torch.compile`` at start-up) make each decision several
 times faster than the eager default.
@@ -31,6 +37,7 @@ Frame (input)::
   held and unknown ones included) and its path-length share. The station counts each UAV's path
   from its fixes: the length of the polyline of its successive valid fixes, from ``0`` at its
   first fix and again whenever a frame gives it a new target (a new leg, as the arrival latch).
+  The lookahead reads these path lengths too, and the arrival latches as its parked UAVs.
 
 Reply (output)::
 
@@ -125,6 +132,7 @@ import numpy as np
 import torch
 
 from torchrl_ctfde.deploy.runtime import SwarmRuntime
+from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 
 __all__ = ["GroundStation", "main"]
 
@@ -529,7 +537,7 @@ class GroundStation:
                 errors.append(f"uavs.{i} is an unknown id (no target); not commanded, treated as an obstacle")
 
         lengths = self.path_length
-        if self.runtime.neighbour_set is not None:
+        if self.runtime.counts_path:
             lengths = dict(lengths)
             for i, (pos, _) in fixes.items():
                 lengths[i] = (lengths.get(i, 0.0) + math.dist(pos, last_fix[i][0])) if i in last_fix else 0.0
@@ -553,8 +561,8 @@ class GroundStation:
         start_rows = [starts[i] for i in planned + held] + pos_rows[len(planned) + len(held):]
         goal_rows = [targets[i] for i in planned + held] + pos_rows[len(planned) + len(held):]
         parked_rows = [arrived.get(i, False) for i in planned] + [True] * (len(held) + len(foreign))
-        extra = {}  # the neighbour-set layout's path lengths (a keyword: the hook's signature is kept otherwise)
-        if self.runtime.neighbour_set is not None:
+        extra = {}  # the path lengths (a keyword: the hook's signature is kept otherwise)
+        if self.runtime.counts_path:
             extra["path_length"] = [lengths.get(i, 0.0) for i in planned + held + foreign]
 
         commands = {}
@@ -685,8 +693,43 @@ def _log(log: TextIO, line: str) -> None:
         pass
 
 
+def _horizon(text: str) -> int:
+    if not (text.strip().isdigit() and int(text) >= 1):
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1 (imagined steps), got {text!r}")
+    return int(text)
+
+
+def _gamma(text: str) -> float:
+    try:
+        gamma = float(text)
+    except ValueError:
+        gamma = math.nan
+    if not 0 < gamma <= 1:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 1], got {text!r}")
+    return gamma
+
+
+def _actions(text: str) -> list[list[float]]:
+    """``"psi,theta,phi;..."`` as ``[A, 3]`` numbers, each in the action box."""
+    try:
+        rows = [[float(c) for c in row.split(",")] for row in text.split(";")]
+    except ValueError:
+        rows = []
+    if not rows or any(len(row) != 3 for row in rows):
+        raise argparse.ArgumentTypeError(f"must be 'psi,theta,phi;psi,theta,phi;...' (3 numbers per action), "
+                                         f"got {text!r}")
+    for k, row in enumerate(rows):
+        if not all(ACTION_LOW <= c <= ACTION_HIGH for c in row):
+            raise argparse.ArgumentTypeError(f"action {k} {row} is outside the action box "
+                                             f"[{ACTION_LOW:g}, {ACTION_HIGH:g}]^3")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point (``python -m torchrl_ctfde.deploy.serve --help``).
+
+    Every option is checked before the station reads a frame; a bad one exits with status 2 and
+    a message naming it.
 
     Returns:
         0 at the end of the input; 1 when stdout could not be written (the reader has gone).
@@ -695,7 +738,14 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m torchrl_ctfde.deploy.serve",
         description="Read motion-capture frames (JSON lines) on stdin, write per-UAV position commands on stdout.",
     )
-    parser.add_argument("--policy", required=True, help="policy file written by torchrl_ctfde.deploy.export_policy")
+    flown = parser.add_mutually_exclusive_group(required=True)
+    flown.add_argument("--policy", help="policy file written by torchrl_ctfde.deploy.export_policy")
+    flown.add_argument("--planner", choices=["lookahead"],
+                       help="fly a planner instead of a policy file: the lookahead IFDS MPC")
+    parser.add_argument("--horizon", type=_horizon, default=None, help="lookahead: imagined steps (default 10)")
+    parser.add_argument("--actions", type=_actions, default=None,
+                        help="lookahead: candidate actions 'psi,theta,phi;...' (default: the 27 of {0.1, 1.55, 3.0}^3)")
+    parser.add_argument("--gamma", type=_gamma, default=None, help="lookahead: discount in (0, 1] (default 1)")
     parser.add_argument("--margin", type=float, default=0.5,
                         help="metres outside the world box before a fix, target, start or hazard is out of bounds")
     parser.add_argument("--frame-dt", type=float, default=None,
@@ -710,9 +760,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--decision", default=None,
                         help="the policy's decision compiled ahead of time (torchrl_ctfde.deploy.compile_decision)")
     args = parser.parse_args(argv)
+    planner_options = [f"--{k}" for k in ("horizon", "actions", "gamma") if getattr(args, k) is not None]
+    if args.planner is None and planner_options:
+        parser.error(f"argument {planner_options[0]}: only with --planner lookahead")
+    if args.planner is not None and (args.compile or args.decision):
+        parser.error(f"argument {'--compile' if args.compile else '--decision'}: compiles a policy file's decision, "
+                     "not allowed with --planner (the lookahead runs eagerly)")
     torch.set_num_threads(args.threads)
-    runtime = SwarmRuntime.load(args.policy, local=False if args.central else None, compile=args.compile,
-                                decision=args.decision)
+    if args.planner is not None:
+        options = {k: getattr(args, k) for k in ("horizon", "actions", "gamma") if getattr(args, k) is not None}
+        runtime = SwarmRuntime.lookahead(mode="ctpde" if args.central else "ctfde", **options)
+    else:
+        runtime = SwarmRuntime.load(args.policy, local=False if args.central else None, compile=args.compile,
+                                    decision=args.decision)
     if args.compile:
         seconds = runtime.warmup()
         print(f"serve: decision compiled in {seconds:.1f} s", file=sys.stderr, flush=True)
