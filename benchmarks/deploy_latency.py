@@ -15,11 +15,12 @@ AOTInductor; their commands are checked against the eager ones). Measured per ru
 * ``baseline``: the frame of the station at git revision ``--baseline-rev`` (default: the
   station before the float32, duplicate-key and arena checks), timed on the same line with its
   calls alternating with ``frame``'s so both see the same load; ``ratio`` = frame / baseline;
-* ``per_uav``: :meth:`UAVRuntime.act` for one UAV from its neighbours' messages (eager).
+* ``per_uav``: :meth:`UAVRuntime.act` for one UAV from its neighbours' messages (eager);
+* ``lookahead``: the frame of :meth:`SwarmRuntime.lookahead` (defaults), 6/12/24 UAVs, alternating with the actor's.
 
-Beside them, one step of an 8-UAV ``UAVPathfindingEnv`` with the same actor; the authors' CTFDE
-policy takes about 4 ms per 8-UAV step on this machine (quoted, not re-run). Target: ``frame`` at
-most 1 ms for 12 UAVs. Medians and 90th percentiles after a warm-up; on a loaded machine compare
+Beside them, one step of an 8-UAV ``UAVPathfindingEnv`` with the same actor; the authors' CTFDE policy takes about
+4 ms per 8-UAV step on this machine (quoted, not re-run). Target: ``frame`` at most 1 ms for 12 UAVs (the lookahead's:
+10 ms; ``--lookahead-only`` times it alone). Medians and 90th percentiles after a warm-up; on a loaded machine compare
 the ratios within a run. Writes ``benchmarks/results/deploy_latency.json``.
 """
 from __future__ import annotations
@@ -53,7 +54,7 @@ from torchrl_ctfde.modules.actor_critic import make_actor
 
 SIZES = (3, 12, 48)
 REFERENCE_MS = 2.0 / 500 * 1e3  # authors' CTFDE policy: ~2.0 s per 500-step 8-UAV instance
-TARGET_MS = 1.0
+TARGET_MS, LOOKAHEAD_TARGET_MS = 1.0, 10.0  # ms per 12-UAV frame: the actor's, the lookahead's
 N_SLOTS, N_HAZARDS = 5, 5
 MEAN_FIELD = {"radius": 2.0}
 REPO = Path(__file__).resolve().parent.parent
@@ -102,6 +103,27 @@ def swarm_state(n: int, seed: int = 0):
     goal[:, 0] = goal[:, 0].clamp(max=4.5)  # inside the arena: the station refuses targets outside it
     hz = lo + torch.rand(N_HAZARDS, 3, generator=g) * torch.tensor([2 * side, 2 * side, 2.0])
     return pos, vel, pos - 1.0, goal, hz
+
+
+def swarm_frames(pos, vel, start, goal, hz) -> tuple[dict, str]:
+    """The first frame (starts, targets, hazards) of a :func:`swarm_state` and a frame line of it at ``pos``."""
+    ids, hazards = [f"cf{i}" for i in range(len(pos))], [{"position": h, "radius": 0.5} for h in hz.tolist()]
+    first = {"uavs": dict(zip(ids, start.tolist())), "hazards": hazards, "targets": dict(zip(ids, goal.tolist()))}
+    return first, json.dumps({"frame": 1, "t": 0.2, "uavs": dict(zip(ids, pos.tolist())), "hazards": hazards})
+
+
+def lookahead_rows(actor: SwarmRuntime, repeats: int, warmup: int) -> list:
+    """The lookahead's station frame beside ``actor``'s, timed alternately, for 6, 12 and 24 UAVs."""
+    rows = []
+    for n in (6, 12, 24):
+        first, line = swarm_frames(*swarm_state(n))
+        stations = [GroundStation(rt) for rt in (SwarmRuntime.lookahead(), actor)]
+        assert all(s.handle_frame(first) and s.handle_line(line)["ok"] for s in stations)
+        la, ac = timed_pair(*[lambda s=s: serve._dumps(s.handle_line(line)) for s in stations], repeats, warmup)
+        rows.append({"n_uavs": n, "frame": la, "actor_frame": ac, "ratio": la["median_ms"] / ac["median_ms"]})
+        print(f"lookahead | {n:>4} | frame {la['median_ms']:7.3f} ms (p90 {la['p90_ms']:7.3f}) | eager actor's "
+              f"{ac['median_ms']:6.3f} ms | ratio {rows[-1]['ratio']:5.1f}")
+    return rows
 
 
 def load_baseline(rev: str):
@@ -167,6 +189,7 @@ def main(argv=None) -> int:
     parser.add_argument("--baseline-rev", default=BASELINE_REV,
                         help="git revision whose ground station is timed beside this one")
     parser.add_argument("--no-baseline", action="store_true", help="skip the baseline station")
+    parser.add_argument("--lookahead-only", action="store_true", help="time the lookahead's frames only")
     args = parser.parse_args(argv)
     baseline = None if args.no_baseline else load_baseline(args.baseline_rev)
     torch.set_num_threads(1)
@@ -178,7 +201,7 @@ def main(argv=None) -> int:
         path = export_policy(ckpt, Path(tmp) / "policy.pt2")
         runtimes = {"eager": SwarmRuntime.load(path)}
         compile_s = {}
-        if not args.no_compile:
+        if not (args.no_compile or args.lookahead_only):
             runtimes["compiled"] = SwarmRuntime.load(path, compile=True)
             compile_s["compiled"] = runtimes["compiled"].warmup()
             t0 = time.perf_counter()
@@ -186,6 +209,16 @@ def main(argv=None) -> int:
             compile_s["aot"] = time.perf_counter() - t0
             runtimes["aot"] = SwarmRuntime.load(path, decision=decision)
 
+    command = "python benchmarks/deploy_latency.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    la_rows = lookahead_rows(runtimes["eager"], args.repeats // 5, args.warmup // 5)
+    met = la_rows[1]["frame"]["median_ms"] <= LOOKAHEAD_TARGET_MS
+    lookahead = {"command": command, "load_average": list(os.getloadavg()), "rows": la_rows,
+                 "target": {"n_uavs": 12, "frame_ms": LOOKAHEAD_TARGET_MS, "met": met}}
+    print(f"target: lookahead frame <= {LOOKAHEAD_TARGET_MS:g} ms for 12 UAVs: {'met' if met else 'NOT met'}")
+    out = Path(args.out)
+    if args.lookahead_only:  # the rest of the results is kept from the last full run
+        out.write_text(json.dumps({**json.loads(out.read_text()), "lookahead": lookahead}, indent=2) + "\n")
+        return 0
     rows = []
     for variant, runtime in runtimes.items():
         uav = UAVRuntime(runtime)
@@ -196,10 +229,7 @@ def main(argv=None) -> int:
                 torch.testing.assert_close(runtime.act(pos, vel, start, goal, hz).command, ref, rtol=0, atol=1e-5)
             decision = timed(lambda: runtime.act(pos, vel, start, goal, hz), args.repeats, args.warmup)
 
-            ids = [f"cf{i}" for i in range(n)]
-            hazards = [{"position": h, "radius": 0.5} for h in hz.tolist()]
-            first = {"uavs": dict(zip(ids, start.tolist())), "hazards": hazards, "targets": dict(zip(ids, goal.tolist()))}
-            line = json.dumps({"frame": 1, "t": 0.2, "uavs": dict(zip(ids, pos.tolist())), "hazards": hazards})
+            first, line = swarm_frames(pos, vel, start, goal, hz)
             station = GroundStation(runtime)
             station.handle_frame(first)
             assert station.handle_line(line)["ok"], station.handle_line(line)["errors"]
@@ -265,7 +295,7 @@ def main(argv=None) -> int:
 
     result = {
         "benchmark": "deploy_latency",
-        "command": "python benchmarks/deploy_latency.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        "command": command,
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "cpu": platform.processor() or platform.machine(),
@@ -283,8 +313,8 @@ def main(argv=None) -> int:
         "compile_s": compile_s,
         "target": {"n_uavs": 12, "frame_ms": TARGET_MS, "met": meets, "by": best["runtime"]},
         "rows": rows,
+        "lookahead": lookahead,
     }
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {out}")
