@@ -2,32 +2,23 @@
 
     python benchmarks/lookahead_speed.py [--envs 64] [--states 5] [--every 10] [--repeats 5] [--sizes 12 24]
 
-Instances: env ``b`` of ``--envs`` flies seeded instance ``--seed + b`` (U6/V15: 6 UAVs, 4 target
-areas, hazards redrawn every 15 steps, CTFDE), flown by the lookahead itself (``--horizon`` 10,
-``gamma=1``, the 27 grid actions); decisions are timed at the states of steps ``0, --every, ...``
-(``--states`` of them), so neighbours, hazards in reach and parked UAVs come as flying brings them.
-One torch thread. Per state, in ``--repeats`` interleaved rounds (a burst of load from other
-processes then spreads over all of them), each of:
+Env ``b`` of ``--envs`` flies seeded U6/V15 instance ``--seed + b`` (CTFDE) with the lookahead
+itself (``--horizon`` 10, ``gamma=1``, the 27 grid actions); decisions are timed at steps
+``0, --every, ...`` (``--states`` of them), one torch thread, in ``--repeats`` interleaved rounds:
 
-* ``new``: ``policy.scores(td)``, the fused kernel
-  (:func:`~torchrl_ctfde.planners.lookahead_kernels.lookahead_scores`);
-* ``old``: :func:`_reference_scores`, the rollout the library used before (the env's
-  ``obstacle_flow`` and ``path_reward`` over ``[*B, n, A, ...]`` candidate tensors), kept here;
-* ``env``: the env stepping as many UAV-steps as one decision imagines (``envs x n x A x H``), in
-  the lookahead's own batch layout: a ``UAVPathfindingEnv`` of ``envs x A`` envs (env ``b A + a``
-  on instance ``--seed + b``, the same swarm size), reset before the block and stepped ``H`` times
-  through ``env.step`` (the box mid-point action, each step's ``"next"`` the next input, hazard
-  redraws included). ``ratio`` = decision time / env time (the target: at most 0.3);
-* ``env serial``: the same UAV-steps as ``H x A`` calls of ``env.step`` on the ``--envs``-env batch
-  (same instances, reset before the block): the env's per-call overhead then weighs ``A`` times
-  more, so this ratio is the smaller one.
+* ``new``: ``policy.scores(td)``, the fused kernel (``planners/lookahead_kernels.py``);
+* ``old``: :func:`_reference_scores`, the rollout it replaced (``obstacle_flow`` and
+  ``path_reward`` over ``[*B, n, A, ...]`` candidate tensors);
+* ``env``: the env stepping the UAV-steps one decision imagines (``envs x n x A x H``) in the
+  lookahead's batch layout: ``H`` steps of an ``envs x A``-env batch of the same instances (the
+  box mid-point action, reset untimed); ``ratio`` = decision time / env time (target: at most 0.3);
+* ``env serial``: the same UAV-steps as ``H x A`` steps of the ``--envs``-env batch.
 
-Medians over the rounds, summed over the states, are reported: labelled UAV-states per second
-(``envs x n`` / decision time: one decision labels every UAV of every env, the distillation
-learner's unit), the ratios to the env, the speed-up, and the decision time per UAV-state
-(decision time / ``(envs x n)``); ``--sizes`` repeats it with 12 and 24 UAVs (``--big-states``
-states). Every state also checks that new and old choose the same actions outside ties (old's
-two best within ``2 (1e-3 + 1e-4 |best|)``). Writes ``benchmarks/results/lookahead_speed.json``.
+Medians over the rounds, summed over the states: labelled UAV-states per second (``envs x n`` per
+decision), the ratios to the env, the speed-up, the time per UAV-state; ``--sizes`` repeats it
+with 12 and 24 UAVs (``--big-states`` states). Each state also checks that new and old choose the
+same actions outside ties (old's two best within ``2 (1e-3 + 1e-4 |best|)``). Writes
+``benchmarks/results/lookahead_speed.json``.
 """
 from __future__ import annotations
 
@@ -56,56 +47,39 @@ RTOL, ATOL = 1e-4, 1e-3
 @torch.no_grad()
 def _reference_scores(policy: LookaheadIFDSPolicy, td) -> torch.Tensor:
     """``[*B, n, A]`` scores as ``LookaheadIFDSPolicy.scores`` computed them before the fused kernel."""
-    cfg = policy.scenario
-    p = td.get(("agents", "position"))
-    v = td.get(("agents", "velocity"))
-    start, goal = td.get(("agents", "start")), td.get(("agents", "goal"))
-    path = td.get(("agents", "info", "path_length"))[..., 0]
-    arrived = td.get(("agents", "info", "reached"))[..., 0]
-    hz, hz_mask = td.get(("hazards", "position")), td.get(("hazards", "mask"))[..., 0]
-    hz_radius = td.get(("hazards", "radius"))[..., 0]
-    n, A = p.shape[-2], policy.actions.shape[0]
-    not_self = ~torch.eye(n, dtype=torch.bool, device=p.device)
+    cfg, A, get = policy.scenario, policy.actions.shape[0], td.get
+    p, v, start, goal = (get(("agents", k)) for k in ("position", "velocity", "start", "goal"))
+    path, arrived = (get(("agents", "info", k))[..., 0] for k in ("path_length", "reached"))
+    hz = get(("hazards", "position"))[..., None, None, :, :]  # [*B, 1, 1, m, 3]: against every UAV and candidate
+    hz_in, hz_r = (get(("hazards", k))[..., 0][..., None, None, :] for k in ("mask", "radius"))
+    n, d = p.shape[-2], p.dim() - 1
 
     def per_action(x):  # [*B, n, ...] -> [*B, n, A, ...]
-        return x.unsqueeze(p.dim() - 1).expand(*x.shape[: p.dim() - 1], A, *x.shape[p.dim() - 1:])
+        return x.unsqueeze(d).expand(*x.shape[:d], A, *x.shape[d:])
 
-    q = per_action(p)
-    start_a, goal_a, path_a, arrived_a = per_action(start), per_action(goal), per_action(path), per_action(arrived)
+    q, start, goal, path, arrived = map(per_action, (p, start, goal, path, arrived))
     action = policy.actions.to(p.device).expand(*q.shape[:-1], 3)
-    uav_mask = not_self.unsqueeze(-2)
-    hz_pos, hz_in = hz.unsqueeze(-3).unsqueeze(-3), hz_mask.unsqueeze(-2).unsqueeze(-2)
-    hz_r = hz_radius.unsqueeze(-2).unsqueeze(-2)
-    uav_v = v.unsqueeze(-3).unsqueeze(-3)
+    uav_mask = ~torch.eye(n, dtype=torch.bool, device=p.device).unsqueeze(-2)
     hz_present = hz_in.expand(*q.shape[:-1], hz.shape[-2])
-    local = policy.mode == "ctfde"
-    score = torch.zeros(q.shape[:-1], device=p.device)
-    discount = 1.0
+    score, discount = torch.zeros(q.shape[:-1], device=p.device), 1.0
     for h in range(policy.horizon):
-        others = (p + v * (h * cfg.dt)).unsqueeze(-3).unsqueeze(-3)
-        ubar, _ = obstacle_flow(cfg, q, goal_a, action, others, uav_v, uav_mask, hz_pos, hz_in,
-                                local=local, hazard_radius=hz_r)
-        ubar = torch.where(arrived_a.unsqueeze(-1), torch.zeros_like(ubar), ubar)
-        new_q = q + ubar * cfg.dt
+        others = (p + v * (h * cfg.dt))[..., None, None, :, :]
+        ubar, _ = obstacle_flow(cfg, q, goal, action, others, v[..., None, None, :, :], uav_mask, hz, hz_in,
+                                local=policy.mode == "ctfde", hazard_radius=hz_r)
+        new_q = q + torch.where(arrived.unsqueeze(-1), torch.zeros_like(ubar), ubar) * cfg.dt
         segment = (new_q - q).norm(dim=-1)
-        path_a = path_a + segment
-        moved = (p + v * ((h + 1) * cfg.dt)).unsqueeze(-3).unsqueeze(-3)
-        uav_dist = (new_q.unsqueeze(-2) - moved).norm(dim=-1)
-        hz_dist = (new_q.unsqueeze(-2) - hz_pos).norm(dim=-1)
-        reward, arrived_a, _ = path_reward(cfg, new_q, start_a, goal_a, hz_dist, hz_present, uav_dist,
-                                           uav_mask.expand_as(uav_dist), segment, path_a, arrived_a)
-        score = score + discount * reward
-        discount *= policy.gamma
-        q = new_q
-    d = (q - goal_a).norm(dim=-1)
-    d0 = (start_a - goal_a).norm(dim=-1).clamp(min=1e-6)
-    terminal = -d.square() / (2 * d0 * cfg.v0 * cfg.dt)
-    return score + discount * torch.where(arrived_a, torch.zeros_like(terminal), terminal)
+        path = path + segment
+        uav_dist = (new_q.unsqueeze(-2) - (p + v * ((h + 1) * cfg.dt))[..., None, None, :, :]).norm(dim=-1)
+        reward, arrived, _ = path_reward(cfg, new_q, start, goal, (new_q.unsqueeze(-2) - hz).norm(dim=-1), hz_present,
+                                         uav_dist, uav_mask.expand_as(uav_dist), segment, path, arrived)
+        score, discount, q = score + discount * reward, discount * policy.gamma, new_q
+    terminal = -(q - goal).norm(dim=-1).square() / (2 * (start - goal).norm(dim=-1).clamp(min=1e-6) * cfg.v0 * cfg.dt)
+    return score + discount * torch.where(arrived, torch.zeros_like(terminal), terminal)
 
 
-def _timed(fn) -> float:
+def _timed(fn, *args) -> float:
     t0 = time.perf_counter()
-    fn()
+    fn(*args)
     return time.perf_counter() - t0
 
 
@@ -130,6 +104,7 @@ def _same_choices(new: torch.Tensor, old: torch.Tensor) -> tuple[int, int]:
 def bench_size(n_uavs: int, envs: int, seed: int, states: int, every: int, repeats: int, horizon: int) -> dict:
     seeds = list(range(seed, seed + envs))
     A = LookaheadIFDSPolicy().actions.shape[0]
+    wide_seeds = [s for s in seeds for _ in range(A)]
 
     def make(num_envs, max_steps):  # a seeded instance's hazard redraws are tabled up to max_steps
         return UAVPathfindingEnv(num_envs=num_envs, n_uavs=n_uavs, n_targets=N_TARGETS,
@@ -145,15 +120,16 @@ def bench_size(n_uavs: int, envs: int, seed: int, states: int, every: int, repea
             td = env.step(policy(td))["next"]
     # warm-up: every path once
     policy.scores(snapshots[0][1]), _reference_scores(policy, snapshots[0][1])
-    _env_block(serial_env, seeds, 2), _env_block(wide, [s for s in seeds for _ in range(A)], 1)
+    _env_block(serial_env, seeds, 2), _env_block(wide, wide_seeds, 1)
+    blocks = {"new": lambda s: _timed(policy.scores, s), "old": lambda s: _timed(_reference_scores, policy, s),
+              "env": lambda s: _env_block(wide, wide_seeds, horizon),
+              "env_serial": lambda s: _env_block(serial_env, seeds, horizon * A)}
     per_state = []
     for step, state in snapshots:
-        times = {"new": [], "old": [], "env": [], "env_serial": []}
-        for _ in range(repeats):
-            times["new"].append(_timed(lambda: policy.scores(state)))
-            times["old"].append(_timed(lambda: _reference_scores(policy, state)))
-            times["env"].append(_env_block(wide, [s for s in seeds for _ in range(A)], horizon))
-            times["env_serial"].append(_env_block(serial_env, seeds, horizon * A))
+        times = {k: [] for k in blocks}
+        for _ in range(repeats):  # interleaved rounds
+            for k, block in blocks.items():
+                times[k].append(block(state))
         new, old = policy.scores(state), _reference_scores(policy, state)
         untied, differ = _same_choices(new, old)
         per_state.append({
@@ -161,20 +137,21 @@ def bench_size(n_uavs: int, envs: int, seed: int, states: int, every: int, repea
             "parked": int(state["agents", "info", "reached"].sum()), "untied_states": untied,
             "different_choices": differ, "max_abs_score_diff": float((new - old).abs().max()),
         })
-    total = {k: sum(s[f"{k}_s"] for s in per_state) for k in ("new", "old", "env", "env_serial")}
-    labelled = envs * n_uavs * len(per_state)
+    total = {k: sum(s[f"{k}_s"] for s in per_state) for k in blocks}
+    S, labelled = len(per_state), envs * n_uavs * len(per_state)
+
+    def both(f):
+        return {k: f(total[k]) for k in ("new", "old")}
+
     return {
-        "n_uavs": n_uavs, "envs": envs, "candidates": A, "horizon": horizon, "states": len(per_state),
+        "n_uavs": n_uavs, "envs": envs, "candidates": A, "horizon": horizon, "states": S,
         "imagined_uav_steps_per_decision": envs * n_uavs * A * horizon,
-        "decision_s": {"new": total["new"] / len(per_state), "old": total["old"] / len(per_state)},
-        "env_s": total["env"] / len(per_state), "env_serial_s": total["env_serial"] / len(per_state),
-        "uav_states_per_s": {"new": labelled / total["new"], "old": labelled / total["old"]},
-        "us_per_uav_state": {"new": 1e6 * total["new"] / labelled, "old": 1e6 * total["old"] / labelled},
-        "ratio_to_env": {"new": total["new"] / total["env"], "old": total["old"] / total["env"]},
-        "ratio_to_env_serial": {"new": total["new"] / total["env_serial"], "old": total["old"] / total["env_serial"]},
+        "decision_s": both(lambda t: t / S), "env_s": total["env"] / S, "env_serial_s": total["env_serial"] / S,
+        "uav_states_per_s": both(lambda t: labelled / t), "us_per_uav_state": both(lambda t: 1e6 * t / labelled),
+        "ratio_to_env": both(lambda t: t / total["env"]),
+        "ratio_to_env_serial": both(lambda t: t / total["env_serial"]),
         "speedup": total["old"] / total["new"],
-        "different_choices": sum(s["different_choices"] for s in per_state),
-        "untied_states": sum(s["untied_states"] for s in per_state),
+        **{k: sum(s[k] for s in per_state) for k in ("different_choices", "untied_states")},
         "per_state": per_state,
     }
 
@@ -199,22 +176,16 @@ def markdown(rows: list[dict]) -> str:
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--envs", type=int, default=64)
-    parser.add_argument("--seed", type=int, default=50000)
-    parser.add_argument("--states", type=int, default=5)
-    parser.add_argument("--every", type=int, default=10)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--horizon", type=int, default=10)
+    for flag, default in (("--envs", 64), ("--seed", 50000), ("--states", 5), ("--every", 10), ("--repeats", 5),
+                          ("--horizon", 10), ("--big-states", 2), ("--big-repeats", 3)):
+        parser.add_argument(flag, type=int, default=default)
     parser.add_argument("--sizes", type=int, nargs="*", default=[12, 24])
-    parser.add_argument("--big-states", type=int, default=2)
-    parser.add_argument("--big-repeats", type=int, default=3)
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "lookahead_speed.json"))
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     load_before = os.getloadavg()
-    rows = [bench_size(6, args.envs, args.seed, args.states, args.every, args.repeats, args.horizon)]
-    for n in args.sizes:
-        rows.append(bench_size(n, args.envs, args.seed, args.big_states, args.every, args.big_repeats, args.horizon))
+    rows = [bench_size(n, args.envs, args.seed, states, args.every, repeats, args.horizon) for n, states, repeats
+            in [(6, args.states, args.repeats)] + [(n, args.big_states, args.big_repeats) for n in args.sizes]]
     table = markdown(rows)
     print(table)
     result = dict(
