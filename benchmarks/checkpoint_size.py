@@ -3,13 +3,11 @@
     python benchmarks/checkpoint_size.py                  # 16,000 and 96,000 frames
     python benchmarks/checkpoint_size.py --frames 1600 8000
 
-Builds the default training's components (``examples/ctfde_mpc.py`` without overrides:
-CTFDE-MPC, U6/V15, 16 envs, a 200,000-frame replay buffer), fills the buffer with ``--frames`` frames of real
-rollouts of the exploring policy, and writes the checkpoint the trainer writes
-(``harness.write_checkpoint`` of ``Components.state_dict()``, the buffer's filled part only). The
-baseline, in the same run, is the checkpoint TorchRL's own ``ReplayBuffer.state_dict()`` gives
-(the storage at its full capacity; what every checkpoint weighed before). Prints a table and
-writes ``benchmarks/results/checkpoint_size.json``.
+The default training's components (``examples/ctfde_mpc.py`` without overrides: a 200,000-frame
+replay buffer) with ``--frames`` frames of the exploring policy's rollouts in the buffer, written
+as the trainer writes them (``harness.write_checkpoint``: the buffer's filled part only), against
+TorchRL's own ``ReplayBuffer.state_dict()`` (the storage at full capacity), in the same run.
+Prints a table and writes ``benchmarks/results/checkpoint_size.json``.
 """
 from __future__ import annotations
 
@@ -58,17 +56,14 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             write_checkpoint({"frames": filled, "components": state}, tmp, keep=1, previous_frames=None)
             write_s = time.perf_counter() - t0
-            size = (tmp / CHECKPOINT).stat().st_size
-            frame_bytes = state_nbytes(parts.buffer[:filled])
+            size, frame_bytes = (tmp / CHECKPOINT).stat().st_size, state_nbytes(parts.buffer[:filled])
             rest = state_nbytes({k: v for k, v in state.items() if k != "buffer"})
             rows.append({"frames": filled, "checkpoint_mb": size / MB, "buffer_frames_mb": frame_bytes / MB,
                          "networks_optimisers_mb": rest / MB, "ratio_to_content": size / (frame_bytes + rest),
                          "write_s": write_s})
-        full = tmp / "full.pt"
         t0 = time.perf_counter()
-        torch.save({**parts.state_dict(), "buffer": parts.buffer.state_dict()}, full)
-        full_s = time.perf_counter() - t0
-        full_mb = full.stat().st_size / MB
+        torch.save({**parts.state_dict(), "buffer": parts.buffer.state_dict()}, tmp / "full.pt")
+        full_s, full_mb = time.perf_counter() - t0, (tmp / "full.pt").stat().st_size / MB
     collector.shutdown()
     print(f"{'frames':>8} {'ckpt MB':>9} {'buffer MB':>10} {'nets+opt MB':>12} {'ckpt/content':>13} "
           f"{'write s':>8} {'full-capacity MB':>17} {'full/ckpt':>10}")

@@ -3,21 +3,17 @@
     python benchmarks/distributed.py                          # about 6 minutes on the 2-core machine
     python benchmarks/distributed.py --iterations 2 --instances 2
 
-Part 1, training (the default training: CTFDE-MPC, U6/V15, 16 envs, 1,600 frames and 32
-gradient steps per iteration, one torch thread per process), for each of the single collector,
-``collector=multi`` (2 worker processes) and ``collector=ray`` (2 Ray actors on a local
-loopback-only Ray with 2 CPUs):
-
-* start-up: building the collector (for Ray: starting Ray too) and its first batch;
-* collection: frames per second of ``--iterations`` batches, the policy fixed;
-* a whole iteration, as ``torchrl_ctfde.training.train`` runs it: collect, extend the replay
-  buffer, the gradient steps (``gradient_updates``, the model-based targets on), the noise annealing and,
-  for multi and ray, ``update_policy_weights_()``; frames per second and the split.
+Part 1, the default training (CTFDE-MPC, U6/V15, 16 envs, 1,600 frames and 32 gradient steps per
+iteration, one torch thread per process) with the single collector, ``collector=multi`` (2
+processes) and ``collector=ray`` (2 actors, local loopback-only Ray, 2 CPUs): start-up (building the
+collector, Ray too, and its first batch); collection frames/s over ``--iterations`` batches, the
+policy fixed; whole iterations as ``torchrl_ctfde.training.train`` runs them (collect, extend the
+buffer, ``gradient_updates`` with the model-based targets, noise annealing, for multi and ray
+``update_policy_weights_()``), frames/s and the split.
 
 Part 2, the tables' runner on ``--instances`` U6/V15 instances of IFDS (fixed), ORCA-3D and ACO
-(``benchmarks/table1.py``'s settings): the serial backend, then the Ray backend (2 CPUs) with
-its start-up timed apart, and how many rows are identical (Ti. apart; ACO has a 2 s time budget
-per plan, so under load its plans, and rows, may differ between any two runs).
+(``table1.py``'s settings): serial, then the Ray backend (2 CPUs, its start-up timed apart), and
+how many rows are identical (Ti. apart; ACO's 2 s budget per plan can change rows under load).
 
 Prints a table and writes ``benchmarks/results/distributed.json``.
 """
@@ -42,7 +38,6 @@ from torchrl_ctfde.ray_runtime import init_local_ray, require_ray
 from torchrl_ctfde.training import load_train_config, build_collector, build_components, build_env
 from torchrl_ctfde.training.maddpg import gradient_updates
 
-ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results"
 KINDS = ("single", "multi", "ray")
 
@@ -67,9 +62,8 @@ def measure_training(kind: str, args) -> dict:
     parts = build_components(cfg, env)
     parts.use_model_targets()  # the steady state of CTFDE-MPC: model-based multi-step targets
     fpb = cfg.collector.frames_per_batch
-    total = fpb * (1 + 2 * args.iterations)
     t0 = time.perf_counter()
-    collector = build_collector(cfg, env, parts.policy, total, seed=0)
+    collector = build_collector(cfg, env, parts.policy, fpb * (1 + 2 * args.iterations), seed=0)
     built = time.perf_counter() - t0
     batches = iter(collector)
     first = next(batches)
@@ -118,16 +112,13 @@ def _table_tasks(args):
     return [EvaluationTask(m, s, name) for m, name in methods for s in specs]
 
 
+def _nan(x) -> bool:
+    return isinstance(x, float) and math.isnan(x)
+
+
 def _same(a: dict, b: dict) -> bool:
-    for k in a:
-        if k == "time":
-            continue
-        x, y = a[k], b[k]
-        if isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y):
-            continue
-        if x != y:
-            return False
-    return True
+    """The rows are equal but for ``time`` (NaN equal to NaN)."""
+    return all(a[k] == b[k] or (_nan(a[k]) and _nan(b[k])) for k in a if k != "time")
 
 
 def measure_tables(args) -> dict:
@@ -151,10 +142,8 @@ def measure_tables(args) -> dict:
     per_method = {}
     for task, a, b in zip(tasks, serial, remote):
         m = per_method.setdefault(task.key()[0], {"serial_ti_s": 0.0, "ray_ti_s": 0.0, "instances": 0, "identical": 0})
-        m["serial_ti_s"] += a["time"]
-        m["ray_ti_s"] += b["time"]
-        m["instances"] += 1
-        m["identical"] += _same(a, b)
+        for k, x in (("serial_ti_s", a["time"]), ("ray_ti_s", b["time"]), ("instances", 1), ("identical", _same(a, b))):
+            m[k] += x
     return {
         "tasks": len(tasks), "instances": args.instances, "max_steps": args.max_steps, "cpus": args.workers,
         "serial_s": serial_s, "ray_startup_s": ray_start, "ray_tasks_s": ray_s, "ray_total_s": ray_start + ray_s,

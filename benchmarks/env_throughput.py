@@ -103,10 +103,8 @@ def bench_kernel(num_envs: int, n_uavs: int, n_obstacles: int, repeats: int, dev
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", type=int, nargs="+", default=[1, 1024, 4096])
-    parser.add_argument("--n-uavs", type=int, default=8)
-    parser.add_argument("--n-hazards", type=int, default=5)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=2)
+    for flag, default in (("--n-uavs", 8), ("--n-hazards", 5), ("--repeats", 5), ("--threads", 2)):
+        parser.add_argument(flag, type=int, default=default)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-vmas", action="store_true")
     parser.add_argument("--no-compile", action="store_true", help="skip the compile_transition=True rows")
@@ -116,23 +114,18 @@ def main(argv=None):
         parser.error("--envs: every value must be >= 1")
     torch.set_num_threads(args.threads)
     rows = []
-    header = (
-        f"{'envs':>6} | {'ours env-steps/s':>16} {'agent-steps/s':>14} {'ms/step':>8} {'_step ms':>8} "
-        f"{'world ms':>8} {'obst./world':>11} | "
-        f"{'compiled env-steps/s':>20} {'ms/step':>8} {'_step ms':>8} {'trans. ms':>9} | "
-        f"{'VMAS env-steps/s':>16} {'ours/VMAS':>9} "
-        f"{'compiled/VMAS':>13} | {'kernel env-steps/s':>18}"
-    )
+    header = (f"{'envs':>6} | {'ours env-steps/s':>16} {'agent-steps/s':>14} {'ms/step':>8} {'_step ms':>8} "
+              f"{'world ms':>8} {'obst./world':>11} | {'compiled env-steps/s':>20} {'ms/step':>8} {'_step ms':>8} "
+              f"{'trans. ms':>9} | {'VMAS env-steps/s':>16} {'ours/VMAS':>9} {'compiled/VMAS':>13} | "
+              f"{'kernel env-steps/s':>18}")
     print(f"UAVPathfindingEnv vs VMAS navigation, {args.n_uavs} agents, {args.n_hazards} hazards, "
           f"{args.threads} threads, {platform.processor() or platform.machine()}")
     print(header)
     print("-" * len(header))
     for num_envs in args.envs:
-        ours = bench_ours(num_envs, args.n_uavs, args.n_hazards, args.repeats, args.device)
-        world = bench_ours(num_envs, args.n_uavs, args.n_hazards, args.repeats, args.device, tangent_frame="world")
-        comp = None if args.no_compile else bench_ours(
-            num_envs, args.n_uavs, args.n_hazards, args.repeats, args.device, compiled=True
-        )
+        run = (num_envs, args.n_uavs, args.n_hazards, args.repeats, args.device)
+        ours, world = bench_ours(*run), bench_ours(*run, tangent_frame="world")
+        comp = None if args.no_compile else bench_ours(*run, compiled=True)
         vmas = None if args.no_vmas else bench_vmas(num_envs, args.n_uavs, args.repeats, args.device)
         kernel = bench_kernel(num_envs, args.n_uavs, args.n_uavs - 1 + args.n_hazards, args.repeats, args.device)
         row = {

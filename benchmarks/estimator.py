@@ -1,25 +1,17 @@
 """Cost of one DDPG update with the model-based multi-step value target, against TD(0).
 
-Times one loss update (loss forward + backward + Adam step of the actor and critic) of TorchRL's
-multi-agent ``DDPGLoss`` with
-
-* ``td0``: the stock TD(0) estimator (the baseline, measured in the same run),
-* ``N=5`` / ``adaptive``: :class:`~torchrl_ctfde.objectives.MultiStepModelValueEstimator` with a
-  fixed horizon 5 or ``AdaptiveHorizon(n_base=6, n_max=5, eps1=0.25, eps2=0.66)``, plugged into
-  the stock loss (target of eq. (20) on the real transition only, ``loss=stock``) or into
-  :class:`~torchrl_ctfde.objectives.MultiStepDDPGLoss` (sum of eq. (19) over the imagined
-  steps, ``loss=equ19``),
-
-on a 6-agent problem with the UAV environment's observation and action sizes: shared actor
-256-256, centralised critic 512-512 (one per agent, as MADDPG and the authors, or one shared),
-world model 512-512. The world-model update itself (``ObservationRewardModelLoss`` forward + backward + Adam step) is timed on its
-own row. Each figure is the median of ``--repeats`` timed updates after ``--warmup`` untimed ones;
-the variants are timed round-robin, so that a change in machine load affects all of them alike.
-
-Usage::
-
     python benchmarks/estimator.py            # writes benchmarks/results/estimator.json
     python benchmarks/estimator.py --repeats 5 --batch-sizes 128
+
+Times one update (loss forward + backward + Adam step of actor and critic) of TorchRL's
+multi-agent ``DDPGLoss`` with ``td0`` (the stock TD(0) estimator, the baseline) and with
+:class:`~torchrl_ctfde.objectives.MultiStepModelValueEstimator` (``N=5`` or ``adaptive``:
+``AdaptiveHorizon(n_base=6, n_max=5, eps1=0.25, eps2=0.66)``) in the stock loss (eq. (20) on the
+real transition) or in :class:`~torchrl_ctfde.objectives.MultiStepDDPGLoss` (eq. (19) summed over
+the imagined steps), and the world-model update (``ObservationRewardModelLoss``) on its own row.
+6 agents with the UAV env's observation and action sizes: actor 256-256, centralised critic
+512-512 (per agent or shared), world model 512-512. Medians of ``--repeats`` updates after
+``--warmup``, the variants timed round-robin so that load drift hits all alike.
 """
 from __future__ import annotations
 
@@ -41,20 +33,11 @@ from provenance import source_commit
 from torchrl_ctfde.envs import UAVPathfindingEnv
 from torchrl_ctfde.modules import ObservationRewardModel
 from torchrl_ctfde.objectives import (
-    AdaptiveHorizon,
-    MultiStepDDPGLoss,
-    MultiStepModelValueEstimator,
-    ObservationRewardModelLoss,
-)
+    AdaptiveHorizon, MultiStepDDPGLoss, MultiStepModelValueEstimator, ObservationRewardModelLoss)
 
 N_AGENTS = 6
 GAMMA = 0.99
-KEYS = dict(
-    state_action_value=("agents", "state_action_value"),
-    reward=("agents", "reward"),
-    done=("agents", "done"),
-    terminated=("agents", "terminated"),
-)
+KEYS = {k: ("agents", k) for k in ("state_action_value", "reward", "done", "terminated")}
 
 
 def make_data(n_samples: int, seed: int) -> tuple[TensorDict, str]:
@@ -105,12 +88,8 @@ def make_update(variant, batch, obs_dim, act_dim, shared_critic):
         loss.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
     else:
         world_model = ObservationRewardModel(N_AGENTS, obs_dim, act_dim, num_cells=(512, 512))
-        loss.make_value_estimator(
-            MultiStepModelValueEstimator(
-                gamma=GAMMA, value_network=loss.actor_critic, world_model=world_model,
-                horizon=horizon,
-            )
-        )
+        loss.make_value_estimator(MultiStepModelValueEstimator(gamma=GAMMA, value_network=loss.actor_critic,
+                                                               world_model=world_model, horizon=horizon))
     optim = torch.optim.Adam(loss.parameters(), lr=1e-3)
     horizons = []
 
@@ -144,25 +123,20 @@ def make_world_model_update(batch, obs_dim, act_dim):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[128, 1024])
-    parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--repeats", type=int, default=10)
-    parser.add_argument("--threads", type=int, default=2)
+    for flag, default in (("--warmup", 2), ("--repeats", 10), ("--threads", 2)):
+        parser.add_argument(flag, type=int, default=default)
     parser.add_argument("--critic", choices=["per-agent", "shared", "both"], default="both",
                         help="per-agent centralised critics (MADDPG, the authors) or one shared centralised critic")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "estimator.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-
     data, source = make_data(max(args.batch_sizes) * 2, seed=0)
-    obs_dim = data["agents", "observation"].shape[-1]
-    act_dim = data["agents", "action"].shape[-1]
+    obs_dim, act_dim = data["agents", "observation"].shape[-1], data["agents", "action"].shape[-1]
     adaptive = AdaptiveHorizon(n_base=6, n_max=5, eps1=0.25, eps2=0.66)
     variants = [("td0", DDPGLoss, None), ("N=5 (stock loss)", DDPGLoss, 5), ("adaptive (stock loss)", DDPGLoss, adaptive),
                 ("N=5 (equ19 loss)", MultiStepDDPGLoss, 5), ("adaptive (equ19 loss)", MultiStepDDPGLoss, adaptive)]
     critics = {"per-agent": [False], "shared": [True], "both": [False, True]}[args.critic]
-
-    rows = []
-    g = torch.Generator().manual_seed(1)
+    rows, g = [], torch.Generator().manual_seed(1)
     for batch_size in args.batch_sizes:
         batch = data[torch.randint(data.shape[0], (batch_size,), generator=g)]
         for shared in critics:
@@ -178,25 +152,20 @@ def main() -> None:
                              "ms_per_update": 1e3 * median, "ms_min": 1e3 * fastest, "x_td0": median / base,
                              "mean_horizon": mean_n})
 
-    header = "| batch | critic | estimator | ms / update (median) | min | x TD(0) | mean N |"
     print(f"data: {source}; n_agents={N_AGENTS}, obs_dim={obs_dim}, act_dim={act_dim}; "
           f"threads={args.threads}, median of {args.repeats} after {args.warmup} warm-up")
-    print(header)
+    print("| batch | critic | estimator | ms / update (median) | min | x TD(0) | mean N |")
     print("|---:|---|---|---:|---:|---:|---:|")
     for r in rows:
         mean_n = "-" if r["mean_horizon"] is None else f"{r['mean_horizon']:.2f}"
         print(f"| {r['batch']} | {r['critic']} | {r['estimator']} | {r['ms_per_update']:.1f} | "
               f"{r['ms_min']:.1f} | {r['x_td0']:.2f} | {mean_n} |")
-
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {
-        "data": source, "n_agents": N_AGENTS, "obs_dim": obs_dim, "act_dim": act_dim,
-        "actor_cells": [256, 256], "critic_cells": [512, 512], "world_model_cells": [512, 512],
-        "threads": args.threads, "warmup": args.warmup, "repeats": args.repeats,
-        "torch": torch.__version__, "python": platform.python_version(),
-        "machine": platform.machine(), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "commit": source_commit(),
-    }
+    meta = {"data": source, "n_agents": N_AGENTS, "obs_dim": obs_dim, "act_dim": act_dim,
+            "actor_cells": [256, 256], "critic_cells": [512, 512], "world_model_cells": [512, 512],
+            "threads": args.threads, "warmup": args.warmup, "repeats": args.repeats, "torch": torch.__version__,
+            "python": platform.python_version(), "machine": platform.machine(),
+            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "commit": source_commit()}
     args.out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     print(f"wrote {args.out}")
 

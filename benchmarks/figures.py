@@ -1,12 +1,10 @@
 """Fig. 3 (3-D trajectories of a six-UAV instance over time) and Fig. 7 (return against scale per V).
 
-Fig. 3 flies one seeded six-UAV instance with each method (the learned CTFDE policy when its
-checkpoint exists, else fixed-parameter IFDS, plus RRT*, ACO, ORCA-3D and the IFDS residual search
-of ``ifds_residual_search.pt`` when it exists) and draws each with
-``plot_trajectories_3d`` (paths so far, the hazards of that moment, target areas, at three moments).
-Fig. 7 reads the per-instance CSVs of ``table1.py`` (U6) and ``table2.py`` (U8 and up, any ``--name``) and plots
-the mean episode return (Re.) against the number of UAVs, one line per change interval, one panel
-per method.
+Fig. 3 flies one seeded six-UAV instance with each method (CTFDE when its checkpoint exists, else
+fixed IFDS; RRT*, ACO, ORCA-3D; the IFDS residual search when its checkpoint exists) and draws it
+with ``plot_trajectories_3d`` at three moments. Fig. 7 plots the mean return (Re.) of the
+per-instance CSVs of ``table1.py`` and ``table2.py`` against the number of UAVs, a line per change
+interval, a panel per method.
 
     python benchmarks/figures.py                 # both figures (run table1.py / table2.py first for Fig. 7)
     python benchmarks/figures.py --only fig3 --seed 1003 --interval 5
@@ -32,19 +30,16 @@ def fig3(args) -> list[Path]:
     spec = InstanceSpec(n_uavs=6, change_interval=args.interval, seed=args.seed, max_steps=args.max_steps)
     ctfde = build_method("CTFDE", args)  # the tables' checkpoint of that row, or None
     first = ("CTFDE", ctfde) if ctfde is not None else ("IFDS (fixed)", FixedIFDSPolicy())
-    methods = [first, ("RRT*", RRTStarPlanner(seed=args.seed)), ("ACO", ACOPlanner(seed=args.seed)),
-               ("ORCA-3D", ORCAPlanner())]
     searched = build_method("IFDS residual search", args)
-    if searched is not None:
-        methods.append(("IFDS residual search", searched))
+    methods = [first, ("RRT*", RRTStarPlanner(seed=args.seed)), ("ACO", ACOPlanner(seed=args.seed)),
+               ("ORCA-3D", ORCAPlanner())] + ([("IFDS residual search", searched)] if searched is not None else [])
     out = []
     for name, method in methods:
         row, rollout = evaluate_instance(method, spec, name=name, return_rollout=True)
         if rollout is None:
             print(f"fig3 {name}: failed ({row['error']})")
             continue
-        slug = "".join(c if c.isalnum() else " " for c in name.lower().replace("*", " star")).split()
-        slug = "_".join(slug)
+        slug = "_".join("".join(c if c.isalnum() else " " for c in name.lower().replace("*", " star")).split())
         title = (f"{name}, U6 V{args.interval}, seed {args.seed}: Re. {row['return_total']:.1f}, "
                  f"Co. {row['collisions']:.0f}, {row['steps']:.0f} steps, Ti. {row['time']:.2f} s")
         path = plot_trajectories_3d(rollout, args.out / f"fig3_{slug}.png", title=title)
@@ -59,10 +54,8 @@ def fig7(args) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = []
-    for path in sorted(args.out.glob("table[12]*_instances.csv")):  # table2_large_*: the big swarms' run
-        rows += read_csv(path)
-    rows = [r for r in rows if not r.get("error")]
+    rows = [r for path in sorted(args.out.glob("table[12]*_instances.csv"))  # table2_large_*: the big swarms' run
+            for r in read_csv(path) if not r.get("error")]
     if not rows:
         print("fig7: no table1/table2 instance CSVs under", args.out, "- run benchmarks/table1.py and table2.py first")
         return None
@@ -73,18 +66,14 @@ def fig7(args) -> Path | None:
             cells.setdefault((r["method"], int(r["V"]), int(r["n_uavs"])), []).append(v)
     # a method with one swarm size has no curve (CTPDE: not in Table II, as in the paper)
     methods = sorted(m for m in {k[0] for k in cells} if len({k[2] for k in cells if k[0] == m}) > 1)
-    cols = min(3, len(methods))
-    nrows = math.ceil(len(methods) / cols)
+    cols, nrows = min(3, len(methods)), math.ceil(len(methods) / min(3, len(methods)))
     fig, axes = plt.subplots(nrows, cols, figsize=(5 * cols, 3.8 * nrows), squeeze=False)
     for ax, m in zip(axes.flat, methods):
         for V in sorted({k[1] for k in cells if k[0] == m}, reverse=True):
             sizes = sorted(k[2] for k in cells if k[0] == m and k[1] == V)
             means = [sum(cells[(m, V, u)]) / len(cells[(m, V, u)]) for u in sizes]
             ax.plot(sizes, means, marker="o", label=f"V{V}")
-        ax.set_title(m)
-        ax.set_xlabel("number of UAVs")
-        ax.set_ylabel("episode return (Re.)")
-        ax.set_xscale("log")
+        ax.set(title=m, xlabel="number of UAVs", ylabel="episode return (Re.)", xscale="log")
         ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
         ax.set_xticks(sorted({k[2] for k in cells}))
         ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())

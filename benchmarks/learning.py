@@ -4,23 +4,18 @@
     python benchmarks/learning.py --variants ctfde_mpc --seeds 0 1 --frames 24000   # quicker
     python benchmarks/learning.py --references-only --eval-seed 10000 30000        # results/heldout.md
 
-Training (the default): every run is ``torchrl_ctfde.training.train`` with ``experiment=default``
-settings (U6, V15) and ``--frames`` env steps, validated on ``logger.eval_instances`` instances
-(seeds 40,000 on), which select the ``actor.pt`` it saves; runs live in
-``--out/<variant>/seed_<s>/`` and are resumed if present. Then every run's ``actor.pt`` and
-``actor_final.pt`` fly the ``--instances`` held-out instances from ``--eval-seed``, paired per
-instance against the tuned constant (:mod:`torchrl_ctfde.evaluation.paired`), beside the
-references on the same instances: the tuned constant, the fixed IFDS (box mid-point), ORCA-3D and
-the lookahead (an onboard MPC), the IFDS ones planning with the runs' ``env.scenario.ifds_margin``.
-Writes ``learning.json`` (per variant the mean and 95% interval over seeds; per seed the paired
-difference, the share of the tuned-to-lookahead gap closed, the spread of the actions),
-``learning_curves.png`` and, when the runs train a world model, ``fig6.png`` (L_lambda, L_mu and
-the mean prediction step N per evaluation interval, as the paper's Fig. 6).
+Training (the default): each run is ``torchrl_ctfde.training.train`` (``experiment=default``: U6,
+V15) for ``--frames`` env steps, validated on ``logger.eval_instances`` instances, which pick its
+``actor.pt``; runs live in (and resume from) ``--out/<variant>/seed_<s>/``. Every run's
+``actor.pt`` and ``actor_final.pt`` then fly ``--instances`` held-out instances from
+``--eval-seed``, paired per instance against the tuned constant, beside the references (tuned,
+fixed IFDS, ORCA-3D, the lookahead). Writes ``learning.json`` (per variant mean and 95% interval
+over seeds; per seed the paired difference, the tuned-to-lookahead gap closed, the actions'
+spread), ``learning_curves.png`` and, with a world model, ``fig6.png`` (L_lambda, L_mu, mean N).
 
-``--references-only``: no training; the references and the committed checkpoints
-(``checkpoints/*.pt``, the tables' learned rows) fly every ``--eval-seed`` set, each paired
-against the constant tuned with its own IFDS margin, and the five-seed rows of ``learning.json``
-on the same instances are added; writes ``heldout.md`` and ``heldout.json``.
+``--references-only``: no training; the references and ``checkpoints/*.pt`` fly every
+``--eval-seed`` set, each paired against the constant tuned with its own IFDS margin, beside the
+five-seed rows of ``learning.json`` on the same instances; writes ``heldout.md`` and ``heldout.json``.
 """
 from __future__ import annotations
 
@@ -82,8 +77,7 @@ def _figures(args, out: Path, results: Path, cfg, spec, tuned) -> None:
     for (name, policy), style in zip(lines.items(), ("--", ":", (0, (1, 4)))):
         got = fly(PolicyMethod(policy, mode="ctfde"), spec, val)
         ax.axhline(float(got["return"].mean()), color="gray", linestyle=style, label=name)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel(f"return per UAV ({len(val)} validation U6/V15 instances)")
+    ax.set(xlabel="env steps", ylabel=f"return per UAV ({len(val)} validation U6/V15 instances)")
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(results / "learning_curves.png", dpi=110)
@@ -99,8 +93,7 @@ def _figures(args, out: Path, results: Path, cfg, spec, tuned) -> None:
         bins = np.floor((steps - 1) / (cfg.collector.frames_per_batch * args.eval_every))  # one point per interval
         ax.plot([steps[bins == b].max() for b in np.unique(bins)], [mean[bins == b].mean() for b in np.unique(bins)],
                 marker="o", markersize=3)
-        ax.set_xlabel("env steps")
-        ax.set_title(label)
+        ax.set(xlabel="env steps", title=label)
     fig.suptitle(f"CTFDE-MPC world model, mean of {len(args.seeds)} seeds")
     fig.tight_layout()
     fig.savefig(results / "fig6.png", dpi=110)

@@ -1,24 +1,17 @@
 """Table I of the paper: six UAVs at change intervals V5 / V10 / V15, every method on the same instances.
 
-Rows: RRT* (OMPL, APF-biased), ACO (chaotic-polarized-simulated, torch), ORCA-3D (RVO2-3D, not in
-the paper), the IFDS baselines flown in CTFDE planning (fixed: the action-box mid-point; tuned:
-the best constant of a 5x5x5 grid on ``--tune-instances`` instances disjoint from the table's,
-tuned per cell and cached under ``--out/tuned_ifds/``; tuned, margin: the same, tuned and flown
-with the IFDS keeping ``--ifds-margin`` beyond every contact radius, by default the margin that
-the IFDS residual search trains and flies with (``experiment=residual_search``); lookahead: the
-per-step MPC over the IFDS actions, the best planner), the gradient-trained Dec-DDPG, CTPDE, CTFDE and CTFDE-MPC
-and the IFDS residual search when their checkpoints exist
-(``<checkpoint-dir>/{dec_ddpg,ctpde,ctfde,ctfde_mpc,ifds_residual_search}.pt``, see
-``torchrl_ctfde.evaluation.load_actor_checkpoint``); otherwise those rows say "not trained yet".
+Rows: RRT* (OMPL), ACO, ORCA-3D (not in the paper), the IFDS baselines flown in CTFDE planning
+(fixed: the box mid-point; tuned: a 5x5x5 grid's best constant on ``--tune-instances`` other
+instances, cached under ``--out/tuned_ifds/``; tuned, margin: the same with ``--ifds-margin``;
+lookahead: the per-step MPC), and the learned rows of ``<checkpoint-dir>/<stem>.pt`` (``LEARNED``),
+"not trained yet" without their checkpoint.
 
-Writes ``table1_instances.csv`` (one row per method and instance), ``table1.csv`` (means) and
-``table1.md`` (with the paper's numbers alongside) under ``--out``. The instance rows stream into
-``table1_instances.csv`` as they finish (one flushed line each), so an interrupted table keeps
-them; ``--resume`` flies only the rows that file lacks (with the same row-shaping arguments,
-recorded in ``table1_instances.json``). ``--backend ray`` flies every (method, instance) as a Ray
-task, on a local loopback-only Ray (``--ray-num-cpus`` CPUs) or on the cluster at
-``--ray-address host:port``: the same rows as ``--backend serial``, wall-clock Ti. apart, and
-RRT* and ACO apart where a plan runs into its time budget (then two serial runs differ as well).
+Writes ``table1_instances.csv`` (one row per method and instance, streamed as they finish; the
+row-shaping arguments in ``table1_instances.json``, which ``--resume`` checks before flying only
+the missing rows), ``table1.csv`` (means) and ``table1.md`` (beside the paper's numbers) under
+``--out``. ``--backend ray`` flies every (method, instance) as a Ray task, on a local
+loopback-only Ray or at ``--ray-address``: the rows of ``serial``, Ti. apart (and RRT* / ACO where
+a plan runs into its time budget).
 
     python benchmarks/table1.py                      # 30 instances per cell: about 30 min (10 took 10 min)
     python benchmarks/table1.py --instances 5        # a quick look
@@ -40,30 +33,11 @@ import torch
 from provenance import source_commit
 from torchrl_ctfde.envs import ScenarioConfig
 from torchrl_ctfde.evaluation import (
-    BACKENDS,
-    PAPER_TABLE1,
-    ROW_FIELDS,
-    EvaluationTask,
-    PolicyMethod,
-    RowLog,
-    SUMMARY_FIELDS,
-    evaluate_tasks,
-    load_actor_checkpoint,
-    make_instances,
-    markdown_table,
-    not_trained_row,
-    summarize,
-    write_csv,
-)
+    BACKENDS, PAPER_TABLE1, ROW_FIELDS, SUMMARY_FIELDS, EvaluationTask, PolicyMethod, RowLog, evaluate_tasks,
+    load_actor_checkpoint, make_instances, markdown_table, not_trained_row, summarize, write_csv)
 from torchrl_ctfde.evaluation.backends import row_key
 from torchrl_ctfde.planners import (
-    ACOPlanner,
-    FixedIFDSPolicy,
-    LookaheadIFDSPolicy,
-    ORCAPlanner,
-    RRTStarPlanner,
-    TunedIFDSPolicy,
-)
+    ACOPlanner, FixedIFDSPolicy, LookaheadIFDSPolicy, ORCAPlanner, RRTStarPlanner, TunedIFDSPolicy)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 PLANNERS = ("RRT*", "ACO", "ORCA-3D", "IFDS (fixed)", "IFDS (tuned)", "IFDS (tuned, margin)", "IFDS (lookahead)")
@@ -108,13 +82,6 @@ def add_common_args(p: argparse.ArgumentParser, instances: int, learned: List[st
                    help="keep the rows already in <name>_instances.csv and fly only the missing ones")
 
 
-def build_parser_defaults(argv=()) -> argparse.Namespace:
-    """Table I's arguments with their defaults (what the committed tables were run with, but ``--instances``)."""
-    p = argparse.ArgumentParser()
-    add_common_args(p, instances=30, learned=list(LEARNED))
-    return p.parse_args(list(argv))
-
-
 def check_args(args) -> None:
     if args.instances < 1 or args.tune_instances < 1:
         raise SystemExit(f"--instances and --tune-instances must be >= 1, got {args.instances}, {args.tune_instances}")
@@ -139,10 +106,7 @@ def check_args(args) -> None:
 
 
 def tuned_ifds(args, n_uavs: int, V: int, margin: float = 0.0) -> TunedIFDSPolicy:
-    """The tuned constant of a cell, from ``--out/tuned_ifds/u<n>_v<V>[_m<margin>].json`` or tuned now and saved there.
-
-    ``margin``: the IFDS margin it is tuned (and then flown) with.
-    """
+    """A cell's constant tuned (and flown) with IFDS margin ``margin``, cached in ``--out/tuned_ifds/``."""
     path = args.out / "tuned_ifds" / (f"u{n_uavs}_v{V}" + (f"_m{margin:g}" if margin else "") + ".json")
     tuned = TunedIFDSPolicy.load_or_tune(
         path, range(args.tune_seed, args.tune_seed + args.tune_instances), n_uavs=n_uavs, change_interval=V,
@@ -190,11 +154,9 @@ def _open_rows(args, rows_path: Path) -> RowLog:
         before = json.loads(meta.read_text())
         changed = [k for k in ROW_ARGS if before.get(k) != _row_args(args)[k]]
         if changed:
-            raise SystemExit(
-                f"--resume: {rows_path} was made with other " + ", ".join(f"--{k.replace('_', '-')}={before.get(k)!r}"
-                                                                        for k in changed)
-                + "; give the same values or run without --resume"
-            )
+            flags = ", ".join(f"--{k.replace('_', '-')}={before.get(k)!r}" for k in changed)
+            raise SystemExit(f"--resume: {rows_path} was made with other {flags}; "
+                             "give the same values or run without --resume")
     log = RowLog(rows_path, ROW_FIELDS, resume=args.resume)
     meta.write_text(json.dumps(_row_args(args), indent=1) + "\n")
     return log
@@ -203,9 +165,8 @@ def _open_rows(args, rows_path: Path) -> RowLog:
 def run_cells(args, sizes: List[int], rows_path: Optional[Path] = None) -> tuple[list, list]:
     """Every method on every ``(n_uavs, V)`` cell; returns (instance rows, summary rows).
 
-    With ``rows_path`` each instance row is appended to that CSV as it finishes, and with
-    ``args.resume`` the rows already there are kept and not flown again; the file ends with every
-    row in table order.
+    With ``rows_path`` the rows stream into that CSV (``--resume``: those there are kept, not flown
+    again); it ends with every row in table order.
     """
     torch.set_num_threads(args.threads)
     slots: List = []  # the summary rows' order: a not-trained row, or a (n_uavs, V, method) group
@@ -246,10 +207,9 @@ def run_cells(args, sizes: List[int], rows_path: Optional[Path] = None) -> tuple
 
     def on_row(i: int, row: Dict) -> None:
         key = todo[i].key()
-        got[key] = row
+        got[key], g = row, group_of[key]
         if log is not None:
             log.append(row)
-        g = group_of[key]
         left[g] -= 1
         if left[g] == 0:
             report(g)
