@@ -7,7 +7,7 @@ itself (``--horizon`` 10, ``gamma=1``, the 27 grid actions); decisions are timed
 ``0, --every, ...`` (``--states`` of them), one torch thread, in ``--repeats`` interleaved rounds:
 
 * ``new``: ``policy.scores(td)``, the fused kernel (``planners/lookahead_kernels.py``);
-* ``old``: :func:`_reference_scores`, the rollout it replaced (``obstacle_flow`` and
+* ``old``: :func:`~torchrl_ctfde.planners.lookahead_kernels.rollout_scores`, the rollout it replaced (``obstacle_flow`` and
   ``path_reward`` over ``[*B, n, A, ...]`` candidate tensors);
 * ``env``: the env stepping the UAV-steps one decision imagines (``envs x n x A x H``) in the
   lookahead's batch layout: ``H`` steps of an ``envs x A``-env batch of the same instances (the
@@ -35,46 +35,12 @@ import torch
 
 from provenance import source_commit
 from torchrl_ctfde.envs import UAVPathfindingEnv
-from torchrl_ctfde.envs.planning import obstacle_flow
-from torchrl_ctfde.envs.reward import path_reward
 from torchrl_ctfde.evaluation import reset_instances
 from torchrl_ctfde.planners import LookaheadIFDSPolicy
+from torchrl_ctfde.planners.lookahead_kernels import rollout_scores
 
 CHANGE_INTERVAL, N_TARGETS, MODE = 15, 4, "ctfde"
 RTOL, ATOL = 1e-4, 1e-3
-
-
-@torch.no_grad()
-def _reference_scores(policy: LookaheadIFDSPolicy, td) -> torch.Tensor:
-    """``[*B, n, A]`` scores as ``LookaheadIFDSPolicy.scores`` computed them before the fused kernel."""
-    cfg, A, get = policy.scenario, policy.actions.shape[0], td.get
-    p, v, start, goal = (get(("agents", k)) for k in ("position", "velocity", "start", "goal"))
-    path, arrived = (get(("agents", "info", k))[..., 0] for k in ("path_length", "reached"))
-    hz = get(("hazards", "position"))[..., None, None, :, :]  # [*B, 1, 1, m, 3]: against every UAV and candidate
-    hz_in, hz_r = (get(("hazards", k))[..., 0][..., None, None, :] for k in ("mask", "radius"))
-    n, d = p.shape[-2], p.dim() - 1
-
-    def per_action(x):  # [*B, n, ...] -> [*B, n, A, ...]
-        return x.unsqueeze(d).expand(*x.shape[:d], A, *x.shape[d:])
-
-    q, start, goal, path, arrived = map(per_action, (p, start, goal, path, arrived))
-    action = policy.actions.to(p.device).expand(*q.shape[:-1], 3)
-    uav_mask = ~torch.eye(n, dtype=torch.bool, device=p.device).unsqueeze(-2)
-    hz_present = hz_in.expand(*q.shape[:-1], hz.shape[-2])
-    score, discount = torch.zeros(q.shape[:-1], device=p.device), 1.0
-    for h in range(policy.horizon):
-        others = (p + v * (h * cfg.dt))[..., None, None, :, :]
-        ubar, _ = obstacle_flow(cfg, q, goal, action, others, v[..., None, None, :, :], uav_mask, hz, hz_in,
-                                local=policy.mode == "ctfde", hazard_radius=hz_r)
-        new_q = q + torch.where(arrived.unsqueeze(-1), torch.zeros_like(ubar), ubar) * cfg.dt
-        segment = (new_q - q).norm(dim=-1)
-        path = path + segment
-        uav_dist = (new_q.unsqueeze(-2) - (p + v * ((h + 1) * cfg.dt))[..., None, None, :, :]).norm(dim=-1)
-        reward, arrived, _ = path_reward(cfg, new_q, start, goal, (new_q.unsqueeze(-2) - hz).norm(dim=-1), hz_present,
-                                         uav_dist, uav_mask.expand_as(uav_dist), segment, path, arrived)
-        score, discount, q = score + discount * reward, discount * policy.gamma, new_q
-    terminal = -(q - goal).norm(dim=-1).square() / (2 * (start - goal).norm(dim=-1).clamp(min=1e-6) * cfg.v0 * cfg.dt)
-    return score + discount * torch.where(arrived, torch.zeros_like(terminal), terminal)
 
 
 def _timed(fn, *args) -> float:
@@ -119,9 +85,9 @@ def bench_size(n_uavs: int, envs: int, seed: int, states: int, every: int, repea
         if step < every * (states - 1):
             td = env.step(policy(td))["next"]
     # warm-up: every path once
-    policy.scores(snapshots[0][1]), _reference_scores(policy, snapshots[0][1])
+    policy.scores(snapshots[0][1]), rollout_scores(policy, snapshots[0][1])
     _env_block(serial_env, seeds, 2), _env_block(wide, wide_seeds, 1)
-    blocks = {"new": lambda s: _timed(policy.scores, s), "old": lambda s: _timed(_reference_scores, policy, s),
+    blocks = {"new": lambda s: _timed(policy.scores, s), "old": lambda s: _timed(rollout_scores, policy, s),
               "env": lambda s: _env_block(wide, wide_seeds, horizon),
               "env_serial": lambda s: _env_block(serial_env, seeds, horizon * A)}
     per_state = []
@@ -130,7 +96,7 @@ def bench_size(n_uavs: int, envs: int, seed: int, states: int, every: int, repea
         for _ in range(repeats):  # interleaved rounds
             for k, block in blocks.items():
                 times[k].append(block(state))
-        new, old = policy.scores(state), _reference_scores(policy, state)
+        new, old = policy.scores(state), rollout_scores(policy, state)
         untied, differ = _same_choices(new, old)
         per_state.append({
             "step": step, **{f"{k}_s": statistics.median(v) for k, v in times.items()},

@@ -1,8 +1,10 @@
 """The fused lookahead (``planners/lookahead_kernels.py``) against the implementation it replaced.
 
-:func:`_scores_reference` is the lookahead as it was before the fused kernel: every imagined step
-calls the env's own :func:`~torchrl_ctfde.envs.planning.obstacle_flow` and
-:func:`~torchrl_ctfde.envs.reward.path_reward` on ``[*B, n, A, ...]`` candidate tensors. Both fly the
+:func:`~torchrl_ctfde.planners.lookahead_kernels.rollout_scores` is the lookahead as it was before
+the fused kernel: every imagined step calls the env's own
+:func:`~torchrl_ctfde.envs.planning.obstacle_flow` and :func:`~torchrl_ctfde.envs.reward.path_reward`
+on ``[*B, n, A, ...]`` candidate tensors (the brute-force per-UAV reference of ``test_planners.py``
+checks the planner independently). Both fly the
 same seeded instances; the scores must agree to ``rtol=1e-4, atol=1e-3`` and the chosen actions
 must be the same, except where the reference's two best candidates tie: a UAV-state ties when
 its best and second-best reference scores are within ``TIE = 2 * (1e-3 + 1e-4 |best|)`` (twice
@@ -15,67 +17,16 @@ import pytest
 import torch
 
 from torchrl_ctfde.envs import ScenarioConfig, UAVPathfindingEnv
-from torchrl_ctfde.envs.planning import obstacle_flow
-from torchrl_ctfde.envs.reward import path_reward
 from torchrl_ctfde.evaluation import reset_instances
 from torchrl_ctfde.planners import LookaheadIFDSPolicy
+from torchrl_ctfde.planners.lookahead_kernels import rollout_scores
 
 RTOL, ATOL = 1e-4, 1e-3
 
 
-@torch.no_grad()
-def _scores_reference(policy: LookaheadIFDSPolicy, td) -> torch.Tensor:
-    """``[*B, n, A]`` scores as the lookahead computed them before the fused kernel."""
-    cfg = policy.scenario
-    p = td.get(("agents", "position"))
-    v = td.get(("agents", "velocity"))
-    start, goal = td.get(("agents", "start")), td.get(("agents", "goal"))
-    path = td.get(("agents", "info", "path_length"))[..., 0]
-    arrived = td.get(("agents", "info", "reached"))[..., 0]
-    hz, hz_mask = td.get(("hazards", "position")), td.get(("hazards", "mask"))[..., 0]
-    hz_radius = td.get(("hazards", "radius"))[..., 0]
-    n, A = p.shape[-2], policy.actions.shape[0]
-    not_self = ~torch.eye(n, dtype=torch.bool, device=p.device)
-
-    def per_action(x):  # [*B, n, ...] -> [*B, n, A, ...]
-        return x.unsqueeze(p.dim() - 1).expand(*x.shape[: p.dim() - 1], A, *x.shape[p.dim() - 1:])
-
-    q = per_action(p)
-    start_a, goal_a, path_a, arrived_a = per_action(start), per_action(goal), per_action(path), per_action(arrived)
-    action = policy.actions.to(p.device).expand(*q.shape[:-1], 3)
-    uav_mask = not_self.unsqueeze(-2)
-    hz_pos, hz_in = hz.unsqueeze(-3).unsqueeze(-3), hz_mask.unsqueeze(-2).unsqueeze(-2)
-    hz_r = hz_radius.unsqueeze(-2).unsqueeze(-2)
-    uav_v = v.unsqueeze(-3).unsqueeze(-3)
-    hz_present = hz_in.expand(*q.shape[:-1], hz.shape[-2])
-    local = policy.mode == "ctfde"
-    score = torch.zeros(q.shape[:-1], device=p.device)
-    discount = 1.0
-    for h in range(policy.horizon):
-        others = (p + v * (h * cfg.dt)).unsqueeze(-3).unsqueeze(-3)
-        ubar, _ = obstacle_flow(cfg, q, goal_a, action, others, uav_v, uav_mask, hz_pos, hz_in,
-                                local=local, hazard_radius=hz_r)
-        ubar = torch.where(arrived_a.unsqueeze(-1), torch.zeros_like(ubar), ubar)
-        new_q = q + ubar * cfg.dt
-        segment = (new_q - q).norm(dim=-1)
-        path_a = path_a + segment
-        moved = (p + v * ((h + 1) * cfg.dt)).unsqueeze(-3).unsqueeze(-3)
-        uav_dist = (new_q.unsqueeze(-2) - moved).norm(dim=-1)
-        hz_dist = (new_q.unsqueeze(-2) - hz_pos).norm(dim=-1)
-        reward, arrived_a, _ = path_reward(cfg, new_q, start_a, goal_a, hz_dist, hz_present, uav_dist,
-                                           uav_mask.expand_as(uav_dist), segment, path_a, arrived_a)
-        score = score + discount * reward
-        discount *= policy.gamma
-        q = new_q
-    d = (q - goal_a).norm(dim=-1)
-    d0 = (start_a - goal_a).norm(dim=-1).clamp(min=1e-6)
-    terminal = -d.square() / (2 * d0 * cfg.v0 * cfg.dt)
-    return score + discount * torch.where(arrived_a, torch.zeros_like(terminal), terminal)
-
-
 def _assert_same_choices(policy: LookaheadIFDSPolicy, td) -> dict:
     """Scores close, actions equal outside ties (module docstring); returns what the state held."""
-    ref, got = _scores_reference(policy, td), policy.scores(td)
+    ref, got = rollout_scores(policy, td), policy.scores(td)
     torch.testing.assert_close(got, ref, rtol=RTOL, atol=ATOL)
     top2 = ref.topk(2, dim=-1).values
     tie = 2 * (ATOL + RTOL * top2[..., 0].abs())

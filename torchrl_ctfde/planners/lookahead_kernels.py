@@ -33,9 +33,11 @@ from typing import NamedTuple
 
 import torch
 
+from torchrl_ctfde.envs.planning import obstacle_flow
+from torchrl_ctfde.envs.reward import path_reward
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 
-__all__ = ["lookahead_scores"]
+__all__ = ["lookahead_scores", "rollout_scores"]
 
 _EPS = 1e-6  # ifds_flow's floor of distances and of Gamma - 1
 _EXP_CLIP = 30.0  # ifds_flow's bound on the exponent of eq. (9.1)
@@ -273,3 +275,48 @@ def lookahead_scores(
     terminal = -d_goal.square() / (2 * d0 * cfg.v0 * cfg.dt)
     score = score + discount * torch.where(arrived, torch.zeros_like(terminal), terminal)
     return score.reshape(*lead, n, A)
+
+
+@torch.no_grad()
+def rollout_scores(policy, td) -> torch.Tensor:
+    """``[*B, n, A]``: :func:`lookahead_scores` rolled out with the env's own flow and reward, per imagined step.
+
+    The readable reference of the fused kernel (and the lookahead as it was before it): every
+    candidate of every UAV flies ``policy.horizon`` steps of
+    :func:`~torchrl_ctfde.envs.planning.obstacle_flow` over all obstacles, scored by
+    :func:`~torchrl_ctfde.envs.reward.path_reward`; several times slower, the same numbers up to
+    float rounding (a distance within rounding of a threshold can land on its other side).
+
+    Args:
+        policy: a :class:`~torchrl_ctfde.planners.LookaheadIFDSPolicy` (its scenario, mode,
+            candidates, horizon and discount).
+        td: what the policy reads.
+    """
+    cfg, A, get = policy.scenario, policy.actions.shape[0], td.get
+    p, v, start, goal = (get(("agents", k)) for k in ("position", "velocity", "start", "goal"))
+    path, arrived = (get(("agents", "info", k))[..., 0] for k in ("path_length", "reached"))
+    hz = get(("hazards", "position"))[..., None, None, :, :]  # [*B, 1, 1, m, 3]: against every UAV and candidate
+    hz_in, hz_r = (get(("hazards", k))[..., 0][..., None, None, :] for k in ("mask", "radius"))
+    n, d = p.shape[-2], p.dim() - 1
+
+    def per_action(x):  # [*B, n, ...] -> [*B, n, A, ...]
+        return x.unsqueeze(d).expand(*x.shape[:d], A, *x.shape[d:])
+
+    q, start, goal, path, arrived = map(per_action, (p, start, goal, path, arrived))
+    action = policy.actions.to(p.device).expand(*q.shape[:-1], 3)
+    uav_mask = ~torch.eye(n, dtype=torch.bool, device=p.device).unsqueeze(-2)
+    hz_present = hz_in.expand(*q.shape[:-1], hz.shape[-2])
+    score, discount = torch.zeros(q.shape[:-1], device=p.device), 1.0
+    for h in range(policy.horizon):
+        others = (p + v * (h * cfg.dt))[..., None, None, :, :]
+        ubar, _ = obstacle_flow(cfg, q, goal, action, others, v[..., None, None, :, :], uav_mask, hz, hz_in,
+                                local=policy.mode == "ctfde", hazard_radius=hz_r)
+        new_q = q + torch.where(arrived.unsqueeze(-1), torch.zeros_like(ubar), ubar) * cfg.dt
+        segment = (new_q - q).norm(dim=-1)
+        path = path + segment
+        uav_dist = (new_q.unsqueeze(-2) - (p + v * ((h + 1) * cfg.dt))[..., None, None, :, :]).norm(dim=-1)
+        reward, arrived, _ = path_reward(cfg, new_q, start, goal, (new_q.unsqueeze(-2) - hz).norm(dim=-1), hz_present,
+                                         uav_dist, uav_mask.expand_as(uav_dist), segment, path, arrived)
+        score, discount, q = score + discount * reward, discount * policy.gamma, new_q
+    terminal = -(q - goal).norm(dim=-1).square() / (2 * (start - goal).norm(dim=-1).clamp(min=1e-6) * cfg.v0 * cfg.dt)
+    return score + discount * torch.where(arrived, torch.zeros_like(terminal), terminal)
