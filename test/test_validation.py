@@ -9,7 +9,7 @@ from torchrl_ctfde.config import AlgoConfig, ExplorationConfig, ModelConfig, Opt
 from torchrl_ctfde.training import CONF_DIR, variant_defaults
 from torchrl_ctfde.validation import check_choice, check_int, check_number, require
 
-VARIANT_FLAGS = ("name", "env_mode", "mean_field", "critic", "model_based")
+VARIANT_FLAGS = ("name", "env_mode", "mean_field")  # every algorithm; MADDPG also needs algo.critic
 
 
 def test_messages_name_the_key_the_range_and_the_value():
@@ -69,3 +69,9 @@ def test_variant_flags_live_in_the_variant_files_only():
     assert [table[n].model_based for n in ("ctfde", "ctfde_mpc", "ctfde_mpc_fixed")] == [False, True, True]
     with pytest.raises(ValueError, match="qmix"):
         variant_defaults("qmix")
+    # a MADDPG variant must name its critic; an algorithm without a critic must not
+    with pytest.raises(ValueError, match="algo.critic"):
+        AlgoConfig(name="x", env_mode="ctfde", mean_field=True)
+    with pytest.raises(ValueError, match="algo.critic"):
+        AlgoConfig(name="x", env_mode="ctfde", mean_field=True, trainer="residual_search", critic="centralised")
+    assert table["ifds_residual_search"].critic is None and table["lookahead_distillation"].critic is None
