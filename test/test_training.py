@@ -323,3 +323,25 @@ def test_a_checkpoint_of_the_older_loop_is_refused_naming_the_fix(tmp_path):
                 "wall_time": 0.0}, tmp_path / CHECKPOINT)
     with pytest.raises(ValueError, match="older training loop .* start a new run directory"):
         train(load_train_config(*SMOKE, "logger.plots=false"), tmp_path, seed=0)
+
+
+def test_a_run_stopped_after_its_last_iteration_validates_its_final_actor_on_resume(tmp_path, monkeypatch):
+    from torchrl_ctfde import stopping
+    from torchrl_ctfde.training import harness, load_train_config, train
+
+    cfg = load_train_config(*SMOKE, "logger.plots=false", "collector.total_frames=320", "logger.eval_every=2")
+    real = harness.MADDPGTraining.iteration
+
+    def last_then_stop(self, frames):  # the signal arrives during the run's last iteration
+        out = real(self, frames)
+        if frames + out[0] >= 320:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return out
+
+    monkeypatch.setattr(harness.MADDPGTraining, "iteration", last_then_stop)
+    with pytest.raises(stopping.TrainingStopped):
+        train(cfg, tmp_path, seed=0)
+    monkeypatch.undo()
+    assert _steps(tmp_path / "scalars" / "eval" / "return.csv") == [160]  # the last iteration was not validated
+    train(cfg, tmp_path, seed=0)
+    assert _steps(tmp_path / "scalars" / "eval" / "return.csv") == [160, 320]  # validated before saved as complete

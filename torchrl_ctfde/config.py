@@ -373,8 +373,8 @@ class DistillConfig:
     ``seed_base + 100000 seed + 1000 round`` on) of every swarm size in ``sizes``, labels every
     visited UAV-state with the lookahead's action (``horizon`` imagined steps; states whose two
     best candidates score within ``tie_tolerance`` are not labelled), aggregates them in a replay
-    buffer of ``buffer_size`` UAV-states and fits the actor by ``epochs`` passes' worth of
-    ``batch_size`` minibatches at learning rate ``lr``.
+    buffer of ``buffer_size`` UAV-states (the oldest overwritten past it) and fits the actor by
+    ``epochs`` passes' worth of ``batch_size`` minibatches at learning rate ``lr``.
     """
 
     rounds: int = 6

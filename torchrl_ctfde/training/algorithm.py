@@ -21,7 +21,7 @@ class TrainingAlgorithm(abc.ABC):
     Attributes:
         actor: the deterministic actor the harness validates and saves (``actor.pt``).
         envs: the envs whose random generators a checkpoint holds.
-        progress_unit: what the progress bar counts (``"frames"`` or ``"gen"``).
+        progress_unit: what the progress bar counts (``"frames"``, ``"gen"``, ``"round"``...).
         checkpoint_every_iteration: a checkpoint after each iteration (else every
             ``checkpoint.interval_frames`` frames).
         validate_every_iteration: a validation after each iteration (else every

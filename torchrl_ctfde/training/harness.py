@@ -169,11 +169,14 @@ class _Run:
         # the actor with the best validation score so far (what actor.pt holds with logger.select_best)
         self.best = {"score": -float("inf"), "frames": 0, "actor": None}
         self.saved = {"frames": None, "complete": False}  # checkpoint.pt on disk: its frames, whether final
+        self.validated_frames: Optional[int] = None  # the frame count of the last validation
         self.log = CSVLogger(exp_name=".", log_dir=str(run_dir)).log_scalar
         self.eval_env = build_env(cfg.env, cfg.algo, num_envs=cfg.logger.eval_instances, seed=cfg.logger.eval_seed)
         ckpt = run_dir / CHECKPOINT
         state = torch.load(ckpt, weights_only=False) if ckpt.exists() else None
-        if state is not None and "rng" in state and "envs" not in state["rng"]:
+        if state is not None and "env" in state.get("rng", {}):  # a MADDPG run of the loop before the harness
+            state["rng"]["envs"] = [state["rng"].pop("env")]
+        if state is not None and ("search" in state or "envs" not in state.get("rng", {})):
             raise ValueError(f"{ckpt} was written by an older training loop and does not resume: start a new run "
                              f"directory (its actor files still load with load_actor_checkpoint).")
         self.tuned = tuned_constant(cfg, seed, run_dir / TUNED_FILE)
@@ -188,6 +191,7 @@ class _Run:
             self.iteration, self.frames, self.wall_before = state["iteration"], state["frames"], state["wall_time"]
             self.saved.update(frames=self.frames, complete=state.get("complete", False))
             self.best = state.get("best", self.best)
+            self.validated_frames = state.get("validated_frames")
             _set_rng_state(state["rng"], self.algorithm.envs)
             _truncate_scalars(run_dir, self.frames)
         else:
@@ -203,7 +207,8 @@ class _Run:
     def checkpoint(self, complete: bool = False) -> None:
         state = {"complete": complete, "iteration": self.iteration, "frames": self.frames, "wall_time": self.wall(),
                  "components": self.algorithm.state_dict(), "rng": _rng_state(self.algorithm.envs),
-                 "config": OmegaConf.to_container(OmegaConf.structured(self.cfg)), "best": self.best}
+                 "config": OmegaConf.to_container(OmegaConf.structured(self.cfg)), "best": self.best,
+                 "validated_frames": self.validated_frames}
         write_checkpoint(state, self.run_dir, keep=self.cfg.checkpoint.keep, previous_frames=self.saved["frames"])
         self.saved["frames"] = self.frames
         self._save_actor_files()
@@ -223,6 +228,7 @@ class _Run:
         metrics = evaluate_policy(self.eval_env, actor, self.cfg.logger.eval_seed)
         for k in ("return", "success", "collisions", "path_length", "steps"):
             self.log(f"eval/{k}", metrics[k], step=self.frames)
+        self.validated_frames = self.frames
         score = float(penalised_return(metrics["return"], metrics["collisions"]))
         if score > self.best["score"]:
             self.best.update(score=score, frames=self.frames,
@@ -280,8 +286,7 @@ class _Run:
         # a finished run resumed (e.g. the seeds before a stopped one) logs nothing twice; one resumed
         # with a larger budget has run new iterations and is validated again
         if not (self.saved["complete"] and self.saved["frames"] == self.frames):
-            just_validated = self.algorithm.validate_every_iteration or self.iteration % self.cfg.logger.eval_every == 0
-            if not just_validated or self.best["actor"] is None:
+            if self.validated_frames != self.frames or self.best["actor"] is None:
                 self.validate_and_select()  # else the loop has just validated this actor
             self.checkpoint(complete=True)
         actor = load_actor_checkpoint(self.run_dir / ACTOR_FILE).policy  # rebuilt as the tables load it

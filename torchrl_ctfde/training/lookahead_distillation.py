@@ -10,13 +10,16 @@ Structured Prediction to No-Regret Online Learning"):
    (:class:`~torchrl_ctfde.planners.LookaheadIFDSPolicy`: envs x UAVs x candidates in one batched
    call per step); states where the teacher's two best candidates tie carry no label
    (:func:`~torchrl_ctfde.objectives.teacher_labels`) and are not stored;
-3. the labelled states join the aggregate (a TorchRL replay buffer over all rounds), one row per
-   UAV-state, so states of every swarm size train the same per-UAV actor;
+3. the labelled states join the aggregate (a TorchRL replay buffer over the rounds, one row per
+   UAV-state, so states of every swarm size train the same per-UAV actor; past
+   ``distill.buffer_size`` states the oldest are overwritten);
 4. the actor is fitted by ``distill.epochs`` passes' worth of minibatches of the aggregate with
    :class:`~torchrl_ctfde.objectives.ActionDistillationLoss`.
 
 The harness validates the actor after every round and keeps the best round's (validation
-instances only), so a round that dips is not the one saved.
+instances only), so a round that dips is not the one saved. A stop signal ends a round between
+swarm sizes or gradient steps: the states labelled so far stay in the aggregate and the round
+counts as flown.
 """
 from __future__ import annotations
 
@@ -29,6 +32,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
 
+from torchrl_ctfde import stopping
 from torchrl_ctfde.config import EnvConfig, TrainConfig
 from torchrl_ctfde.envs.episodes import episode_summary, reset_instances
 from torchrl_ctfde.modules.actor_critic import start_actor_at
@@ -146,23 +150,30 @@ class LookaheadDistillationTraining(TrainingAlgorithm):
 
         first = dc.seed_base + 100_000 * self.seed + 1000 * self.round
         for env in self.envs:
+            if stopping.requested() is not None:  # a signal's safe point: the states labelled so far are kept
+                break
             seeds = list(range(first, first + dc.instances))
             with torch.no_grad():
                 out = episode_summary(env, flier, tensordict=reset_instances(env, seeds), on_step=keep)
             returns.append(float(out["return"].mean()))
-        updates = max(1, math.ceil(dc.epochs * len(self.buffer) / dc.batch_size))
+        updates = math.ceil(dc.epochs * len(self.buffer) / dc.batch_size)
         losses = []
         for _ in range(updates):
+            if stopping.requested() is not None:
+                break
             loss = self.loss(self.buffer.sample())["loss_distillation"]
             loss.backward()
             self.optim.step()
             self.optim.zero_grad(set_to_none=True)
             losses.append(loss.item())
         self.round += 1
-        stats = {"train/episode_return": returns[0], "distill/loss": sum(losses) / len(losses),
-                 "distill/loss_last": losses[-1], "distill/labelled_fraction": labelled / max(visited, 1),
-                 "distill/aggregate": float(len(self.buffer)), "distill/updates": float(updates)}
-        for n, r in zip(dc.sizes[1:], returns[1:]):
+        nan = float("nan")
+        stats = {"train/episode_return": returns[0] if returns else nan,
+                 "distill/loss": sum(losses) / len(losses) if losses else nan,
+                 "distill/loss_last": losses[-1] if losses else nan,
+                 "distill/labelled_fraction": labelled / max(visited, 1),
+                 "distill/aggregate": float(len(self.buffer)), "distill/updates": float(len(losses))}
+        for n, r in zip(dc.sizes[1:], returns[1:]):  # the sizes flown before a stop
             stats[f"train/episode_return_u{n}"] = r
         return flown, stats
 
