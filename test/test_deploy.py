@@ -142,12 +142,21 @@ def test_every_committed_checkpoint_exports_and_acts_as_in_the_tables(name, tmp_
     path = Path(REPO) / "checkpoints" / f"{name}.pt"
     method = load_actor_checkpoint(path, name=name)
     runtime = SwarmRuntime.load(export_policy(path, tmp_path / f"{name}.pt2"))
-    obs = torch.randn(6, runtime.observation_dim, generator=torch.Generator().manual_seed(0))
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.randn(6, runtime.observation_dim, generator=gen)
     spread = torch.arange(6.0).unsqueeze(-1) * torch.tensor([3.0, 0.0, 0.0])  # apart: no shield acts
     td = TensorDict({("agents", "observation"): obs, ("agents", "position"): spread}, batch_size=[6])
+    inputs = (obs,)
+    if method.spec.neighbours:  # the neighbour-set layout: the set (some slots present) and the path share
+        k = method.spec.neighbours
+        neighbours = torch.cat([torch.randn(6, k, 6, generator=gen), (torch.rand(6, k, 1, generator=gen) < 0.6).float()], -1)
+        share = torch.rand(6, 1, generator=gen)
+        td.set(("agents", "neighbour_set"), neighbours)
+        td.set(("agents", "path_share"), share)
+        inputs = (obs, neighbours, share)
     with torch.no_grad():
         expected = method.policy(td)["agents", "action"]
-    torch.testing.assert_close(runtime.policy(obs), expected, rtol=0, atol=1e-6)
+    torch.testing.assert_close(runtime.policy(*inputs), expected, rtol=0, atol=1e-6)
 
 
 def test_actor_file_with_varying_actions_exports_and_acts_as_in_the_tables(tmp_path):
