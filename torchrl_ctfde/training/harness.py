@@ -47,7 +47,7 @@ from torchrl_ctfde.training.ray_collection import CollectorWorkerLost
 from torchrl_ctfde.training.residual_search import ResidualSearchTraining
 
 __all__ = ["ALGORITHMS", "ACTOR_FILE", "CHECKPOINT", "TUNE_SEED_BASE", "evaluate_policy", "train", "train_seeds",
-           "tuned_constant"]
+           "run_tuned_constant"]
 
 #: The training loops, by ``algo.trainer``.
 ALGORITHMS = {"maddpg": MADDPGTraining, "residual_search": ResidualSearchTraining,
@@ -74,7 +74,7 @@ def evaluate_policy(env, policy, seed: int) -> Dict[str, float]:
     return {k: float(v.float().mean()) for k, v in out.items()}
 
 
-def tuned_constant(cfg: TrainConfig, seed: int, path: Optional[Path] = None) -> TunedIFDSPolicy:
+def run_tuned_constant(cfg: TrainConfig, seed: int, path: Path) -> TunedIFDSPolicy:
     """The run's tuned constant: the best constant IFDS action on training-side instances.
 
     A ``model.tune_points``-per-component grid search on ``model.tune_instances`` instances from
@@ -88,12 +88,10 @@ def tuned_constant(cfg: TrainConfig, seed: int, path: Optional[Path] = None) -> 
     kwargs = dict(n_uavs=env.n_uavs, change_interval=env.change_interval, n_targets=env.n_targets,
                   mode=cfg.algo.env_mode, points=cfg.model.tune_points, max_steps=env.max_steps,
                   n_hazards=env.n_hazards, scenario=env.scenario, device=env.device, progress=cfg.logger.progress)
-    if cfg.logger.progress and (path is None or not Path(path).is_file()):
+    if cfg.logger.progress and not Path(path).is_file():
         # the grid's first episode step comes only after its batched env is built: say what is coming
         torchrl_logger.info(f"tuning the constant IFDS action: {cfg.model.tune_points ** 3} grid points x "
                             f"{cfg.model.tune_instances} instances of {env.max_steps} steps")
-    if path is None:
-        return TunedIFDSPolicy.tune(seeds, **kwargs)
     return TunedIFDSPolicy.load_or_tune(path, seeds, **kwargs)
 
 
@@ -179,7 +177,7 @@ class _Run:
         if state is not None and ("search" in state or "envs" not in state.get("rng", {})):
             raise ValueError(f"{ckpt} was written by an older training loop and does not resume: start a new run "
                              f"directory (its actor files still load with load_actor_checkpoint).")
-        self.tuned = tuned_constant(cfg, seed, run_dir / TUNED_FILE)
+        self.tuned = run_tuned_constant(cfg, seed, run_dir / TUNED_FILE)
         center = None
         if actor_head(cfg.algo, cfg.model) == "residual":
             center = cfg.model.actor_center if cfg.model.actor_center is not None else self.tuned.action.tolist()
