@@ -19,7 +19,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
-from torchrl_ctfde.planners.lookahead_kernels import lookahead_scores
+from torchrl_ctfde.planners.lookahead_kernels import barrier_choice, lookahead_scores
 from torchrl_ctfde.planners.tuned_ifds import action_grid
 from torchrl_ctfde.validation import MODES, check_choice, check_int, check_number
 
@@ -71,11 +71,17 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         actions: torch.Tensor | Sequence[Sequence[float]] | None = None,
         horizon: int = 10,
         gamma: float = 1.0,
+        safety_margin: float | None = None,
+        safety_rate: float = 1.0,
     ):
         super().__init__()
         self.mode = check_choice("mode", mode, MODES)
         self.horizon = check_int("horizon", horizon)
         self.gamma = check_number("gamma", gamma, 0, 1, low_open=True)
+        if safety_margin is not None:
+            safety_margin = check_number("safety_margin", safety_margin, 0, self.scenario_bound(scenario))
+        self.safety_margin = safety_margin
+        self.safety_rate = check_number("safety_rate", safety_rate, 0, 1, low_open=True)
         actions = torch.as_tensor(action_grid(3) if actions is None else actions, dtype=torch.float32)
         if actions.dim() != 2 or actions.shape[-1] != 3 or actions.shape[0] < 1:
             raise ValueError(f"actions must have shape [A, 3], got {tuple(actions.shape)}.")
@@ -89,9 +95,17 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         ]
         self.out_keys = [("agents", "action")]
 
+    @staticmethod
+    def scenario_bound(scenario: ScenarioConfig | None) -> float:
+        """The largest ``safety_margin``: ``d_nei - rho_ij`` (separations are sensed within ``d_nei``)."""
+        cfg = scenario if scenario is not None else ScenarioConfig()
+        return cfg.d_nei - cfg.rho_ij
+
     @torch.no_grad()
-    def scores(self, td: TensorDictBase) -> torch.Tensor:
-        """``[*B, n, A]``: the score of every candidate action of every UAV."""
+    def scores(self, td: TensorDictBase, separation: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """``[*B, n, A]``: the score of every candidate action of every UAV (and, with ``separation``,
+        the ``[*B, n, A, H + 1]`` predicted separations of
+        :func:`~torchrl_ctfde.planners.lookahead_kernels.lookahead_scores`)."""
         return lookahead_scores(
             self.scenario,
             td.get(("agents", "position")), td.get(("agents", "velocity")),
@@ -99,11 +113,20 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
             td.get(("agents", "info", "path_length"))[..., 0], td.get(("agents", "info", "reached"))[..., 0],
             td.get(("hazards", "position")), td.get(("hazards", "mask"))[..., 0],
             td.get(("hazards", "radius"))[..., 0],
-            self.actions, self.horizon, self.gamma, local=self.mode == "ctfde",
+            self.actions, self.horizon, self.gamma, local=self.mode == "ctfde", separation=separation,
         )
 
+    def choose(self, score: torch.Tensor, separation: torch.Tensor | None = None) -> torch.Tensor:
+        """``[*B, n]``: the index of the candidate each UAV flies, from :meth:`scores`' outputs."""
+        if self.safety_margin is None:
+            return score.argmax(-1)  # the first of equal maxima
+        return barrier_choice(score, separation, self.scenario.rho_ij, self.safety_margin, self.safety_rate)
+
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        best = self.scores(td).argmax(-1)  # the first of equal maxima
+        if self.safety_margin is None:
+            best = self.choose(self.scores(td))
+        else:
+            best = self.choose(*self.scores(td, separation=True))
         return td.set(("agents", "action"), self.actions.to(best.device)[best])
 
     def __repr__(self) -> str:

@@ -37,7 +37,7 @@ from torchrl_ctfde.envs.planning import obstacle_flow
 from torchrl_ctfde.envs.reward import path_reward
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 
-__all__ = ["lookahead_scores", "rollout_scores"]
+__all__ = ["barrier_choice", "lookahead_scores", "rollout_scores"]
 
 _EPS = 1e-6  # ifds_flow's floor of distances and of Gamma - 1
 _EXP_CLIP = 30.0  # ifds_flow's bound on the exponent of eq. (9.1)
@@ -73,7 +73,8 @@ def lookahead_scores(
     horizon: int,
     gamma: float,
     local: bool,
-) -> torch.Tensor:
+    separation: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Discounted imagined return of every candidate action of every UAV, plus the terminal cost.
 
     The rollout of :class:`~torchrl_ctfde.planners.LookaheadIFDSPolicy`: each UAV flies
@@ -93,9 +94,12 @@ def lookahead_scores(
         gamma: discount of the imagined rewards.
         local: ``True`` (CTFDE): only the UAVs within ``d_nei`` bend the flow; ``False`` (CTPDE):
             every other UAV does. Hazards act within ``d_nei`` in both.
+        separation: also return each candidate's predicted separation: now (``h = 0``) and after
+            every imagined step ``h = 1 .. H``, the distance from the UAV to the nearest other UAV
+            at its predicted position, capped at ``d_nei`` (``d_nei`` for a UAV parked now).
 
     Returns:
-        ``[*B, n, A]`` scores.
+        ``[*B, n, A]`` scores, and with ``separation`` the ``[*B, n, A, H + 1]`` separations.
 
     Examples:
         >>> import torch
@@ -250,8 +254,15 @@ def lookahead_scores(
     d0 = norm3(*(s - g for s, g in zip(start.reshape(E, n, 1, 3).to(dtype).unbind(-1), goal_c))).clamp(min=1e-6)
     r_goal = [qc - gc for qc, gc in zip(q, goal_c)]
     d_goal = norm3(*r_goal)
+    def nearest_uav(kept: _Pairs) -> torch.Tensor:
+        # every UAV pair nearer than d_nei is kept (keep_sq >= d_nei^2)
+        uav_pair = kept.col < n
+        return full((rows,), cfg.d_nei).scatter_reduce_(
+            0, kept.row[uav_pair], kept.dist[uav_pair], "amin").view(E, n, A)
+
     geometry = pairs(q, 0)
     score = torch.zeros(E, n, A, device=dev, dtype=dtype)
+    nearest = [nearest_uav(geometry)] if separation else []
     discount = 1.0
     for h in range(horizon):
         pull = -cfg.v0 / d_goal.clamp(min=cfg.v0 * cfg.dt)
@@ -268,12 +279,16 @@ def lookahead_scores(
         z = new_q[2]
         violation = ((segment < cfg.le_min) & ~now) | (z < cfg.h_min) | (z > cfg.h_max) | (path > cfg.le_total)
         r_avo = avoidance(geometry).view(E, n, A)
+        if separation:
+            nearest.append(nearest_uav(geometry))
         reward = -d_goal / d0 + cfg.r_b * now + r_avo - cfg.r_c * violation
         score = score + discount * torch.where(arrived, torch.zeros_like(reward), reward)
         discount *= gamma
         arrived, q = now, new_q
     terminal = -d_goal.square() / (2 * d0 * cfg.v0 * cfg.dt)
     score = score + discount * torch.where(arrived, torch.zeros_like(terminal), terminal)
+    if separation:
+        return score.reshape(*lead, n, A), torch.stack(nearest, -1).reshape(*lead, n, A, horizon + 1)
     return score.reshape(*lead, n, A)
 
 
@@ -320,3 +335,41 @@ def rollout_scores(policy, td) -> torch.Tensor:
         score, discount, q = score + discount * reward, discount * policy.gamma, new_q
     terminal = -(q - goal).norm(dim=-1).square() / (2 * (start - goal).norm(dim=-1).clamp(min=1e-6) * cfg.v0 * cfg.dt)
     return score + discount * torch.where(arrived, torch.zeros_like(terminal), terminal)
+
+
+def barrier_choice(score: torch.Tensor, separation: torch.Tensor, contact: float, margin: float, rate: float) -> torch.Tensor:
+    """``[*B, n]``: the candidate each UAV flies under a discrete-time barrier on its predicted separation.
+
+    With ``b_h = s_h - contact - margin`` (``s_h``: :func:`lookahead_scores`' separation after
+    ``h`` imagined steps, ``s_0`` now), a candidate is safe when its imagined flight keeps
+    ``b_h >= (1 - rate)^h min(b_0, 0)`` for every ``h = 1 .. H``: it never enters the margin, and
+    a UAV already inside it leaves at least at ``rate`` per step (the discrete-time control
+    barrier condition ``b_{h+1} >= (1 - rate) b_h`` where ``b_h < 0``). Each UAV flies its best-scoring
+    safe candidate; without one, the candidate of least violation
+    ``max_c min_h (b_h - (1 - rate)^h min(b_0, 0))``, and among equal violations the best score.
+    Ties go to the first candidate.
+
+    Args:
+        score: ``[*B, n, A]`` candidate scores.
+        separation: ``[*B, n, A, H + 1]`` predicted separations.
+        contact: the contact distance (``rho_ij``).
+        margin: the barrier's margin beyond ``contact``, ``>= 0``.
+        rate: in ``(0, 1]``.
+
+    Examples:
+        >>> import torch
+        >>> score = torch.tensor([[3.0, 2.0, 1.0]])
+        >>> sep = torch.tensor([[[1.0, 0.3], [1.0, 0.6], [1.0, 0.9]]])  # [n=1, A=3, H + 1 = 2]
+        >>> barrier_choice(score, sep, contact=0.4, margin=0.1, rate=1.0)  # candidate 0 would touch
+        tensor([1])
+        >>> barrier_choice(score, sep, contact=0.4, margin=0.6, rate=1.0)  # none safe: the farthest
+        tensor([2])
+    """
+    b = separation - (contact + margin)
+    steps = torch.arange(1, b.shape[-1], device=b.device, dtype=b.dtype)
+    floor = (1.0 - rate) ** steps * b[..., :1].clamp(max=0.0)
+    slack = (b[..., 1:] - floor).amin(-1)  # [*B, n, A]
+    safe = slack >= 0
+    best_slack = slack.amax(-1, keepdim=True)
+    allowed = torch.where(safe.any(-1, keepdim=True), safe, slack >= best_slack)
+    return torch.where(allowed, score, torch.full_like(score, -math.inf)).argmax(-1)
