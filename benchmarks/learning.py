@@ -13,6 +13,10 @@ fixed IFDS, ORCA-3D, the lookahead). Writes ``learning.json`` (per variant mean 
 over seeds; per seed the paired difference, the tuned-to-lookahead gap closed, the actions'
 spread), ``learning_curves.png`` and, with a world model, ``fig6.png`` (L_lambda, L_mu, mean N).
 
+``--sizes 12 24 48``: every run's ``actor.pt`` also flies ``--size-instances`` held-out instances
+(``--size-steps`` long) at each size, paired against the constant tuned at that size, beside the
+lookahead (``learning.json``'s ``sizes``).
+
 ``--references-only``: no training; the references and ``checkpoints/*.pt`` fly every
 ``--eval-seed`` set, each paired against the constant tuned with its own IFDS margin, beside the
 five-seed rows of ``learning.json`` on the same instances; writes ``heldout.md`` and ``heldout.json``.
@@ -100,6 +104,30 @@ def _figures(args, out: Path, results: Path, cfg, spec, tuned) -> None:
     plt.close(fig)
 
 
+def other_sizes(args, out: Path, results: Path, cfg) -> dict:
+    """Every run's ``actor.pt`` at the swarm sizes ``--sizes``, paired against the constant tuned at that size."""
+    seeds = list(range(args.eval_seed[0], args.eval_seed[0] + args.size_instances))
+    table = {}
+    for n in args.sizes:
+        spec = heldout_spec(args.size_steps, cfg.env.scenario.ifds_margin, n, cfg.env.change_interval)
+        base = fly(PolicyMethod(tuned_constant(results / "tuned_ifds", spec), mode="ctfde"), spec, seeds)
+        look = fly(PolicyMethod(LookaheadIFDSPolicy(spec.scenario, mode="ctfde"), mode="ctfde"), spec, seeds)
+        rows = {TUNED: paired_row(base, base["return"]), LOOKAHEAD: paired_row(look, base["return"])}
+        gap = look["return"].mean() - base["return"].mean()
+        for variant in args.variants:
+            per_seed = []
+            for seed in args.seeds:
+                got = fly(load_actor_checkpoint(out / variant / f"seed_{seed}" / "actor.pt"), spec, seeds)
+                per_seed.append({"seed": seed, **paired_row(got, base["return"]),
+                                 "gap_closed": float((got["return"] - base["return"]).mean() / gap)})
+                print(f"U{n} {variant} seed {seed}: {100 * per_seed[-1]['relative_vs_tuned']:+.1f}%, success "
+                      f"{per_seed[-1]['success']:.2f}, Co {per_seed[-1]['collisions']:.2f}", flush=True)
+            rows[variant] = {"per_seed": per_seed, **{k: ci95([r[k] for r in per_seed]) for k in
+                                                      ("relative_vs_tuned", "success", "collisions", "gap_closed")}}
+        table[f"U{n}"] = rows
+    return table
+
+
 def train_and_evaluate(args, out: Path, results: Path) -> dict:
     seeds = list(range(args.eval_seed[0], args.eval_seed[0] + args.instances))
     runs = {}
@@ -150,9 +178,10 @@ def train_and_evaluate(args, out: Path, results: Path) -> dict:
                 late.append(float(n[steps >= steps.max() - 0.1 * span].mean()))
         if early:
             claims["mean_horizon_first_tenth"], claims["mean_horizon_last_tenth"] = ci95(early), ci95(late)
+    sizes = other_sizes(args, out, results, cfg) if args.sizes else {}
     _figures(args, out, results, cfg, spec, tuned_constant(results / "tuned_ifds", spec))
     ref_summary = {name: paired_row(r, base) for name, r in refs.items()}
-    result = {"references": ref_summary, "variants": summary, "per_seed": per_seed, "claims": claims}
+    result = {"references": ref_summary, "variants": summary, "per_seed": per_seed, "claims": claims, "sizes": sizes}
     (results / "learning.json").write_text(json.dumps({"commit": source_commit(), "args": vars(args), **result}, indent=1))
     for name, m in {**ref_summary, **summary}.items():
         rel = m["relative_vs_tuned"]
@@ -227,6 +256,9 @@ def main(argv=None):
     parser.add_argument("--eval-seed", type=int, nargs="+", default=[10_000],
                         help="first seed of each held-out set (training: one set)")
     parser.add_argument("--eval-every", type=int, default=2, help="iterations (1,600 env steps each) between evaluations")
+    parser.add_argument("--sizes", type=int, nargs="*", default=[], help="also fly every run's actor at these swarm sizes")
+    parser.add_argument("--size-instances", type=int, default=16, help="held-out instances per extra size")
+    parser.add_argument("--size-steps", type=int, default=500, help="episode steps at the extra sizes")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default=str(RESULTS / "learning"), help="where the runs live")
     parser.add_argument("--results", default=str(RESULTS), help="where the JSON, tables and figures go")

@@ -24,6 +24,7 @@ __all__ = [
     "CheckpointConfig",
     "CollectorConfig",
     "DistillConfig",
+    "FinetuneConfig",
     "EnvConfig",
     "ExplorationConfig",
     "LoggerConfig",
@@ -40,7 +41,7 @@ __all__ = [
 ]
 
 #: The training loops the run harness drives (``algo.trainer``).
-TRAINERS = ("maddpg", "residual_search", "lookahead_distillation")
+TRAINERS = ("maddpg", "residual_search", "lookahead_distillation", "lookahead_guided_maddpg")
 
 
 @dataclass
@@ -134,6 +135,11 @@ class AlgoConfig:
         check_choice("algo.trainer", self.trainer, TRAINERS)
         if self.trainer == "maddpg":
             check_choice("algo.critic", self.critic, ("centralised", "local"))
+        elif self.trainer == "lookahead_guided_maddpg":
+            # one critic per UAV over its own observation and neighbour set: a swarm of any size
+            check_choice("algo.critic", self.critic, ("local",))
+            require(self.neighbours > 0, "algo.neighbours", "> 0 for algo.trainer=lookahead_guided_maddpg (its "
+                    "critic and actor read the neighbour set)", self.neighbours)
         else:
             require(self.critic is None and not self.model_based, "algo.critic",
                     f"null with algo.model_based=false for algo.trainer={self.trainer!r} (it trains no critic)",
@@ -401,6 +407,51 @@ class DistillConfig:
 
 
 @dataclass
+class FinetuneConfig:
+    """MADDPG fine-tuning of the distilled actor (``algo=lookahead_guided_maddpg``, :mod:`torchrl_ctfde.training.guided_maddpg`).
+
+    After the ``distill.rounds`` DAgger rounds, ``iterations`` iterations each fly ``instances``
+    fresh training-side instances (seeds ``seed_base + 100000 seed + 1000 iteration`` on) of every
+    size in ``distill.sizes`` with the actor and Gaussian noise of std ``sigma`` (action units),
+    keep every UAV-transition in a replay buffer of ``buffer_size``, then take
+    ``updates_per_iteration`` gradient steps of ``batch_size``: the per-UAV critic (``critic_cells``,
+    ``critic_lr``; with ``algo.model_based`` on the world model's multi-step targets, the world
+    model ``world_model_cells`` at ``world_model_lr``) and, after ``critic_warmup_iterations``,
+    the actor at ``actor_lr`` on the critic's normalised gradient plus ``bc_coef`` times the
+    Q-filtered cloning loss on the DAgger aggregate.
+    """
+
+    iterations: int = 8
+    instances: int = 32
+    sigma: float = 0.2
+    updates_per_iteration: int = 400
+    batch_size: int = 512
+    actor_lr: float = 2e-5
+    critic_lr: float = 3e-4
+    world_model_lr: float = 1e-3
+    critic_warmup_iterations: int = 2
+    bc_coef: float = 5.0
+    buffer_size: int = 500_000
+    critic_cells: List[int] = field(default_factory=lambda: [256, 256])
+    world_model_cells: List[int] = field(default_factory=lambda: [256, 256])
+    seed_base: int = 400_000
+
+    def __post_init__(self):
+        for key in ("iterations", "critic_warmup_iterations", "seed_base"):
+            check_int(f"finetune.{key}", getattr(self, key), 0)
+        for key in ("instances", "updates_per_iteration", "batch_size", "buffer_size"):
+            check_int(f"finetune.{key}", getattr(self, key))
+        for key in ("sigma", "bc_coef"):
+            check_number(f"finetune.{key}", getattr(self, key), 0)
+        for key in ("actor_lr", "critic_lr", "world_model_lr"):
+            check_number(f"finetune.{key}", getattr(self, key), 0, low_open=True)
+        for key in ("critic_cells", "world_model_cells"):
+            cells = list(getattr(self, key))
+            require(len(cells) >= 1 and all(isinstance(c, int) and c >= 1 for c in cells), f"finetune.{key}",
+                    "a non-empty list of positive widths", cells)
+
+
+@dataclass
 class TrainConfig:
     """``examples/ctfde_mpc.py``: train (and evaluate) one algorithm, for one or several seeds."""
 
@@ -414,6 +465,7 @@ class TrainConfig:
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     search: SearchConfig = field(default_factory=SearchConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
     seed: int = 0
     seeds: Optional[List[int]] = None  # several seeds: one run each, then mean +- std plots
     resume: Optional[str] = None  # a previous run directory to continue

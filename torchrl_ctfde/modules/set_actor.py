@@ -21,7 +21,8 @@ from torchrl.modules import MLP, TanhModule
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 from torchrl_ctfde.validation import check_int, require
 
-__all__ = ["NeighbourSetActor", "NeighbourSetNet", "make_neighbour_set_actor"]
+__all__ = ["FlatNeighbourSetNet", "NeighbourSetActor", "NeighbourSetNet", "flatten_neighbour_set_input",
+           "make_neighbour_set_actor"]
 
 _OBS_KEY = ("agents", "observation")
 _SET_KEY = ("agents", "neighbour_set")
@@ -153,6 +154,52 @@ class NeighbourSetNet(nn.Module):
         return self.rho(torch.cat([observation, pooled, path_share.to(pooled.dtype)], dim=-1))
 
 
+def flatten_neighbour_set_input(observation: torch.Tensor, neighbour_set: torch.Tensor,
+                                path_share: torch.Tensor) -> torch.Tensor:
+    """``(z^i, N^i, s^i)`` as one ``[*B, n, D + k F + 1]`` vector per UAV, what :class:`FlatNeighbourSetNet` reads.
+
+    Examples:
+        >>> import torch
+        >>> flatten_neighbour_set_input(torch.zeros(2, 6, 32), torch.zeros(2, 6, 4, 7), torch.zeros(2, 6, 1)).shape
+        torch.Size([2, 6, 61])
+    """
+    return torch.cat([observation, neighbour_set.flatten(-2), path_share.to(observation.dtype)], dim=-1)
+
+
+class FlatNeighbourSetNet(nn.Module):
+    """A :class:`NeighbourSetNet` read from the flat input of :func:`flatten_neighbour_set_input` (same parameters).
+
+    For losses and value estimators whose contract is one observation key (e.g.
+    :class:`~torchrl_ctfde.objectives.MultiStepModelValueEstimator`, whose world model imagines
+    that key): the vector is split back into the own observation, the ``k`` slots and the share,
+    and the wrapped net (not a copy) runs on them, so a gradient step through this view trains the
+    actor itself.
+
+    Examples:
+        >>> import torch
+        >>> net = NeighbourSetNet(32, k=4, num_cells=(16,), set_cells=(8,))
+        >>> z, nbrs, share = torch.randn(2, 6, 32), torch.rand(2, 6, 4, 7), torch.rand(2, 6, 1)
+        >>> flat = FlatNeighbourSetNet(net)(flatten_neighbour_set_input(z, nbrs, share))
+        >>> torch.equal(flat, net(z, nbrs, share))
+        True
+    """
+
+    def __init__(self, net: NeighbourSetNet):
+        super().__init__()
+        self.net = net
+        self.in_features = net.observation_dim + net.k * net.set_features + 1
+
+    def forward(self, flat: torch.Tensor) -> torch.Tensor:
+        net = self.net
+        if flat.shape[-1] != self.in_features:
+            raise ValueError(f"FlatNeighbourSetNet: the input must have {self.in_features} features "
+                             f"(observation {net.observation_dim} + {net.k} x {net.set_features} + 1), "
+                             f"got shape {tuple(flat.shape)}.")
+        d, set_end = net.observation_dim, net.observation_dim + net.k * net.set_features
+        slots = flat[..., d:set_end].unflatten(-1, (net.k, net.set_features))
+        return net(flat[..., :d], slots, flat[..., set_end:])
+
+
 class NeighbourSetActor(TensorDictSequential):
     """Shared-parameter deterministic actor ``a^i = pi(z^i, N^i, s^i)`` over the neighbour-set layout.
 
@@ -228,6 +275,26 @@ class NeighbourSetActor(TensorDictSequential):
     def net(self) -> NeighbourSetNet:
         """The :class:`NeighbourSetNet` (tensors in, pre-activation out), e.g. for export."""
         return self.module[0].module
+
+    def flat_view(self, input_key: NestedKey = ("agents", "policy_input")) -> TensorDictSequential:
+        """This actor reading one key, the :func:`flatten_neighbour_set_input` vector, with its own parameters.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> actor = make_neighbour_set_actor(32, k=4, num_cells=(16,), set_cells=(8,))
+            >>> td = TensorDict({"agents": {"observation": torch.randn(5, 6, 32), "neighbour_set": torch.rand(5, 6, 4, 7),
+            ...                             "path_share": torch.rand(5, 6, 1)}}, batch_size=[5])
+            >>> flat = TensorDict({("agents", "policy_input"): flatten_neighbour_set_input(
+            ...     td["agents", "observation"], td["agents", "neighbour_set"], td["agents", "path_share"])}, [5])
+            >>> torch.equal(actor.flat_view()(flat)["agents", "action"], actor(td)["agents", "action"])
+            True
+        """
+        head, tanh = self.module[0], self.module[1]
+        return TensorDictSequential(
+            TensorDictModule(FlatNeighbourSetNet(self.net), in_keys=[input_key], out_keys=list(head.out_keys)),
+            tanh,
+        )
 
 
 def make_neighbour_set_actor(

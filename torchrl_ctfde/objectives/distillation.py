@@ -7,6 +7,7 @@ lookahead's candidate scores into labels and weights.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -57,6 +58,13 @@ def teacher_labels(scores: torch.Tensor, actions: torch.Tensor, tie_tolerance: f
 class ActionDistillationLoss(LossModule):
     """Weighted mean squared error between the actor's action and the teacher's, on the box's scale.
 
+    With a ``value_network`` it is the Q-filtered behaviour cloning of Nair et al. (2018,
+    "Overcoming Exploration in Reinforcement Learning with Demonstrations"): a labelled state is
+    cloned only where the critic rates the teacher's action above the actor's,
+    ``Q(z_s, a*_s) > Q(z_s, pi(z_s))``; elsewhere its weight is 0, so the critic's gradient alone
+    moves the actor there. The filtered sum is still divided by the labelled states' weight, so the
+    cloning term fades as the actor overtakes the teacher. The filter is evaluated without gradients.
+
     ``loss_distillation = sum_s w_s ||(pi(z_s) - a*_s) / (high - low)||^2 / (d sum_s w_s)``: the
     action error as a fraction of the box width per component, averaged over the labelled states
     (weight ``w_s``: :func:`teacher_labels`; states of weight 0 contribute nothing). The actor's
@@ -66,10 +74,14 @@ class ActionDistillationLoss(LossModule):
     Args:
         actor_network: the actor (reads its ``in_keys``, writes the action key).
         action_low, action_high: the action box.
+        value_network: ``None`` (plain distillation) or the Q-filter's critic, reading the actor's
+            inputs and the action key and writing the ``value`` key.
 
     Keys (``set_keys``): ``action`` (the actor's output, ``("agents", "action")``),
-    ``teacher_action`` (``("agents", "teacher_action")``) and ``weight``
-    (``("agents", "teacher_weight")``).
+    ``teacher_action`` (``("agents", "teacher_action")``), ``weight``
+    (``("agents", "teacher_weight")``) and ``value`` (the critic's output,
+    ``("agents", "state_action_value")``). The output also holds ``labelled_fraction`` and, with a
+    critic, ``q_filter_fraction`` (the share of labelled states the filter keeps).
 
     Examples:
         >>> import torch
@@ -85,6 +97,10 @@ class ActionDistillationLoss(LossModule):
         >>> out["loss_distillation"].backward()
         >>> 0.0 < out["loss_distillation"].item() < 1.0
         True
+        >>> from torchrl_ctfde.modules import make_critic
+        >>> filtered = ActionDistillationLoss(actor, value_network=make_critic(8, 1, centralised=False, num_cells=[16]))
+        >>> 0.0 <= filtered(td)["q_filter_fraction"].item() <= 1.0
+        True
     """
 
     @dataclass
@@ -92,14 +108,28 @@ class ActionDistillationLoss(LossModule):
         action: tuple = ("agents", "action")
         teacher_action: tuple = ("agents", "teacher_action")
         weight: tuple = ("agents", "teacher_weight")
+        value: tuple = ("agents", "state_action_value")
 
     default_keys = _AcceptedKeys
 
     def __init__(self, actor_network: TensorDictModuleBase, action_low: float = ACTION_LOW,
-                 action_high: float = ACTION_HIGH):
+                 action_high: float = ACTION_HIGH, value_network: Optional[TensorDictModuleBase] = None):
         super().__init__()
         self.actor_network = actor_network
         self.action_low, self.action_high = float(action_low), float(action_high)
+        # held by reference: the critic is trained (and saved) by the loss that owns it
+        self.__dict__["value_network"] = value_network
+
+    @torch.no_grad()
+    def q_filter(self, tensordict: TensorDictBase, action: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """``[*B, n]``: whether the critic rates the teacher's action above the actor's."""
+        keys, critic = self.tensor_keys, self.value_network
+        inputs = tensordict.select(*(k for k in critic.in_keys if k != keys.action))
+
+        def value(a):
+            return critic(inputs.clone(False).set(keys.action, a)).get(keys.value).squeeze(-1)
+
+        return value(target.to(action.dtype)) > value(action.detach())
 
     @property
     def in_keys(self):
@@ -111,7 +141,12 @@ class ActionDistillationLoss(LossModule):
         action = out.get(keys.action)
         target = tensordict.get(keys.teacher_action)
         weight = tensordict.get(keys.weight).to(action.dtype)
-        err = ((action - target) / (self.action_high - self.action_low)).pow(2).mean(-1)
         labelled = weight.sum()
-        loss = (weight * err).sum() / labelled.clamp(min=1.0)
-        return TensorDict({"loss_distillation": loss, "labelled_fraction": (labelled / weight.numel()).detach()}, [])
+        out = {"labelled_fraction": (labelled / weight.numel()).detach()}
+        if self.value_network is not None:
+            weight = weight * self.q_filter(tensordict, action, target).to(weight.dtype)
+            out["q_filter_fraction"] = (weight.sum() / labelled.clamp(min=1.0)).detach()
+        err = ((action - target) / (self.action_high - self.action_low)).pow(2).mean(-1)
+        # over the labelled states, filtered or not: cloning fades as the filter keeps fewer of them
+        out["loss_distillation"] = (weight * err).sum() / labelled.clamp(min=1.0)
+        return TensorDict(out, [])

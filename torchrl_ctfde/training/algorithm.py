@@ -8,7 +8,7 @@ a subclass of :class:`TrainingAlgorithm` registered in the harness's ``ALGORITHM
 from __future__ import annotations
 
 import abc
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 from tensordict.nn import TensorDictModuleBase
 
@@ -26,6 +26,8 @@ class TrainingAlgorithm(abc.ABC):
             ``checkpoint.interval_frames`` frames).
         validate_every_iteration: a validation after each iteration (else every
             ``logger.eval_every`` iterations).
+        teacher: the planner a guided algorithm learns from, or ``None``; the harness validates it
+            once and draws it as a reference line of the learning curves.
     """
 
     actor: TensorDictModuleBase
@@ -33,6 +35,7 @@ class TrainingAlgorithm(abc.ABC):
     progress_unit: str = "frames"
     checkpoint_every_iteration: bool = False
     validate_every_iteration: bool = False
+    teacher: Optional[TensorDictModuleBase] = None
 
     def start(self, frames: int) -> None:
         """Called once per process before the first iteration, after a resumed state is loaded."""

@@ -40,6 +40,7 @@ from torchrl_ctfde.evaluation import load_actor_checkpoint
 from torchrl_ctfde.planners import TunedIFDSPolicy
 from torchrl_ctfde.training.algorithm import TrainingAlgorithm
 from torchrl_ctfde.training.builders import build_env, policy_spec
+from torchrl_ctfde.training.guided_maddpg import LookaheadGuidedMADDPGTraining
 from torchrl_ctfde.training.lookahead_distillation import LookaheadDistillationTraining
 from torchrl_ctfde.training.maddpg import MADDPGTraining
 from torchrl_ctfde.training.plots import plot_run, plot_seeds
@@ -51,7 +52,8 @@ __all__ = ["ALGORITHMS", "ACTOR_FILE", "CHECKPOINT", "TUNE_SEED_BASE", "evaluate
 
 #: The training loops, by ``algo.trainer``.
 ALGORITHMS = {"maddpg": MADDPGTraining, "residual_search": ResidualSearchTraining,
-              "lookahead_distillation": LookaheadDistillationTraining}
+              "lookahead_distillation": LookaheadDistillationTraining,
+              "lookahead_guided_maddpg": LookaheadGuidedMADDPGTraining}
 CHECKPOINT = "checkpoint.pt"
 ACTOR_FILE = "actor.pt"  # the selected actor (best validation score with logger.select_best)
 FINAL_ACTOR_FILE = "actor_final.pt"  # the actor at the end of training
@@ -194,9 +196,12 @@ class _Run:
             _truncate_scalars(run_dir, self.frames)
         else:
             OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
-            reference = evaluate_policy(self.eval_env, self.tuned, cfg.logger.eval_seed)
-            for k in _REFERENCE_METRICS:
-                self.log(f"eval/tuned_ifds_{k}", reference[k], step=0)
+            references = {"tuned_ifds": self.tuned, "lookahead": self.algorithm.teacher}
+            for name, policy in references.items():  # on the validation instances, once
+                if policy is not None:
+                    reference = evaluate_policy(self.eval_env, policy, cfg.logger.eval_seed)
+                    for k in _REFERENCE_METRICS:
+                        self.log(f"eval/{name}_{k}", reference[k], step=0)
         self.t_start = time.perf_counter()
 
     def wall(self) -> float:

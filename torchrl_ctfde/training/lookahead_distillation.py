@@ -108,10 +108,12 @@ class LookaheadDistillationTraining(TrainingAlgorithm):
                  start_action: Optional[Sequence[float]] = None):
         self.cfg, self.seed = cfg, seed
         dc = cfg.distill
-        self.envs = [build_env(EnvConfig(**{**vars(cfg.env), "n_uavs": n, "n_targets": min(cfg.env.n_targets, n)}),
-                               cfg.algo, num_envs=dc.instances, seed=seed + i) for i, n in enumerate(dc.sizes)]
+        self.dagger_envs = [
+            build_env(EnvConfig(**{**vars(cfg.env), "n_uavs": n, "n_targets": min(cfg.env.n_targets, n)}),
+                      cfg.algo, num_envs=dc.instances, seed=seed + i) for i, n in enumerate(dc.sizes)]
+        self.envs = list(self.dagger_envs)
         self.teacher = LookaheadIFDSPolicy(cfg.env.scenario, mode=cfg.algo.env_mode, horizon=dc.horizon)
-        for env in self.envs:
+        for env in self.dagger_envs:
             check_teacher(self.teacher, env)
         self.actor = policy_spec(cfg.env, cfg.algo, cfg.model, actor_center).make_actor()
         if start_action is not None:
@@ -149,7 +151,7 @@ class LookaheadDistillationTraining(TrainingAlgorithm):
             labelled += self._store(td, flying)
 
         first = dc.seed_base + 100_000 * self.seed + 1000 * self.round
-        for env in self.envs:
+        for env in self.dagger_envs:
             if stopping.requested() is not None:  # a signal's safe point: the states labelled so far are kept
                 break
             seeds = list(range(first, first + dc.instances))

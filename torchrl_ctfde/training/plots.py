@@ -27,7 +27,11 @@ def read_scalars(run_dir: str | Path) -> Dict[str, Tuple[np.ndarray, np.ndarray]
 
 
 def plot_run(run_dir: str | Path, title: str = "") -> List[Path]:
-    """Writes ``learning_curve.png`` (and ``world_model.png`` for model-based runs) into ``run_dir``."""
+    """Writes ``learning_curve.png`` (and ``world_model.png`` for model-based runs) into ``run_dir``.
+
+    The evaluation panels carry the run's tuned constant (``eval/tuned_ifds_*``) and, for a run
+    with a teacher, the lookahead (``eval/lookahead_*``) as reference lines.
+    """
     plt = pyplot()
     run_dir = Path(run_dir)
     s = read_scalars(run_dir)
@@ -37,10 +41,12 @@ def plot_run(run_dir: str | Path, title: str = "") -> List[Path]:
     for ax, (key, label) in zip(axes, panels):
         if key in s:
             ax.plot(*s[key], marker="o" if key.startswith("eval") else None, markersize=3, label="learned")
-        base = key.replace("eval/", "eval/tuned_ifds_")
-        if key.startswith("eval/") and base in s:  # the bar a run must clear: the run's tuned constant
-            ax.axhline(s[base][1][-1], color="gray", linestyle="--", label="tuned constant")
-            ax.legend(fontsize=8)
+        references = (("eval/tuned_ifds_", "tuned constant", "--"), ("eval/lookahead_", "lookahead (teacher)", ":"))
+        for prefix, name, style in references:  # the bar a run must clear, and for a guided run its teacher's
+            ref = key.replace("eval/", prefix)
+            if key.startswith("eval/") and ref in s:
+                ax.axhline(s[ref][1][-1], color="gray", linestyle=style, label=name)
+                ax.legend(fontsize=8)
         ax.set_xlabel("env steps")
         ax.set_title(label, fontsize=10)
     fig.suptitle(title)
