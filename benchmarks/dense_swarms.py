@@ -1,12 +1,13 @@
 """Dense swarms: the lookahead with and without its separation barrier, beside the tuned constant and ORCA-3D.
 
     python benchmarks/dense_swarms.py                                  # U12/U24/U48 x V5/V10/V15, 10 instances
+    python benchmarks/dense_swarms.py --tune-instances-at 24 8 --tune-instances-at 48 8   # cheaper tuning
     python benchmarks/dense_swarms.py --sizes 24 --speeds 15 --instances 3   # a quick look
 
 Every method flies the same held-out instances (seeds from ``--seed``, the scene of
 :func:`~torchrl_ctfde.evaluation.heldout_spec`, ``--max-steps`` steps) in CTFDE planning. Rows:
-the tuned constant (:func:`~torchrl_ctfde.evaluation.tuned_constant`, cached in
-``results/tuned_ifds/``), ORCA-3D, the lookahead (``safety_margin=None``) and the safe lookahead
+the tuned constant (:func:`~torchrl_ctfde.evaluation.tuned_constant` on 32 tuning instances, or
+``--tune-instances-at``'s count, cached in ``results/tuned_ifds[_t<count>]/``), ORCA-3D, the lookahead (``safety_margin=None``) and the safe lookahead
 (``--safety-margin``, ``--safety-rate``). Columns per cell, means over instances: success
 (every UAV home), return per UAV, Co. (contact onsets per instance), per-agent safety rate (the
 share of UAVs whose ``("agents", "info", "collision")`` stays 0 at every step of the episode: they
@@ -77,7 +78,9 @@ def fly_planner(planner, spec, seeds) -> dict:
 
 def build(name: str, args, spec):
     if name == "IFDS (tuned)":
-        return PolicyMethod(tuned_constant(args.out / "tuned_ifds", spec), name=name, mode="ctfde")
+        k = dict(args.tune_instances_at).get(spec.n_uavs, 32)
+        cache = args.out / ("tuned_ifds" if k == 32 else f"tuned_ifds_t{k}")  # the file records its seeds
+        return PolicyMethod(tuned_constant(cache, spec, seeds=range(20_000, 20_000 + k)), name=name, mode="ctfde")
     if name == "ORCA-3D":
         return ORCAPlanner()
     margin = args.safety_margin if name == "IFDS (safe lookahead)" else None
@@ -108,6 +111,8 @@ def main(argv=None) -> int:
     p.add_argument("--instances", type=int, default=10, help="held-out instances per cell")
     p.add_argument("--instances-at", type=int, nargs=2, action="append", default=[], metavar=("UAVS", "COUNT"),
                    help="another instance count for one swarm size, e.g. --instances-at 48 6")
+    p.add_argument("--tune-instances-at", type=int, nargs=2, action="append", default=[], metavar=("UAVS", "COUNT"),
+                   help="tune the constant of one swarm size on COUNT instances from seed 20,000 (default 32)")
     p.add_argument("--seed", type=int, default=10_000, help="first held-out instance")
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
@@ -117,14 +122,14 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
     counts = dict(args.instances_at)
-    if min([args.instances, *counts.values()]) < 1 or min(args.sizes) < 2 or min(args.speeds) < 1:
+    if min([args.instances, *counts.values(), *dict(args.tune_instances_at).values()]) < 1 or min(args.sizes) < 2 or min(args.speeds) < 1:
         p.error("--instances must be >= 1, --sizes >= 2 and --speeds >= 1")
     LookaheadIFDSPolicy(safety_margin=args.safety_margin, safety_rate=args.safety_rate)  # a bad value fails here
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     cmd = "python benchmarks/dense_swarms.py " + " ".join(argv if argv is not None else sys.argv[1:])
     result = {"command": cmd.strip(), "commit": source_commit(), "seed": args.seed, "instances": args.instances,
-              "instances_at": counts, "max_steps": args.max_steps, "safety_margin": args.safety_margin,
+              "instances_at": counts, "tune_instances_at": dict(args.tune_instances_at), "max_steps": args.max_steps, "safety_margin": args.safety_margin,
               "safety_rate": args.safety_rate, "cells": []}
     for n in args.sizes:
         seeds = list(range(args.seed, args.seed + counts.get(n, args.instances)))

@@ -40,6 +40,18 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
     futures are predictions; hazard redraws are not foreseen. Ties go to the first action of the
     grid.
 
+    With ``safety_margin`` set, a separation barrier filters the candidates
+    (:func:`~torchrl_ctfde.planners.lookahead_kernels.barrier_choice`): each candidate's imagined
+    flight predicts the UAV's distance ``s_h`` to its nearest neighbour (the other UAVs within
+    ``d_nei``, at their predicted positions) now and after every imagined step, and
+    ``b_h = s_h - rho_ij - safety_margin`` must stay ``>= 0``; a UAV already inside the margin
+    (``b_0 < 0``) must leave it at ``safety_rate`` per step, ``b_h >= (1 - safety_rate)^h b_0``
+    (a discrete-time control barrier condition). The UAV flies its best-scoring safe candidate;
+    when none is safe, the one that violates the condition least (the largest worst-step slack),
+    the best-scoring among equals. The margin absorbs what the constant-velocity prediction of
+    the neighbours misses over a step: without it, a crowded swarm flies at the contact distance
+    and grazes its neighbours where they turn.
+
     Args:
         scenario: the env's :class:`~torchrl_ctfde.envs.ScenarioConfig` (its tangent frame
             included).
@@ -48,6 +60,15 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
             ``{0.1, 1.55, 3.0}``.
         horizon: imagined steps ``H``.
         gamma: discount of the imagined rewards.
+        safety_margin: ``None`` (no barrier) or the barrier's margin beyond the contact distance
+            ``rho_ij``, in ``[0, d_nei - rho_ij]``.
+        safety_rate: the barrier's rate in ``(0, 1]``: ``1`` asks every imagined step to be
+            outside the margin even for a UAV inside it now; smaller values let such a UAV leave
+            it gradually. Unused without ``safety_margin``.
+
+    Raises:
+        ValueError: a bad ``mode``, ``horizon``, ``gamma``, ``actions``, ``safety_margin`` or
+            ``safety_rate`` (the message names it and its allowed range).
 
     Reads ``("agents", "position" | "velocity" | "start" | "goal")``,
     ``("agents", "info", "path_length" | "reached")`` and ``("hazards", "position" | "mask" |
@@ -62,6 +83,14 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         >>> out = episode_summary(env, policy)
         >>> out["return"].shape
         torch.Size([2])
+        >>> safe = LookaheadIFDSPolicy(env.scenario, horizon=4, safety_margin=0.1, safety_rate=0.5)
+        >>> score, separation = safe.scores(env.reset(), separation=True)
+        >>> score.shape, separation.shape  # [envs, UAVs, candidates (, now and the 4 imagined steps)]
+        (torch.Size([2, 3, 27]), torch.Size([2, 3, 27, 5]))
+        >>> LookaheadIFDSPolicy(safety_margin=-0.1)
+        Traceback (most recent call last):
+        ...
+        ValueError: safety_margin must be in [0, 1.6], got -0.1.
     """
 
     def __init__(
@@ -72,34 +101,28 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         horizon: int = 10,
         gamma: float = 1.0,
         safety_margin: float | None = None,
-        safety_rate: float = 1.0,
+        safety_rate: float = 0.5,
     ):
         super().__init__()
         self.mode = check_choice("mode", mode, MODES)
         self.horizon = check_int("horizon", horizon)
         self.gamma = check_number("gamma", gamma, 0, 1, low_open=True)
-        if safety_margin is not None:
-            safety_margin = check_number("safety_margin", safety_margin, 0, self.scenario_bound(scenario))
-        self.safety_margin = safety_margin
+        cfg = scenario if scenario is not None else ScenarioConfig()
+        self.safety_margin = None if safety_margin is None else check_number(
+            "safety_margin", safety_margin, 0, cfg.d_nei - cfg.rho_ij)  # separations are sensed within d_nei
         self.safety_rate = check_number("safety_rate", safety_rate, 0, 1, low_open=True)
         actions = torch.as_tensor(action_grid(3) if actions is None else actions, dtype=torch.float32)
         if actions.dim() != 2 or actions.shape[-1] != 3 or actions.shape[0] < 1:
             raise ValueError(f"actions must have shape [A, 3], got {tuple(actions.shape)}.")
         if not bool(((actions >= ACTION_LOW) & (actions <= ACTION_HIGH)).all()):
             raise ValueError(f"actions must lie in [{ACTION_LOW}, {ACTION_HIGH}]^3.")
-        self.scenario = scenario if scenario is not None else ScenarioConfig()
+        self.scenario = cfg
         self.register_buffer("actions", actions)
         self.in_keys = [("agents", k) for k in ("position", "velocity", "start", "goal")] + [
             ("agents", "info", "path_length"), ("agents", "info", "reached"),
             ("hazards", "position"), ("hazards", "mask"), ("hazards", "radius"),
         ]
         self.out_keys = [("agents", "action")]
-
-    @staticmethod
-    def scenario_bound(scenario: ScenarioConfig | None) -> float:
-        """The largest ``safety_margin``: ``d_nei - rho_ij`` (separations are sensed within ``d_nei``)."""
-        cfg = scenario if scenario is not None else ScenarioConfig()
-        return cfg.d_nei - cfg.rho_ij
 
     @torch.no_grad()
     def scores(self, td: TensorDictBase, separation: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
@@ -130,5 +153,7 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         return td.set(("agents", "action"), self.actions.to(best.device)[best])
 
     def __repr__(self) -> str:
+        safety = "" if self.safety_margin is None else (
+            f", safety_margin={self.safety_margin:g}, safety_rate={self.safety_rate:g}")
         return (f"{type(self).__name__}(mode={self.mode!r}, actions={self.actions.shape[0]}, "
-                f"horizon={self.horizon}, tangent_frame={self.scenario.tangent_frame!r})")
+                f"horizon={self.horizon}{safety}, tangent_frame={self.scenario.tangent_frame!r})")

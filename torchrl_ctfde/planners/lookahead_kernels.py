@@ -293,7 +293,7 @@ def lookahead_scores(
 
 
 @torch.no_grad()
-def rollout_scores(policy, td) -> torch.Tensor:
+def rollout_scores(policy, td, separation: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """``[*B, n, A]``: :func:`lookahead_scores` rolled out with the env's own flow and reward, per imagined step.
 
     The readable reference of the fused kernel (and the lookahead as it was before it): every
@@ -306,6 +306,8 @@ def rollout_scores(policy, td) -> torch.Tensor:
         policy: a :class:`~torchrl_ctfde.planners.LookaheadIFDSPolicy` (its scenario, mode,
             candidates, horizon and discount).
         td: what the policy reads.
+        separation: also return :func:`lookahead_scores`' ``[*B, n, A, H + 1]`` separations,
+            from every candidate's distances to all other UAVs.
     """
     cfg, A, get = policy.scenario, policy.actions.shape[0], td.get
     p, v, start, goal = (get(("agents", k)) for k in ("position", "velocity", "start", "goal"))
@@ -322,6 +324,13 @@ def rollout_scores(policy, td) -> torch.Tensor:
     uav_mask = ~torch.eye(n, dtype=torch.bool, device=p.device).unsqueeze(-2)
     hz_present = hz_in.expand(*q.shape[:-1], hz.shape[-2])
     score, discount = torch.zeros(q.shape[:-1], device=p.device), 1.0
+    parked_now = arrived.clone()
+
+    def nearest(dist):  # [*B, n, A, n] -> [*B, n, A]: the nearest other UAV, capped at d_nei
+        near = dist.masked_fill(~uav_mask, math.inf).amin(-1).clamp(max=cfg.d_nei)
+        return torch.where(parked_now, torch.full_like(near, cfg.d_nei), near)
+
+    nearest_uav = [nearest((q.unsqueeze(-2) - p[..., None, None, :, :]).norm(dim=-1))]
     for h in range(policy.horizon):
         others = (p + v * (h * cfg.dt))[..., None, None, :, :]
         ubar, _ = obstacle_flow(cfg, q, goal, action, others, v[..., None, None, :, :], uav_mask, hz, hz_in,
@@ -332,9 +341,11 @@ def rollout_scores(policy, td) -> torch.Tensor:
         uav_dist = (new_q.unsqueeze(-2) - (p + v * ((h + 1) * cfg.dt))[..., None, None, :, :]).norm(dim=-1)
         reward, arrived, _ = path_reward(cfg, new_q, start, goal, (new_q.unsqueeze(-2) - hz).norm(dim=-1), hz_present,
                                          uav_dist, uav_mask.expand_as(uav_dist), segment, path, arrived)
+        nearest_uav.append(nearest(uav_dist))
         score, discount, q = score + discount * reward, discount * policy.gamma, new_q
     terminal = -(q - goal).norm(dim=-1).square() / (2 * (start - goal).norm(dim=-1).clamp(min=1e-6) * cfg.v0 * cfg.dt)
-    return score + discount * torch.where(arrived, torch.zeros_like(terminal), terminal)
+    score = score + discount * torch.where(arrived, torch.zeros_like(terminal), terminal)
+    return (score, torch.stack(nearest_uav, -1)) if separation else score
 
 
 def barrier_choice(score: torch.Tensor, separation: torch.Tensor, contact: float, margin: float, rate: float) -> torch.Tensor:
