@@ -302,3 +302,23 @@ def test_interrupted_row_log_keeps_its_rows_and_resumes_the_rest(tmp_path):
     assert again[3].split(",")[:4] == full[3].split(",")[:4] and len(again) == 4
     with pytest.raises(ValueError, match="columns"):  # a file of other columns is not resumed into
         RowLog(path, ROW_FIELDS[:-1], resume=True)
+
+
+def cfg_overrides(address):
+    return ["algo=lookahead_distillation", "experiment=smoke", "distill.horizon=3", "distill.batch_size=64",
+            "logger.plots=false", "distill.sizes=[4,6]", "collector=ray", f"collector.ray_address={address}",
+            "collector.frames_per_batch=80"]
+
+
+def test_dagger_rounds_fly_and_label_on_the_ray_collection(local_ray, tmp_path):
+    cfg = load_train_config(*cfg_overrides(local_ray), "distill.rounds=2", "collector.num_workers=1")
+    out = train(cfg, tmp_path, seed=0)
+    state = torch.load(tmp_path / CHECKPOINT, weights_only=False)["components"]
+    rows = state["buffer"]["filled"]
+    assert out["iterations"] == 2 and state["round"] == 2
+    assert out["frames"] == 2 * 2 * 80  # one batch of frames_per_batch per size and round
+    assert 0 < rows.shape[0] <= 2 * 80 * (4 + 6) and rows["agents", "teacher_weight"].eq(1).all()
+    assert rows["agents", "neighbour_set"].shape[1:] == (1, 4, 7)
+    assert ray.is_initialized()  # the collectors joined the running Ray and left it running
+    with pytest.raises(ValueError, match=r"collector.num_workers x len\(distill.sizes\)"):
+        train(load_train_config(*cfg_overrides(local_ray), "collector.num_workers=2", "distill.rounds=3"), tmp_path, seed=0)

@@ -181,7 +181,7 @@ class LookaheadGuidedMADDPGTraining(LookaheadDistillationTraining):
             return super().iteration(frames)
         return self._finetune_iteration()
 
-    def _fly(self) -> Tuple[int, list]:
+    def _fly_exploring(self) -> Tuple[int, list]:
         """One episode of fresh instances per size with the exploring actor, its transitions kept."""
         ft = self.cfg.finetune
         policy = TensorDictSequential(self.actor, self.exploration)
@@ -218,7 +218,7 @@ class LookaheadGuidedMADDPGTraining(LookaheadDistillationTraining):
 
     def _finetune_iteration(self) -> Tuple[int, Dict[str, float]]:
         ft = self.cfg.finetune
-        flown, returns = self._fly()
+        flown, returns = self._fly_exploring()
         train_actor = self.finetuned >= ft.critic_warmup_iterations
         logs: Dict[str, list] = {}
         critic_params = list(self.rl_loss.value_network_params.flatten_keys().values())

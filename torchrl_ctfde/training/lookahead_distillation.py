@@ -20,6 +20,14 @@ The harness validates the actor after every round and keeps the best round's (va
 instances only), so a round that dips is not the one saved. A stop signal ends a round between
 swarm sizes or gradient steps: the states labelled so far stay in the aggregate and the round
 counts as flown.
+
+With ``collector=ray`` the rollouts and the labelling run in TorchRL's
+:class:`~torchrl.collectors.distributed.RayCollector` (:mod:`~torchrl_ctfde.training.ray_collection`):
+one collector per swarm size, each of ``collector.num_workers`` Ray actors with ``env.num_envs /
+num_workers`` envs of that size (``len(distill.sizes) x num_workers`` CPUs in all), flies the
+labelling policy (the teacher in round 0, the current actor after, its weights pushed before each
+round) for ``collector.frames_per_batch`` frames per round, from the workers' own seeds, the envs
+resetting as their episodes end; the labelled states come back to the aggregate as above.
 """
 from __future__ import annotations
 
@@ -27,6 +35,7 @@ import math
 from typing import Dict, Optional, Sequence, Tuple
 
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -38,8 +47,15 @@ from torchrl_ctfde.envs.episodes import episode_summary, reset_instances
 from torchrl_ctfde.modules.actor_critic import start_actor_at
 from torchrl_ctfde.objectives import ActionDistillationLoss, teacher_labels
 from torchrl_ctfde.planners import LookaheadIFDSPolicy
+from torchrl_ctfde.ray_runtime import ensure_ray, require_ray
 from torchrl_ctfde.training.algorithm import TrainingAlgorithm
-from torchrl_ctfde.training.builders import buffer_state_dict, build_env, load_buffer_state_dict, policy_spec
+from torchrl_ctfde.training.builders import (
+    buffer_state_dict,
+    build_collector,
+    build_env,
+    load_buffer_state_dict,
+    policy_spec,
+)
 
 __all__ = ["LabellingPolicy", "LookaheadDistillationTraining", "check_teacher"]
 
@@ -62,7 +78,8 @@ class LabellingPolicy(TensorDictModuleBase):
 
     Writes ``("agents", "teacher_action")`` and ``("agents", "teacher_weight")``
     (:func:`~torchrl_ctfde.objectives.teacher_labels`) beside ``("agents", "action")``; without
-    an actor the action flown is the label itself, the lookahead's own choice.
+    an actor, or while its ``teacher_flies`` buffer is set, the action flown is the label itself,
+    the lookahead's own choice.
 
     Examples:
         >>> from torchrl_ctfde.envs import UAVPathfindingEnv
@@ -78,6 +95,8 @@ class LabellingPolicy(TensorDictModuleBase):
                  tie_tolerance: float = 1e-4):
         super().__init__()
         self.teacher, self.actor, self.tie_tolerance = teacher, actor, tie_tolerance
+        # a buffer, so that a collector's weight update carries it to its workers
+        self.register_buffer("teacher_flies", torch.tensor(actor is None))
         self.in_keys = list(teacher.in_keys) + (list(actor.in_keys) if actor is not None else [])
         self.out_keys = [("agents", "action"), *_TEACHER_KEYS]
 
@@ -86,7 +105,7 @@ class LabellingPolicy(TensorDictModuleBase):
         label, weight = teacher_labels(self.teacher.scores(td), self.teacher.actions, self.tie_tolerance)
         td.set(_TEACHER_KEYS[0], label)
         td.set(_TEACHER_KEYS[1], weight)
-        if self.actor is None:
+        if self.actor is None or bool(self.teacher_flies):
             return td.set(("agents", "action"), label)
         return self.actor(td)
 
@@ -127,10 +146,10 @@ class LookaheadDistillationTraining(TrainingAlgorithm):
     def iterations_left(self, frames: int, iteration: int) -> bool:
         return self.round < self.cfg.distill.rounds
 
-    def _store(self, td: TensorDictBase, flying: torch.Tensor) -> int:
-        """Keeps the labelled UAV-states of the envs still flying, one row per UAV; returns their count."""
+    def _store(self, step: TensorDictBase) -> int:
+        """Keeps the labelled UAV-states of ``step`` (any batch shape), one row per UAV; returns their count."""
         keys = [*self.actor.in_keys, *_TEACHER_KEYS]
-        step = td.select(*keys)[flying]
+        step = step.select(*keys).reshape(-1)
         n = step.batch_size[0] * step.get(_TEACHER_KEYS[1]).shape[-1]
         rows = TensorDict({k: step.get(k).reshape(n, 1, *step.get(k).shape[2:]) for k in keys}, [n])
         rows = rows[rows.get(_TEACHER_KEYS[1])[:, 0] > 0]
@@ -138,9 +157,65 @@ class LookaheadDistillationTraining(TrainingAlgorithm):
             self.buffer.extend(rows)
         return int(rows.batch_size[0])
 
-    def iteration(self, frames: int) -> Tuple[int, Dict[str, float]]:
+    def _size_config(self, n: int) -> TrainConfig:
+        cfg = OmegaConf.to_object(OmegaConf.structured(self.cfg))
+        cfg.env.n_uavs, cfg.env.n_targets = n, min(cfg.env.n_targets, n)
+        cfg.collector.init_random_frames = 0  # every frame is flown by the labelling policy
+        return cfg
+
+    def start(self, frames: int) -> None:
+        self._collectors = []
+        col, dc = self.cfg.collector, self.cfg.distill
+        if col.kind != "ray" or self.round >= dc.rounds:
+            return
+        owns_ray = ensure_ray(col.ray_address, col.ray_num_cpus, address_key="collector.ray_address",
+                              cpus_key="collector.ray_num_cpus")
+        cpus = float(require_ray().cluster_resources().get("CPU", 0.0))
+        if len(dc.sizes) * col.num_workers > cpus:
+            if owns_ray:
+                require_ray().shutdown()
+            raise ValueError(f"collector.num_workers x len(distill.sizes) must be at most the {cpus:g} CPUs of the "
+                             f"Ray cluster (one remote collector per CPU, num_workers per size), got "
+                             f"{col.num_workers} x {len(dc.sizes)}.")
+        # one collector per size for the whole run; the flier's weights and its teacher_flies flag are
+        # pushed to the workers before each round
+        self._flier = LabellingPolicy(self.teacher, self.actor, dc.tie_tolerance)
+        first = dc.seed_base + 100_000 * self.seed + 1000 * self.round
+        total = col.frames_per_batch * (dc.rounds - self.round)
+        for i, (n, env) in enumerate(zip(dc.sizes, self.dagger_envs)):
+            collector = build_collector(self._size_config(n), env, self._flier, total, seed=first + 100 * i)
+            self._collectors.append((collector, iter(collector)))
+        self._owns_ray = owns_ray
+
+    def close(self) -> None:
+        for collector, _ in getattr(self, "_collectors", ()):
+            collector.shutdown()
+        self._collectors = []
+        if getattr(self, "_owns_ray", False):
+            require_ray().shutdown()
+            self._owns_ray = False
+
+    def _fly_on_ray(self) -> Tuple[int, int, int, list]:
+        """``collector=ray``: one batch of ``collector.frames_per_batch`` frames per size from its RayCollector."""
+        flown = labelled = visited = 0
+        returns = []
+        self._flier.teacher_flies.fill_(self.round == 0)
+        for n, (collector, batches) in zip(self.cfg.distill.sizes, self._collectors):
+            if stopping.requested() is not None:
+                break
+            collector.update_policy_weights_()
+            batch = next(batches)
+            flown += batch.numel()
+            visited += batch.numel() * n
+            labelled += self._store(batch)
+            done = batch.get(("next", "done"))[..., 0]
+            episode = batch.get(("next", "agents", "episode_reward"))[..., 0]  # [..., n]
+            returns.append(float(episode[done].mean()) if bool(done.any()) else float("nan"))
+        return flown, labelled, visited, returns
+
+    def _fly(self, flier: LabellingPolicy) -> Tuple[int, int, int, list]:
+        """One episode of fresh seeded instances per size, every visited UAV-state labelled."""
         dc = self.cfg.distill
-        flier = LabellingPolicy(self.teacher, None if self.round == 0 else self.actor, dc.tie_tolerance)
         flown = labelled = visited = 0
         returns = []
 
@@ -148,7 +223,7 @@ class LookaheadDistillationTraining(TrainingAlgorithm):
             nonlocal flown, labelled, visited
             flown += int(flying.sum())
             visited += int(flying.sum()) * td.get(_TEACHER_KEYS[1]).shape[-1]
-            labelled += self._store(td, flying)
+            labelled += self._store(td[flying])
 
         first = dc.seed_base + 100_000 * self.seed + 1000 * self.round
         for env in self.dagger_envs:
@@ -158,6 +233,15 @@ class LookaheadDistillationTraining(TrainingAlgorithm):
             with torch.no_grad():
                 out = episode_summary(env, flier, tensordict=reset_instances(env, seeds), on_step=keep)
             returns.append(float(out["return"].mean()))
+        return flown, labelled, visited, returns
+
+    def iteration(self, frames: int) -> Tuple[int, Dict[str, float]]:
+        dc = self.cfg.distill
+        if self.cfg.collector.kind == "ray":
+            flown, labelled, visited, returns = self._fly_on_ray()
+        else:
+            flier = LabellingPolicy(self.teacher, None if self.round == 0 else self.actor, dc.tie_tolerance)
+            flown, labelled, visited, returns = self._fly(flier)
         updates = math.ceil(dc.epochs * len(self.buffer) / dc.batch_size)
         losses = []
         for _ in range(updates):
