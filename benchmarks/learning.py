@@ -11,7 +11,8 @@ V15) for ``--frames`` env steps, validated on ``logger.eval_instances`` instance
 ``--eval-seed``, paired per instance against the tuned constant, beside the references (tuned,
 fixed IFDS, ORCA-3D, the lookahead). Writes ``learning.json`` (per variant mean and 95% interval
 over seeds; per seed the paired difference, the tuned-to-lookahead gap closed, the actions'
-spread), ``learning_curves.png`` and, with a world model, ``fig6.png`` (L_lambda, L_mu, mean N).
+spread, the median decision time of its actor and of the lookahead for one step of 64 envs),
+``learning_curves.png`` and, with a world model, ``fig6.png`` (L_lambda, L_mu, mean N).
 
 ``--sizes 12 24 48``: every run's ``actor.pt`` also flies ``--size-instances`` held-out instances
 (``--size-steps`` long) at each size, paired against the constant tuned at that size, beside the
@@ -34,7 +35,10 @@ import torch
 
 from provenance import source_commit
 from table1 import LEARNED
-from torchrl_ctfde.evaluation import PolicyMethod, ci95, fly, heldout_spec, load_actor_checkpoint, paired_row, tuned_constant
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_ctfde.evaluation import (
+    PolicyMethod, ci95, fly, heldout_spec, load_actor_checkpoint, paired_row, reset_instances, tuned_constant)
 from torchrl_ctfde.planners import FixedIFDSPolicy, LookaheadIFDSPolicy, ORCAPlanner
 from torchrl_ctfde.training import load_train_config, train
 from torchrl_ctfde.training.plots import read_scalars
@@ -104,6 +108,19 @@ def _figures(args, out: Path, results: Path, cfg, spec, tuned) -> None:
     plt.close(fig)
 
 
+def decision_ms(method, spec, seeds, repeats: int = 7) -> float:
+    """Median ms of one decision of ``method`` for every UAV of ``len(seeds)`` envs at their first state (one thread)."""
+    env = method.make_env(spec, num_envs=len(seeds))
+    td = reset_instances(env, seeds)
+    times = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(repeats + 1):  # the first call warms up
+            start = time.perf_counter()
+            method.policy(td.clone())
+            times.append(1e3 * (time.perf_counter() - start))
+    return float(np.median(times[1:]))
+
+
 def other_sizes(args, out: Path, results: Path, cfg) -> dict:
     """Every run's ``actor.pt`` at the swarm sizes ``--sizes``, paired against the constant tuned at that size."""
     seeds = list(range(args.eval_seed[0], args.eval_seed[0] + args.size_instances))
@@ -149,15 +166,21 @@ def train_and_evaluate(args, out: Path, results: Path) -> dict:
             row = {"seed": seed, **paired_row(got, base), "steps": float(got["steps"].mean()),
                    "max_collisions": float(got["collisions"].max()), **runs[(variant, seed)]}
             row["gap_closed"] = float((got["return"] - base).mean() / (ceiling.mean() - base.mean()))
+            timing = seeds[:64]  # one swarm step of 64 U6 envs, the actor against its teacher in the same run
+            row["decision_ms"] = decision_ms(load_actor_checkpoint(run / "actor.pt"), spec, timing)
+            row["lookahead_decision_ms"] = decision_ms(PolicyMethod(LookaheadIFDSPolicy(spec.scenario, mode="ctfde"),
+                                                                    mode="ctfde"), spec, timing)
             # validation picks the best of many near-equal noisy scores: the last actor may be the better
             row["final"] = paired_row(fly(load_actor_checkpoint(run / "actor_final.pt"), spec, seeds), base)
             rows.append(row)
             print(f"{variant} seed {seed}: return {row['return']['mean']:.2f}, paired {row['paired_vs_tuned']['mean']:+.2f}"
                   f" ± {row['paired_vs_tuned']['ci95']:.2f} (final {row['final']['paired_vs_tuned']['mean']:+.2f}), "
-                  f"success {row['success']:.2f}, Co {row['collisions']:.2f}", flush=True)
+                  f"success {row['success']:.2f}, Co {row['collisions']:.2f}, decision {row['decision_ms']:.1f} ms "
+                  f"(lookahead {row['lookahead_decision_ms']:.1f} ms)", flush=True)
         per_seed[variant] = rows
         summary[variant] = {k: ci95([r[k]["mean"] if k == "return" else r[k] for r in rows])
-                            for k in ("return", "success", "collisions", "relative_vs_tuned", "gap_closed", "wall_time")}
+                            for k in ("return", "success", "collisions", "relative_vs_tuned", "gap_closed", "wall_time",
+                                      "decision_ms", "lookahead_decision_ms")}
     claims = {}
     if "ctfde" in args.variants and "ctfde_mpc" in args.variants:  # the paper: CTFDE's final return in half the steps
         target = summary["ctfde"]["return"]["mean"]

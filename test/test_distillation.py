@@ -237,3 +237,13 @@ def pd_equal(a, b):
 def test_bad_fine_tuning_settings_are_refused_naming_the_key(override, key):
     with pytest.raises(Exception, match=key.replace(".", r"\.")):
         load_train_config("algo=lookahead_guided_maddpg", override)
+
+
+def test_a_finished_distillation_run_resumed_as_guided_maddpg_fine_tunes_its_distilled_actor(tmp_path):
+    train(load_train_config(*SMOKE, "distill.rounds=1", "distill.sizes=[4,6]"), tmp_path, seed=0)
+    distilled = torch.load(tmp_path / CHECKPOINT, weights_only=False)["components"]
+    out = train(load_train_config(*GUIDED, "finetune.iterations=1"), tmp_path, seed=0)
+    state = torch.load(tmp_path / CHECKPOINT, weights_only=False)["components"]
+    assert out["iterations"] == 2 and state["round"] == 1 and state["finetune"]["iteration"] == 1  # no round again
+    assert state["buffer"]["filled"].shape[0] == distilled["buffer"]["filled"].shape[0]
+    assert pd_equal(state["actor"], distilled["actor"])  # its warm-up iteration trained the critic only
