@@ -44,7 +44,7 @@ PLANNERS = ("RRT*", "ACO", "ORCA-3D", "IFDS (fixed)", "IFDS (tuned)", "IFDS (tun
 #: row name -> checkpoint file stem; the IFDS residual search (``algo=ifds_residual_search``) is a
 #: residual around the tuned constant searched by the cross-entropy method, the others are gradient-trained
 LEARNED = {"Dec-DDPG": "dec_ddpg", "CTPDE": "ctpde", "CTFDE": "ctfde", "CTFDE-MPC": "ctfde_mpc",
-           "IFDS residual search": "ifds_residual_search"}
+           "IFDS residual search": "ifds_residual_search", "Planner-guided (DAgger)": "lookahead_distillation"}
 
 
 @functools.lru_cache(maxsize=None)

@@ -34,6 +34,8 @@ The harness validates after every iteration and keeps the best actor on its vali
 the distilled one included, so the fine-tuning's saved actor is never worse than the distilled
 actor there. A finished ``algo=lookahead_distillation`` run directory resumed with
 ``algo=lookahead_guided_maddpg`` fine-tunes its distilled actor (its rounds are not flown again).
+With ``collector=ray`` the DAgger rounds fly on Ray (as in the parent); the fine-tuning's
+episodes fly in the training process.
 """
 from __future__ import annotations
 
