@@ -101,7 +101,8 @@ def test_rollout_example_bad_override_fails_naming_it(tmp_path, override, messag
 # ----------------------------------------------------------------------------- committed tables reproduce
 _RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
 _CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
-_LEARNED = {"CTFDE-MPC": "ctfde_mpc", "IFDS residual search": "ifds_residual_search", "Dec-DDPG": "dec_ddpg"}
+_LEARNED = {"CTFDE-MPC": "ctfde_mpc", "IFDS residual search": "ifds_residual_search", "Dec-DDPG": "dec_ddpg",
+            "Planner-guided (DAgger)": "lookahead_distillation"}
 _REPLAYED = ("IFDS (fixed)", "IFDS (tuned)", "IFDS (tuned, margin)", "ORCA-3D", *_LEARNED)
 
 
