@@ -17,15 +17,15 @@ from torchrl_ctfde.planners.lookahead_kernels import barrier_choice, rollout_sco
 RTOL, ATOL = 1e-4, 1e-3
 
 
-def _slack(separation, policy):
+def _slack(clearance, policy):
     """The barrier's worst-step slack of every candidate (``barrier_choice``'s rule, written out)."""
-    b = separation - policy.scenario.rho_ij - policy.safety_margin
+    b = torch.minimum(clearance[..., 0] - policy.safety_margin, clearance[..., 1])
     floor = torch.stack([(1 - policy.safety_rate) ** h * b[..., 0].clamp(max=0) for h in range(1, b.shape[-1])], -1)
     return (b[..., 1:] - floor).amin(-1)
 
 
 def _assert_same_safe_choices(policy, td):
-    """Fused separations and scores close to the reference's; the same choices outside ties."""
+    """Fused clearances and scores close to the reference's; the same choices outside ties."""
     ref_score, ref_sep = rollout_scores(policy, td, separation=True)
     score, sep = policy.scores(td, separation=True)
     torch.testing.assert_close(score, ref_score, rtol=RTOL, atol=ATOL)
@@ -63,16 +63,21 @@ def test_fused_separation_and_choice_match_the_reference(one_thread, mode, n_uav
 
 def test_barrier_choice_rule():
     score = torch.tensor([[5.0, 4.0, 3.0, 2.0]])
-    # one UAV, four candidates, now and two imagined steps; contact 0.4 + margin 0.1 = 0.5
-    sep = torch.tensor([[[0.6, 0.45, 0.8], [0.6, 0.55, 0.52], [0.6, 0.7, 0.9], [0.6, 0.9, 0.95]]])
-    assert barrier_choice(score, sep, 0.4, 0.1, 1.0).tolist() == [1]  # the best safe one
-    # none safe: the least violation (candidate 2's worst step, 0.7 - 0.9), the best score among equals
-    assert barrier_choice(score, sep, 0.4, 0.4, 1.0).tolist() == [3]
-    assert barrier_choice(score, sep.clamp(max=0.7), 0.4, 0.4, 1.0).tolist() == [2]
+    free = lambda moving: torch.stack([moving, torch.ones_like(moving)], -1)  # noqa: E731  (no static obstacle)
+    # one UAV, four candidates, now and two imagined steps, clearance to the nearest moving UAV; margin 0.1
+    moving = torch.tensor([[[0.2, 0.05, 0.4], [0.2, 0.15, 0.12], [0.2, 0.3, 0.5], [0.2, 0.5, 0.55]]])
+    assert barrier_choice(score, free(moving), 0.1, 1.0).tolist() == [1]  # the best safe one
+    # margin 0.4: only candidate 3 is safe; capped, none is: the least violation, the best score among equals
+    assert barrier_choice(score, free(moving), 0.4, 1.0).tolist() == [3]
+    assert barrier_choice(score, free(moving.clamp(max=0.3)), 0.4, 1.0).tolist() == [2]
+    # a static obstacle (parked UAV or hazard) counts without the margin
+    static = torch.stack([moving.clamp(min=1.0), moving], -1)
+    assert barrier_choice(score, static, 0.4, 1.0).tolist() == [0]
+    assert barrier_choice(score, torch.stack([moving, moving.clamp(max=0.1)], -1), 0.1, 1.0).tolist() == [1]
     # inside the margin now (b_0 = -0.2): rate 1 asks b_h >= 0, rate 0.5 lets b_h rise from -0.1
-    inside = torch.tensor([[[0.3, 0.42, 0.46], [0.3, 0.5, 0.6]]])
-    assert barrier_choice(score[:, :2], inside, 0.4, 0.1, 1.0).tolist() == [1]
-    assert barrier_choice(score[:, :2], inside, 0.4, 0.1, 0.5).tolist() == [0]
+    inside = torch.tensor([[[-0.1, 0.02, 0.06], [-0.1, 0.1, 0.2]]])
+    assert barrier_choice(score[:, :2], free(inside), 0.1, 1.0).tolist() == [1]
+    assert barrier_choice(score[:, :2], free(inside), 0.1, 0.5).tolist() == [0]
 
 
 def _swap_scene(n_uavs: int, seed: int):
@@ -111,22 +116,24 @@ def test_barrier_on_degenerate_geometry(one_thread):
         policy = LookaheadIFDSPolicy(env.scenario, horizon=4, safety_margin=0.2, safety_rate=rate)
         score, sep = policy.scores(td, separation=True)
         assert torch.isfinite(score).all() and torch.isfinite(sep).all()
-        assert float(sep[0, 0, :, 0].max()) == 0.0 and float(sep[2, 0].min()) == env.scenario.d_nei
+        cfg = env.scenario
+        cap = cfg.d_nei - max(cfg.rho_ij, cfg.rho_ik)
+        assert float(sep[0, 0, :, 0, 0].max()) == pytest.approx(-cfg.rho_ij) and float(sep[2, 0].min()) == pytest.approx(cap)
         _assert_same_safe_choices(policy, td)
         action = policy(td.clone())["agents", "action"]
         assert ((action.unsqueeze(-2) == policy.actions).all(-1).any(-1)).all()
     lone = UAVPathfindingEnv(num_envs=1, n_uavs=1, n_targets=1, mode="ctfde", seed=4)
     _, sep = LookaheadIFDSPolicy(lone.scenario, horizon=3, safety_margin=0.1).scores(lone.reset(), separation=True)
-    assert bool((sep == lone.scenario.d_nei).all())
+    assert bool((sep[..., 0] == lone.scenario.d_nei - max(lone.scenario.rho_ij, lone.scenario.rho_ik)).all())
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(safety_margin=-0.1), r"safety_margin must be in \[0, 1.6\]"),
-    (dict(safety_margin=1.7), r"safety_margin must be in \[0, 1.6\]"),
+    (dict(safety_margin=-0.1), r"safety_margin must be in \[0, 1.3\]"),
+    (dict(safety_margin=1.4), r"safety_margin must be in \[0, 1.3\]"),
     (dict(safety_margin=True), "safety_margin"),
     (dict(safety_margin=0.1, safety_rate=0.0), r"safety_rate must be in \(0, 1\]"),
     (dict(safety_rate=1.5), r"safety_rate must be in \(0, 1\]"),
-    (dict(scenario=ScenarioConfig(d_nei=3.0), safety_margin=2.7), r"safety_margin must be in \[0, 2.6\]"),
+    (dict(scenario=ScenarioConfig(d_nei=3.0), safety_margin=2.4), r"safety_margin must be in \[0, 2.3\]"),
 ])
 def test_safety_options_are_validated(kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -40,17 +40,17 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
     futures are predictions; hazard redraws are not foreseen. Ties go to the first action of the
     grid.
 
-    With ``safety_margin`` set, a separation barrier filters the candidates
+    With ``safety_margin`` set, a barrier on the predicted clearance filters the candidates
     (:func:`~torchrl_ctfde.planners.lookahead_kernels.barrier_choice`): each candidate's imagined
-    flight predicts the UAV's distance ``s_h`` to its nearest neighbour (the other UAVs within
-    ``d_nei``, at their predicted positions) now and after every imagined step, and
-    ``b_h = s_h - rho_ij - safety_margin`` must stay ``>= 0``; a UAV already inside the margin
-    (``b_0 < 0``) must leave it at ``safety_rate`` per step, ``b_h >= (1 - safety_rate)^h b_0``
-    (a discrete-time control barrier condition). The UAV flies its best-scoring safe candidate;
-    when none is safe, the one that violates the condition least (the largest worst-step slack),
-    the best-scoring among equals. The margin absorbs what the constant-velocity prediction of
-    the neighbours misses over a step: without it, a crowded swarm flies at the contact distance
-    and grazes its neighbours where they turn.
+    flight predicts the UAV's clearance (distance beyond the env's contact distance) to its
+    nearest moving neighbour and to its nearest static obstacle (a parked UAV or a hazard), all
+    within ``d_nei``, now and after every imagined step; ``b_h = min(moving - safety_margin,
+    static)`` must stay ``>= 0``, and a UAV already inside (``b_0 < 0``) must leave at
+    ``safety_rate`` per step, ``b_h >= (1 - safety_rate)^h b_0`` (a discrete-time control barrier
+    condition). The UAV flies its best-scoring safe candidate; when none is safe, the one that
+    violates the condition least, the best-scoring among equals. The margin absorbs what the
+    constant-velocity prediction of a moving neighbour misses; without it, a crowded swarm flies
+    at the contact distance and grazes its neighbours where they turn.
 
     Args:
         scenario: the env's :class:`~torchrl_ctfde.envs.ScenarioConfig` (its tangent frame
@@ -60,8 +60,8 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
             ``{0.1, 1.55, 3.0}``.
         horizon: imagined steps ``H``.
         gamma: discount of the imagined rewards.
-        safety_margin: ``None`` (no barrier) or the barrier's margin beyond the contact distance
-            ``rho_ij``, in ``[0, d_nei - rho_ij]``.
+        safety_margin: ``None`` (no barrier) or the barrier's margin to moving neighbours beyond
+            the contact distance ``rho_ij``, in ``[0, d_nei - max(rho_ij, rho_ik)]``.
         safety_rate: the barrier's rate in ``(0, 1]``: ``1`` asks every imagined step to be
             outside the margin even for a UAV inside it now; smaller values let such a UAV leave
             it gradually. Unused without ``safety_margin``.
@@ -84,13 +84,13 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         >>> out["return"].shape
         torch.Size([2])
         >>> safe = LookaheadIFDSPolicy(env.scenario, horizon=4, safety_margin=0.1, safety_rate=0.5)
-        >>> score, separation = safe.scores(env.reset(), separation=True)
-        >>> score.shape, separation.shape  # [envs, UAVs, candidates (, now and the 4 imagined steps)]
-        (torch.Size([2, 3, 27]), torch.Size([2, 3, 27, 5]))
+        >>> score, clearance = safe.scores(env.reset(), separation=True)
+        >>> score.shape, clearance.shape  # [envs, UAVs, candidates (, now and 4 imagined steps, moving / static)]
+        (torch.Size([2, 3, 27]), torch.Size([2, 3, 27, 5, 2]))
         >>> LookaheadIFDSPolicy(safety_margin=-0.1)
         Traceback (most recent call last):
         ...
-        ValueError: safety_margin must be in [0, 1.6], got -0.1.
+        ValueError: safety_margin must be in [0, 1.3], got -0.1.
     """
 
     def __init__(
@@ -109,7 +109,7 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         self.gamma = check_number("gamma", gamma, 0, 1, low_open=True)
         cfg = scenario if scenario is not None else ScenarioConfig()
         self.safety_margin = None if safety_margin is None else check_number(
-            "safety_margin", safety_margin, 0, cfg.d_nei - cfg.rho_ij)  # separations are sensed within d_nei
+            "safety_margin", safety_margin, 0, cfg.d_nei - max(cfg.rho_ij, cfg.rho_ik))  # sensed within d_nei
         self.safety_rate = check_number("safety_rate", safety_rate, 0, 1, low_open=True)
         actions = torch.as_tensor(action_grid(3) if actions is None else actions, dtype=torch.float32)
         if actions.dim() != 2 or actions.shape[-1] != 3 or actions.shape[0] < 1:
@@ -127,7 +127,7 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
     @torch.no_grad()
     def scores(self, td: TensorDictBase, separation: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """``[*B, n, A]``: the score of every candidate action of every UAV (and, with ``separation``,
-        the ``[*B, n, A, H + 1]`` predicted separations of
+        the ``[*B, n, A, H + 1, 2]`` predicted clearances of
         :func:`~torchrl_ctfde.planners.lookahead_kernels.lookahead_scores`)."""
         return lookahead_scores(
             self.scenario,
@@ -143,7 +143,7 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         """``[*B, n]``: the index of the candidate each UAV flies, from :meth:`scores`' outputs."""
         if self.safety_margin is None:
             return score.argmax(-1)  # the first of equal maxima
-        return barrier_choice(score, separation, self.scenario.rho_ij, self.safety_margin, self.safety_rate)
+        return barrier_choice(score, separation, self.safety_margin, self.safety_rate)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         if self.safety_margin is None:

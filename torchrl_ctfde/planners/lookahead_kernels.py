@@ -94,12 +94,14 @@ def lookahead_scores(
         gamma: discount of the imagined rewards.
         local: ``True`` (CTFDE): only the UAVs within ``d_nei`` bend the flow; ``False`` (CTPDE):
             every other UAV does. Hazards act within ``d_nei`` in both.
-        separation: also return each candidate's predicted separation: now (``h = 0``) and after
-            every imagined step ``h = 1 .. H``, the distance from the UAV to the nearest other UAV
-            at its predicted position, capped at ``d_nei`` (``d_nei`` for a UAV parked now).
+        separation: also return each candidate's predicted clearances, now (``h = 0``) and after
+            every imagined step ``h = 1 .. H``: to the nearest moving UAV (centre distance minus
+            ``rho_ij``) and to the nearest static obstacle (a parked UAV, minus ``rho_ij``, or a
+            present hazard, minus ``rho_ik``: the env's contact distances), at their predicted
+            positions, each capped at ``d_nei - max(rho_ij, rho_ik)`` (the cap for a UAV parked now).
 
     Returns:
-        ``[*B, n, A]`` scores, and with ``separation`` the ``[*B, n, A, H + 1]`` separations.
+        ``[*B, n, A]`` scores, and with ``separation`` the ``[*B, n, A, H + 1, 2]`` clearances.
 
     Examples:
         >>> import torch
@@ -254,15 +256,19 @@ def lookahead_scores(
     d0 = norm3(*(s - g for s, g in zip(start.reshape(E, n, 1, 3).to(dtype).unbind(-1), goal_c))).clamp(min=1e-6)
     r_goal = [qc - gc for qc, gc in zip(q, goal_c)]
     d_goal = norm3(*r_goal)
-    def nearest_uav(kept: _Pairs) -> torch.Tensor:
-        # every UAV pair nearer than d_nei is kept (keep_sq >= d_nei^2)
-        uav_pair = kept.col < n
-        return full((rows,), cfg.d_nei).scatter_reduce_(
-            0, kept.row[uav_pair], kept.dist[uav_pair], "amin").view(E, n, A)
+    parked_column = torch.cat([reached.reshape(E, n), reached.new_zeros(E, K)], -1).reshape(-1)
+    cap = cfg.d_nei - max(cfg.rho_ij, cfg.rho_ik)  # every obstacle nearer than that is kept (keep_sq >= d_nei^2)
+
+    def nearest_clearance(kept: _Pairs) -> torch.Tensor:
+        """``[E, n, A, 2]``: the clearance to the nearest moving UAV and to the nearest static obstacle."""
+        clear = kept.dist - reward_rho.index_select(0, kept.col)
+        moving = (kept.col < n) & ~parked_column.index_select(0, kept.env_col)
+        out = [full((rows,), cap).scatter_reduce_(0, kept.row[which], clear[which], "amin") for which in (moving, ~moving)]
+        return torch.stack(out, -1).view(E, n, A, 2)
 
     geometry = pairs(q, 0)
     score = torch.zeros(E, n, A, device=dev, dtype=dtype)
-    nearest = [nearest_uav(geometry)] if separation else []
+    nearest = [nearest_clearance(geometry)] if separation else []
     discount = 1.0
     for h in range(horizon):
         pull = -cfg.v0 / d_goal.clamp(min=cfg.v0 * cfg.dt)
@@ -280,7 +286,7 @@ def lookahead_scores(
         violation = ((segment < cfg.le_min) & ~now) | (z < cfg.h_min) | (z > cfg.h_max) | (path > cfg.le_total)
         r_avo = avoidance(geometry).view(E, n, A)
         if separation:
-            nearest.append(nearest_uav(geometry))
+            nearest.append(nearest_clearance(geometry))
         reward = -d_goal / d0 + cfg.r_b * now + r_avo - cfg.r_c * violation
         score = score + discount * torch.where(arrived, torch.zeros_like(reward), reward)
         discount *= gamma
@@ -288,7 +294,7 @@ def lookahead_scores(
     terminal = -d_goal.square() / (2 * d0 * cfg.v0 * cfg.dt)
     score = score + discount * torch.where(arrived, torch.zeros_like(terminal), terminal)
     if separation:
-        return score.reshape(*lead, n, A), torch.stack(nearest, -1).reshape(*lead, n, A, horizon + 1)
+        return score.reshape(*lead, n, A), torch.stack(nearest, -2).reshape(*lead, n, A, horizon + 1, 2)
     return score.reshape(*lead, n, A)
 
 
@@ -306,8 +312,8 @@ def rollout_scores(policy, td, separation: bool = False) -> torch.Tensor | tuple
         policy: a :class:`~torchrl_ctfde.planners.LookaheadIFDSPolicy` (its scenario, mode,
             candidates, horizon and discount).
         td: what the policy reads.
-        separation: also return :func:`lookahead_scores`' ``[*B, n, A, H + 1]`` separations,
-            from every candidate's distances to all other UAVs.
+        separation: also return :func:`lookahead_scores`' ``[*B, n, A, H + 1, 2]`` clearances,
+            from every candidate's distances to all other UAVs and hazards.
     """
     cfg, A, get = policy.scenario, policy.actions.shape[0], td.get
     p, v, start, goal = (get(("agents", k)) for k in ("position", "velocity", "start", "goal"))
@@ -326,11 +332,18 @@ def rollout_scores(policy, td, separation: bool = False) -> torch.Tensor | tuple
     score, discount = torch.zeros(q.shape[:-1], device=p.device), 1.0
     parked_now = arrived.clone()
 
-    def nearest(dist):  # [*B, n, A, n] -> [*B, n, A]: the nearest other UAV, capped at d_nei
-        near = dist.masked_fill(~uav_mask, math.inf).amin(-1).clamp(max=cfg.d_nei)
-        return torch.where(parked_now, torch.full_like(near, cfg.d_nei), near)
+    parked_uav = get(("agents", "info", "reached"))[..., 0][..., None, None, :]  # [*B, 1, 1, n]
+    cap = cfg.d_nei - max(cfg.rho_ij, cfg.rho_ik)
 
-    nearest_uav = [nearest((q.unsqueeze(-2) - p[..., None, None, :, :]).norm(dim=-1))]
+    def nearest(at, uav_dist):  # [*B, n, A, 2]: clearance to the nearest moving UAV and static obstacle, capped
+        clear = uav_dist - cfg.rho_ij
+        hazard = ((at.unsqueeze(-2) - hz).norm(dim=-1) - cfg.rho_ik).masked_fill(~hz_present, math.inf).amin(-1)
+        near = torch.stack([clear.masked_fill(~uav_mask | parked_uav, math.inf).amin(-1),
+                            torch.minimum(clear.masked_fill(~uav_mask | ~parked_uav, math.inf).amin(-1), hazard)], -1)
+        near = near.clamp(max=cap)
+        return torch.where(parked_now.unsqueeze(-1), torch.full_like(near, cap), near)
+
+    nearest_uav = [nearest(q, (q.unsqueeze(-2) - p[..., None, None, :, :]).norm(dim=-1))]
     for h in range(policy.horizon):
         others = (p + v * (h * cfg.dt))[..., None, None, :, :]
         ubar, _ = obstacle_flow(cfg, q, goal, action, others, v[..., None, None, :, :], uav_mask, hz, hz_in,
@@ -341,42 +354,44 @@ def rollout_scores(policy, td, separation: bool = False) -> torch.Tensor | tuple
         uav_dist = (new_q.unsqueeze(-2) - (p + v * ((h + 1) * cfg.dt))[..., None, None, :, :]).norm(dim=-1)
         reward, arrived, _ = path_reward(cfg, new_q, start, goal, (new_q.unsqueeze(-2) - hz).norm(dim=-1), hz_present,
                                          uav_dist, uav_mask.expand_as(uav_dist), segment, path, arrived)
-        nearest_uav.append(nearest(uav_dist))
+        nearest_uav.append(nearest(new_q, uav_dist))
         score, discount, q = score + discount * reward, discount * policy.gamma, new_q
     terminal = -(q - goal).norm(dim=-1).square() / (2 * (start - goal).norm(dim=-1).clamp(min=1e-6) * cfg.v0 * cfg.dt)
     score = score + discount * torch.where(arrived, torch.zeros_like(terminal), terminal)
-    return (score, torch.stack(nearest_uav, -1)) if separation else score
+    return (score, torch.stack(nearest_uav, -2)) if separation else score
 
 
-def barrier_choice(score: torch.Tensor, separation: torch.Tensor, contact: float, margin: float, rate: float) -> torch.Tensor:
-    """``[*B, n]``: the candidate each UAV flies under a discrete-time barrier on its predicted separation.
+def barrier_choice(score: torch.Tensor, clearance: torch.Tensor, margin: float, rate: float) -> torch.Tensor:
+    """``[*B, n]``: the candidate each UAV flies under a discrete-time barrier on its predicted clearance.
 
-    With ``b_h = s_h - contact - margin`` (``s_h``: :func:`lookahead_scores`' separation after
-    ``h`` imagined steps, ``s_0`` now), a candidate is safe when its imagined flight keeps
-    ``b_h >= (1 - rate)^h min(b_0, 0)`` for every ``h = 1 .. H``: it never enters the margin, and
-    a UAV already inside it leaves at least at ``rate`` per step (the discrete-time control
-    barrier condition ``b_{h+1} >= (1 - rate) b_h`` where ``b_h < 0``). Each UAV flies its best-scoring
-    safe candidate; without one, the candidate of least violation
+    The barrier of a candidate after ``h`` imagined steps is
+    ``b_h = min(c_h^moving - margin, c_h^static)`` (:func:`lookahead_scores`' clearances, ``h = 0``
+    now): the margin covers what the constant-velocity prediction of a moving neighbour misses,
+    while parked UAVs and hazards are predicted exactly (until a redraw). A candidate is safe
+    when its imagined flight keeps ``b_h >= (1 - rate)^h min(b_0, 0)`` for every ``h = 1 .. H``:
+    it never enters the margin, and a UAV already inside it leaves at least at ``rate`` per step
+    (the discrete-time control barrier condition ``b_{h+1} >= (1 - rate) b_h`` where ``b_h < 0``).
+    Each UAV flies its best-scoring safe candidate; without one, the candidate of least violation
     ``max_c min_h (b_h - (1 - rate)^h min(b_0, 0))``, and among equal violations the best score.
     Ties go to the first candidate.
 
     Args:
         score: ``[*B, n, A]`` candidate scores.
-        separation: ``[*B, n, A, H + 1]`` predicted separations.
-        contact: the contact distance (``rho_ij``).
-        margin: the barrier's margin beyond ``contact``, ``>= 0``.
+        clearance: ``[*B, n, A, H + 1, 2]`` predicted clearances (moving, static).
+        margin: the barrier's margin to moving neighbours, ``>= 0``.
         rate: in ``(0, 1]``.
 
     Examples:
         >>> import torch
         >>> score = torch.tensor([[3.0, 2.0, 1.0]])
-        >>> sep = torch.tensor([[[1.0, 0.3], [1.0, 0.6], [1.0, 0.9]]])  # [n=1, A=3, H + 1 = 2]
-        >>> barrier_choice(score, sep, contact=0.4, margin=0.1, rate=1.0)  # candidate 0 would touch
+        >>> moving = torch.tensor([[[0.6, -0.1], [0.6, 0.2], [0.6, 0.5]]])  # [n=1, A=3, H + 1 = 2]
+        >>> clearance = torch.stack([moving, torch.ones_like(moving)], -1)
+        >>> barrier_choice(score, clearance, margin=0.1, rate=1.0)  # candidate 0 would touch
         tensor([1])
-        >>> barrier_choice(score, sep, contact=0.4, margin=0.6, rate=1.0)  # none safe: the farthest
+        >>> barrier_choice(score, clearance, margin=0.6, rate=1.0)  # none safe: the farthest
         tensor([2])
     """
-    b = separation - (contact + margin)
+    b = torch.minimum(clearance[..., 0] - margin, clearance[..., 1])
     steps = torch.arange(1, b.shape[-1], device=b.device, dtype=b.dtype)
     floor = (1.0 - rate) ** steps * b[..., :1].clamp(max=0.0)
     slack = (b[..., 1:] - floor).amin(-1)  # [*B, n, A]
