@@ -127,7 +127,9 @@ def other_sizes(args, out: Path, results: Path, cfg) -> dict:
     table = {}
     for n in args.sizes:
         spec = heldout_spec(args.size_steps, cfg.env.scenario.ifds_margin, n, cfg.env.change_interval)
-        base = fly(PolicyMethod(tuned_constant(results / "tuned_ifds", spec), mode="ctfde"), spec, seeds)
+        k = dict(args.tune_instances_at).get(n, 32)  # the constant's tuning instances, from seed 20,000
+        cache = results / ("tuned_ifds" if k == 32 else f"tuned_ifds_t{k}")
+        base = fly(PolicyMethod(tuned_constant(cache, spec, seeds=range(20_000, 20_000 + k)), mode="ctfde"), spec, seeds)
         look = fly(PolicyMethod(LookaheadIFDSPolicy(spec.scenario, mode="ctfde"), mode="ctfde"), spec, seeds)
         rows = {TUNED: paired_row(base, base["return"]), LOOKAHEAD: paired_row(look, base["return"])}
         gap = look["return"].mean() - base["return"].mean()
@@ -282,6 +284,8 @@ def main(argv=None):
     parser.add_argument("--sizes", type=int, nargs="*", default=[], help="also fly every run's actor at these swarm sizes")
     parser.add_argument("--size-instances", type=int, default=16, help="held-out instances per extra size")
     parser.add_argument("--size-steps", type=int, default=500, help="episode steps at the extra sizes")
+    parser.add_argument("--tune-instances-at", type=int, nargs=2, action="append", default=[], metavar=("UAVS", "COUNT"),
+                        help="tune the constant of one extra size on COUNT instances from seed 20,000 (default 32)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default=str(RESULTS / "learning"), help="where the runs live")
     parser.add_argument("--results", default=str(RESULTS), help="where the JSON, tables and figures go")
