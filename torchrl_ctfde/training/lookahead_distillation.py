@@ -142,6 +142,7 @@ class LookaheadDistillationTraining(TrainingAlgorithm):
         self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(dc.buffer_size), sampler=RandomSampler(),
                                              batch_size=dc.batch_size)
         self.round = 0
+        self._collectors, self._owns_ray = [], False  # collector=ray: one RayCollector per size (start)
 
     def iterations_left(self, frames: int, iteration: int) -> bool:
         return self.round < self.cfg.distill.rounds
@@ -164,34 +165,34 @@ class LookaheadDistillationTraining(TrainingAlgorithm):
         return cfg
 
     def start(self, frames: int) -> None:
-        self._collectors = []
         col, dc = self.cfg.collector, self.cfg.distill
         if col.kind != "ray" or self.round >= dc.rounds:
             return
-        owns_ray = ensure_ray(col.ray_address, col.ray_num_cpus, address_key="collector.ray_address",
-                              cpus_key="collector.ray_num_cpus")
-        cpus = float(require_ray().cluster_resources().get("CPU", 0.0))
-        if len(dc.sizes) * col.num_workers > cpus:
-            if owns_ray:
-                require_ray().shutdown()
-            raise ValueError(f"collector.num_workers x len(distill.sizes) must be at most the {cpus:g} CPUs of the "
-                             f"Ray cluster (one remote collector per CPU, num_workers per size), got "
-                             f"{col.num_workers} x {len(dc.sizes)}.")
-        # one collector per size for the whole run; the flier's weights and its teacher_flies flag are
-        # pushed to the workers before each round
-        self._flier = LabellingPolicy(self.teacher, self.actor, dc.tie_tolerance)
-        first = dc.seed_base + 100_000 * self.seed + 1000 * self.round
-        total = col.frames_per_batch * (dc.rounds - self.round)
-        for i, (n, env) in enumerate(zip(dc.sizes, self.dagger_envs)):
-            collector = build_collector(self._size_config(n), env, self._flier, total, seed=first + 100 * i)
-            self._collectors.append((collector, iter(collector)))
-        self._owns_ray = owns_ray
+        self._owns_ray = ensure_ray(col.ray_address, col.ray_num_cpus, address_key="collector.ray_address",
+                                    cpus_key="collector.ray_num_cpus")
+        try:  # the harness closes a run only once it has started: a failed start cleans up here
+            cpus = float(require_ray().cluster_resources().get("CPU", 0.0))
+            if len(dc.sizes) * col.num_workers > cpus:
+                raise ValueError(f"collector.num_workers x len(distill.sizes) must be at most the {cpus:g} CPUs of the "
+                                 f"Ray cluster (one remote collector per CPU, num_workers per size), got "
+                                 f"{col.num_workers} x {len(dc.sizes)}.")
+            # one collector per size for the whole run; the flier's weights and its teacher_flies flag are
+            # pushed to the workers before each round
+            self._flier = LabellingPolicy(self.teacher, self.actor, dc.tie_tolerance)
+            first = dc.seed_base + 100_000 * self.seed + 1000 * self.round
+            total = col.frames_per_batch * (dc.rounds - self.round)
+            for i, (n, env) in enumerate(zip(dc.sizes, self.dagger_envs)):
+                collector = build_collector(self._size_config(n), env, self._flier, total, seed=first + 100 * i)
+                self._collectors.append((collector, iter(collector)))
+        except BaseException:
+            self.close()
+            raise
 
     def close(self) -> None:
-        for collector, _ in getattr(self, "_collectors", ()):
+        for collector, _ in self._collectors:
             collector.shutdown()
         self._collectors = []
-        if getattr(self, "_owns_ray", False):
+        if self._owns_ray:
             require_ray().shutdown()
             self._owns_ray = False
 
