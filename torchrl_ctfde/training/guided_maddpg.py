@@ -51,7 +51,7 @@ from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import SoftUpdate, ValueEstimators
 
 from torchrl_ctfde import stopping
-from torchrl_ctfde.config import EnvConfig, TrainConfig
+from torchrl_ctfde.config import TrainConfig
 from torchrl_ctfde.envs.episodes import episode_summary, reset_instances
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 from torchrl_ctfde.modules import ObservationRewardModel, flatten_neighbour_set_input, make_critic
@@ -127,8 +127,7 @@ class LookaheadGuidedMADDPGTraining(LookaheadDistillationTraining):
         super().__init__(cfg, seed, actor_center, start_action)
         ft, algo = cfg.finetune, cfg.algo
         self.flight_envs = [
-            build_env(EnvConfig(**{**vars(cfg.env), "n_uavs": n, "n_targets": min(cfg.env.n_targets, n)}),
-                      algo, num_envs=ft.instances, seed=seed + 500 + i)
+            build_env(self.size_env_config(n), algo, num_envs=ft.instances, seed=seed + 500 + i)
             for i, n in enumerate(cfg.distill.sizes)]
         self.envs = [*self.dagger_envs, *self.flight_envs]  # every generator is checkpointed
         flat_actor = self.actor.flat_view(INPUT_KEY)

@@ -128,8 +128,8 @@ class LookaheadDistillationTraining(TrainingAlgorithm):
         self.cfg, self.seed = cfg, seed
         dc = cfg.distill
         self.dagger_envs = [
-            build_env(EnvConfig(**{**vars(cfg.env), "n_uavs": n, "n_targets": min(cfg.env.n_targets, n)}),
-                      cfg.algo, num_envs=dc.instances, seed=seed + i) for i, n in enumerate(dc.sizes)]
+            build_env(self.size_env_config(n), cfg.algo, num_envs=dc.instances, seed=seed + i)
+            for i, n in enumerate(dc.sizes)]
         self.envs = list(self.dagger_envs)
         self.teacher = LookaheadIFDSPolicy(cfg.env.scenario, mode=cfg.algo.env_mode, horizon=dc.horizon)
         for env in self.dagger_envs:
@@ -158,9 +158,14 @@ class LookaheadDistillationTraining(TrainingAlgorithm):
             self.buffer.extend(rows)
         return int(rows.batch_size[0])
 
+    def size_env_config(self, n: int) -> EnvConfig:
+        """The run's scenario with ``n`` UAVs (and at most ``n`` targets): the env of one training size."""
+        env = self.cfg.env
+        return EnvConfig(**{**vars(env), "n_uavs": n, "n_targets": min(env.n_targets, n)})
+
     def _size_config(self, n: int) -> TrainConfig:
         cfg = OmegaConf.to_object(OmegaConf.structured(self.cfg))
-        cfg.env.n_uavs, cfg.env.n_targets = n, min(cfg.env.n_targets, n)
+        cfg.env = self.size_env_config(n)
         cfg.collector.init_random_frames = 0  # every frame is flown by the labelling policy
         return cfg
 
