@@ -16,11 +16,12 @@ AOTInductor; their commands are checked against the eager ones). Measured per ru
   station before the float32, duplicate-key and arena checks), timed on the same line with its
   calls alternating with ``frame``'s so both see the same load; ``ratio`` = frame / baseline;
 * ``per_uav``: :meth:`UAVRuntime.act` for one UAV from its neighbours' messages (eager);
-* ``lookahead``: the frame of :meth:`SwarmRuntime.lookahead` (defaults), 6/12/24 UAVs, alternating with the actor's.
+* ``lookahead``: the frame of :meth:`SwarmRuntime.lookahead` (defaults), 6/12/24 UAVs, eager and compiled
+  (``compile=True``, compiled for each size first: ``compile_s``), each alternating with the eager lookahead's.
 
 Beside them, one step of an 8-UAV ``UAVPathfindingEnv`` with the same actor; the authors' CTFDE policy takes about
-4 ms per 8-UAV step on this machine (quoted, not re-run). Target: ``frame`` at most 1 ms for 12 UAVs (the lookahead's:
-10 ms; ``--lookahead-only`` times it alone). Medians and 90th percentiles after a warm-up; on a loaded machine compare
+4 ms per 8-UAV step on this machine (quoted, not re-run). Target: ``frame`` at most 1 ms for 12 UAVs (the compiled
+lookahead's: 10 ms; ``--lookahead-only`` times it alone). Medians and 90th percentiles after a warm-up; on a loaded machine compare
 the ratios within a run. Writes ``benchmarks/results/deploy_latency.json``.
 """
 from __future__ import annotations
@@ -113,16 +114,24 @@ def swarm_frames(pos, vel, start, goal, hz) -> tuple[dict, str]:
 
 
 def lookahead_rows(actor: SwarmRuntime, repeats: int, warmup: int) -> list:
-    """The lookahead's station frame beside ``actor``'s, timed alternately, for 6, 12 and 24 UAVs."""
+    """The lookahead's station frame, eager and compiled, beside ``actor``'s, timed alternately, for 6, 12 and 24 UAVs."""
     rows = []
     for n in (6, 12, 24):
         first, line = swarm_frames(*swarm_state(n))
-        stations = [GroundStation(rt) for rt in (SwarmRuntime.lookahead(), actor)]
+        compiled = SwarmRuntime.lookahead(compile=True)
+        t0 = time.perf_counter()
+        compiled.warmup(n_uavs=n)
+        compile_s = time.perf_counter() - t0
+        stations = [GroundStation(rt) for rt in (SwarmRuntime.lookahead(), compiled, actor)]
         assert all(s.handle_frame(first) and s.handle_line(line)["ok"] for s in stations)
-        la, ac = timed_pair(*[lambda s=s: serve._dumps(s.handle_line(line)) for s in stations], repeats, warmup)
-        rows.append({"n_uavs": n, "frame": la, "actor_frame": ac, "ratio": la["median_ms"] / ac["median_ms"]})
-        print(f"lookahead | {n:>4} | frame {la['median_ms']:7.3f} ms (p90 {la['p90_ms']:7.3f}) | eager actor's "
-              f"{ac['median_ms']:6.3f} ms | ratio {rows[-1]['ratio']:5.1f}")
+        frames = [lambda s=s: serve._dumps(s.handle_line(line)) for s in stations]
+        la, lc = timed_pair(frames[0], frames[1], repeats, warmup)
+        _, ac = timed_pair(frames[0], frames[2], repeats, warmup)
+        rows.append({"n_uavs": n, "frame": la, "compiled_frame": lc, "actor_frame": ac, "compile_s": compile_s,
+                     "compiled_speedup": la["median_ms"] / lc["median_ms"], "ratio": la["median_ms"] / ac["median_ms"]})
+        print(f"lookahead | {n:>4} | frame {la['median_ms']:7.3f} ms (p90 {la['p90_ms']:7.3f}) | compiled "
+              f"{lc['median_ms']:7.3f} ms (p90 {lc['p90_ms']:7.3f}, x{rows[-1]['compiled_speedup']:.1f}, compiled in "
+              f"{compile_s:.0f} s) | eager actor's {ac['median_ms']:6.3f} ms", flush=True)
     return rows
 
 
@@ -211,10 +220,10 @@ def main(argv=None) -> int:
 
     command = "python benchmarks/deploy_latency.py " + " ".join(sys.argv[1:] if argv is None else argv)
     la_rows = lookahead_rows(runtimes["eager"], args.repeats // 5, args.warmup // 5)
-    met = la_rows[1]["frame"]["median_ms"] <= LOOKAHEAD_TARGET_MS
+    met = la_rows[1]["compiled_frame"]["median_ms"] <= LOOKAHEAD_TARGET_MS
     lookahead = {"command": command, "load_average": list(os.getloadavg()), "rows": la_rows,
                  "target": {"n_uavs": 12, "frame_ms": LOOKAHEAD_TARGET_MS, "met": met}}
-    print(f"target: lookahead frame <= {LOOKAHEAD_TARGET_MS:g} ms for 12 UAVs: {'met' if met else 'NOT met'}")
+    print(f"target: compiled lookahead frame <= {LOOKAHEAD_TARGET_MS:g} ms for 12 UAVs: {'met' if met else 'NOT met'}")
     out = Path(args.out)
     if args.lookahead_only:  # the rest of the results is kept from the last full run
         out.write_text(json.dumps({**json.loads(out.read_text()), "lookahead": lookahead}, indent=2) + "\n")

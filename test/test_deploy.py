@@ -534,6 +534,43 @@ def test_station_flies_the_lookahead_as_the_env(n_uavs, seed):
     assert len({tuple(a) for a in torch.cat(flown).tolist()}) > 3 and redraws > 0  # a comparison of choices
 
 
+def test_station_flies_the_compiled_lookahead_as_the_sparse_kernel():
+    # the compiled dense rollouts choose the sparse kernel's actions, up to candidates whose scores
+    # tie within float rounding, in a swarm whose hazard count changes (padded slots: no recompile)
+    from torchrl_ctfde.planners import LookaheadIFDSPolicy
+
+    env = make_policy_env(PolicySpec(observation_dim=OBS_PLAIN), num_envs=1, n_uavs=4, n_targets=3,
+                          change_interval=3, seed=11)
+    cfg = env.base_env.scenario
+    sparse = LookaheadIFDSPolicy(cfg, "ctfde", horizon=2)
+    runtime = SwarmRuntime.lookahead(cfg, horizon=2, compile=True)
+    runtime.warmup(n_uavs=4)
+    station = _Recording(runtime)
+    ids = [f"uav{i}" for i in range(4)]
+    td = env.reset()
+    counts = set()
+    for k in range(12):
+        agents = td["agents"]
+        hazards = td["hazards", "position"][0, : 1 + k % 3]  # 1 to 3 of the slots flown as present: one padded shape
+        counts.add(len(hazards))
+        frame = {"frame": k, "uavs": {i: {"position": p, "velocity": v} for i, p, v in
+                                      zip(ids, agents["position"][0].tolist(), agents["velocity"][0].tolist())},
+                 "hazards": [{"position": h, "radius": cfg.rho_o} for h in hazards.tolist()]}
+        if k == 0:
+            frame["targets"] = dict(zip(ids, agents["goal"][0].tolist()))
+        reply = station.handle_line(json.dumps(frame))
+        assert reply["ok"], reply["errors"]
+        td["hazards", "mask"][0, :, 0] = False
+        td["hazards", "position"][0, : len(hazards)] = hazards
+        td["hazards", "mask"][0, : len(hazards), 0] = True
+        score = sparse.scores(td)[0]
+        chosen = (runtime.planner.actions.unsqueeze(0) == station.decision.action.unsqueeze(1)).all(-1).float().argmax(-1)
+        best = score.max(-1).values
+        assert bool((score.gather(-1, chosen.unsqueeze(-1)).squeeze(-1) >= best - 1e-4).all()), (k, score, chosen)
+        td = env.step(sparse(td))["next"]
+    assert len(counts) == 3
+
+
 def test_closed_loop_point_mass_flies_the_lookahead():
     rt = SwarmRuntime.lookahead()
     res = run_closed_loop(lambda: GroundStation(rt), seeds=[0, 1], n_uavs=6, n_targets=4, max_steps=200)

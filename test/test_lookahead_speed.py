@@ -94,3 +94,27 @@ def test_fused_lookahead_degenerate_scenes(one_thread):
         torch.testing.assert_close(policy.scores(grid), policy.scores(td).reshape(2, 2, 3, -1))
     lone = UAVPathfindingEnv(num_envs=2, n_uavs=1, n_targets=1, mode="ctfde", seed=4)
     _assert_same_choices(LookaheadIFDSPolicy(lone.scenario, horizon=5), lone.reset())
+
+
+def test_padded_hazard_slots_leave_the_dense_rollouts_unchanged(one_thread):
+    # what LookaheadIFDSPolicy(compile=True) rolls out: the same scores and clearances with the
+    # hazard slots padded by empty ones (a radius of 1, at the origin), for 2 and 0 hazard slots
+    from torchrl_ctfde.planners.lookahead_ifds import HAZARD_SLOT_BLOCK, _pad_hazard_slots
+
+    for n_targets in (2, 0):
+        env = UAVPathfindingEnv(num_envs=3, n_uavs=4, n_targets=max(n_targets, 1), mode="ctfde", seed=6)
+        td = env.reset()
+        if not n_targets:
+            td = td.select("agents").set("hazards", td["hazards"][:, :0])
+        policy = LookaheadIFDSPolicy(env.scenario, horizon=4)
+        padded = _pad_hazard_slots(td)
+        assert padded["hazards", "position"].shape[-2] == HAZARD_SLOT_BLOCK
+        assert int(padded["hazards", "mask"].sum()) == int(td["hazards", "mask"].sum())
+        ref, got = rollout_scores(policy, td, separation=True), rollout_scores(policy, padded, separation=True)
+        for a, b in zip(ref, got):
+            torch.testing.assert_close(b, a, rtol=0, atol=1e-5)
+
+
+def test_bad_compile_option_is_refused():
+    with pytest.raises(ValueError, match="compile must be True or False, got 'yes'"):
+        LookaheadIFDSPolicy(compile="yes")

@@ -428,7 +428,10 @@ def test_serve_process_keeps_answering_malformed_lines(policy_file):
     (["--planner", "lookahead", "--gamma", "0"], "argument --gamma: must be a number in (0, 1]"),
     (["--planner", "lookahead", "--policy", "policy.pt2"], "argument --policy: not allowed with argument --planner"),
     (["--policy", "policy.pt2", "--horizon", "3"], "argument --horizon: only with --planner lookahead"),
-    (["--planner", "lookahead", "--decision", "decision.pt2"], "argument --decision: compiles a policy file's"),
+    (["--planner", "lookahead", "--decision", "decision.pt2"], "argument --decision: a policy file's decision"),
+    (["--planner", "lookahead", "--compile"], "argument --compile: with --planner lookahead, give --uavs N"),
+    (["--planner", "lookahead", "--compile", "--uavs", "0"], "argument --uavs: must be an integer >= 1"),
+    (["--planner", "lookahead", "--uavs", "6"], "argument --uavs: only with --planner lookahead --compile"),
     ([], "one of the arguments --policy --planner is required"),
 ])
 def test_bad_lookahead_option_is_refused_before_the_station_starts(monkeypatch, capsys, argv, named):
@@ -450,7 +453,7 @@ def test_lookahead_runtime_refuses_what_it_cannot_fly():
         SwarmRuntime.lookahead(horizon=0)
     with pytest.raises(ValueError, match=r"actions must lie in \[0.1, 3.0\]\^3"):
         SwarmRuntime.lookahead(actions=[[0.1, 0.1, 4.0]])
-    with pytest.raises(ValueError, match="a planner runs eagerly"):
+    with pytest.raises(ValueError, match="a planner compiles its own"):
         SwarmRuntime(SwarmRuntime.lookahead().planner, SwarmRuntime.lookahead().config, compile=True)
     with pytest.raises(ValueError, match="UAVRuntime runs an actor"):
         UAVRuntime(SwarmRuntime.lookahead())

@@ -138,7 +138,8 @@ class SwarmRuntime:
         compile: run the decision (observation, mean field, actor, IFDS) through
             ``torch.compile`` with dynamic shapes (inductor fuses it into a few kernels, several
             times faster on CPU), compiled on the first call or by :meth:`warmup` (tens of seconds;
-            call it before flying). Results agree with the eager ones to float32 rounding.
+            call it before flying). Results agree with the eager ones to float32 rounding. A
+            planner compiles its own rollouts (``SwarmRuntime.lookahead(compile=True)``).
         decision: a file of :func:`~torchrl_ctfde.deploy.compile_decision`, the whole decision
             compiled ahead of time (fastest; used for swarms of 2 or more UAVs among hazards of the
             trained radius, the eager path serves the rest).
@@ -196,7 +197,8 @@ class SwarmRuntime:
         self.scenario = self.spec.scenario
         self.planner = actor if isinstance(actor, TensorDictModuleBase) else None
         if self.planner is not None and (compile or decision is not None):
-            raise ValueError("a planner runs eagerly: compile and decision compile an actor's decision.")
+            raise ValueError("compile and decision compile an actor's decision; a planner compiles its own "
+                             "(SwarmRuntime.lookahead(compile=True)).")
         self._planners = {self.scenario.rho_o: actor}  # a planner per hazard radius (scenario_for)
         self.n_slots = self.spec.n_observed_hazards
         self.observation_dim = 0 if self.planner is not None else self.spec.observation_dim
@@ -222,8 +224,11 @@ class SwarmRuntime:
 
     @classmethod
     def lookahead(cls, scenario: ScenarioConfig | None = None, *, mode: str = "ctfde", horizon: int = 10,
-                  actions=None, gamma: float = 1.0) -> "SwarmRuntime":
+                  actions=None, gamma: float = 1.0, compile: bool = False) -> "SwarmRuntime":
         """A runtime flying :class:`~torchrl_ctfde.planners.LookaheadIFDSPolicy` (its arguments).
+
+        With ``compile``, the planner's rollouts are compiled for each swarm shape, on the first
+        decision for it or by :meth:`warmup` at the swarm's size (one to two minutes on one core).
 
         The IFDS step and the planner's rollouts follow ``mode``: ``"ctfde"`` (the UAVs within
         ``d_nei``) or ``"ctpde"`` (every other UAV). Hazards of another radius than the
@@ -236,7 +241,7 @@ class SwarmRuntime:
         """
         from torchrl_ctfde.planners.lookahead_ifds import LookaheadIFDSPolicy
 
-        planner = LookaheadIFDSPolicy(scenario, mode, actions, horizon, gamma)
+        planner = LookaheadIFDSPolicy(scenario, mode, actions, horizon, gamma, compile=compile)
         config = PolicySpec(observation_dim=12, mode=mode, scenario=planner.scenario, name="lookahead").to_config()
         return cls(planner, config)
 
@@ -484,7 +489,8 @@ class SwarmRuntime:
         return command, ubar, action, *inputs
 
     def warmup(self, n_uavs: int = 4, n_hazards: int = 3) -> float:
-        """Runs one decision on a dummy swarm (compiling it when ``compile=True``); returns seconds."""
+        """Runs one decision on a dummy swarm of ``n_uavs`` (compiling it when ``compile=True``, or a compiled
+        lookahead's rollouts for that many UAVs); returns seconds."""
         import time
 
         t0 = time.perf_counter()

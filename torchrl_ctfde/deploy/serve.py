@@ -12,7 +12,9 @@ default scenario) instead of an actor file::
 
 ``--decision FILE`` (from :func:`~torchrl_ctfde.deploy.compile_decision`, compiled once on the
 ground station) or ``--compile`` (``torch.compile`` at start-up) make each decision several
-times faster than the eager default.
+times faster than the eager default. With ``--planner lookahead``, ``--compile --uavs N``
+compiles the lookahead's rollouts for a swarm of ``N`` planned UAVs (the roster and the unknown
+ids flown around) at start-up; a frame with another count compiles again (one to two minutes).
 
 Every input line is one motion-capture frame; every frame gets exactly one output line, written
 and flushed before the next frame is read. Blank lines are skipped.
@@ -693,10 +695,18 @@ def _log(log: TextIO, line: str) -> None:
         pass
 
 
-def _horizon(text: str) -> int:
+def _count(text: str, what: str) -> int:
     if not (text.strip().isdigit() and int(text) >= 1):
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1 (imagined steps), got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1 ({what}), got {text!r}")
     return int(text)
+
+
+def _horizon(text: str) -> int:
+    return _count(text, "imagined steps")
+
+
+def _uavs(text: str) -> int:
+    return _count(text, "planned UAVs")
 
 
 def _gamma(text: str) -> float:
@@ -757,24 +767,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--compile", action="store_true",
                         help="torch.compile the decision (several times faster; compiled at start-up, tens of seconds)")
+    parser.add_argument("--uavs", type=_uavs, default=None,
+                        help="with --planner lookahead --compile: the swarm size compiled for at start-up")
     parser.add_argument("--decision", default=None,
                         help="the policy's decision compiled ahead of time (torchrl_ctfde.deploy.compile_decision)")
     args = parser.parse_args(argv)
     planner_options = [f"--{k}" for k in ("horizon", "actions", "gamma") if getattr(args, k) is not None]
     if args.planner is None and planner_options:
         parser.error(f"argument {planner_options[0]}: only with --planner lookahead")
-    if args.planner is not None and (args.compile or args.decision):
-        parser.error(f"argument {'--compile' if args.compile else '--decision'}: compiles a policy file's decision, "
-                     "not allowed with --planner (the lookahead runs eagerly)")
+    if args.planner is not None and args.decision:
+        parser.error("argument --decision: a policy file's decision compiled ahead of time, not allowed with --planner")
+    if args.planner is not None and args.compile and args.uavs is None:
+        parser.error("argument --compile: with --planner lookahead, give --uavs N (the swarm size it compiles for)")
+    if args.uavs is not None and not (args.planner is not None and args.compile):
+        parser.error("argument --uavs: only with --planner lookahead --compile")
     torch.set_num_threads(args.threads)
     if args.planner is not None:
         options = {k: getattr(args, k) for k in ("horizon", "actions", "gamma") if getattr(args, k) is not None}
-        runtime = SwarmRuntime.lookahead(mode="ctpde" if args.central else "ctfde", **options)
+        runtime = SwarmRuntime.lookahead(mode="ctpde" if args.central else "ctfde", compile=args.compile, **options)
     else:
         runtime = SwarmRuntime.load(args.policy, local=False if args.central else None, compile=args.compile,
                                     decision=args.decision)
     if args.compile:
-        seconds = runtime.warmup()
+        seconds = runtime.warmup(**({} if args.uavs is None else {"n_uavs": args.uavs}))
         print(f"serve: decision compiled in {seconds:.1f} s", file=sys.stderr, flush=True)
     try:
         station = GroundStation(runtime, margin=args.margin, frame_dt=args.frame_dt, max_speed=args.max_speed)

@@ -11,19 +11,27 @@ that it closes, at what fraction of its decision time. The rollouts run in
 """
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
-from torchrl_ctfde.planners.lookahead_kernels import barrier_choice, lookahead_scores
+from torchrl_ctfde.planners.lookahead_kernels import barrier_choice, dense_rollout, lookahead_scores, rollout_scores
 from torchrl_ctfde.planners.tuned_ifds import action_grid
 from torchrl_ctfde.validation import MODES, check_choice, check_int, check_number
 
 __all__ = ["LookaheadIFDSPolicy"]
+
+HAZARD_SLOT_BLOCK = 8  # compiled rollouts pad the hazard slots to a multiple of this: a new count seldom recompiles
+
+
+@functools.cache
+def _compiled_rollout():
+    return torch.compile(dense_rollout, dynamic=False)
 
 
 class LookaheadIFDSPolicy(TensorDictModuleBase):
@@ -65,10 +73,18 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         safety_rate: the barrier's rate in ``(0, 1]``: ``1`` asks every imagined step to be
             outside the margin even for a UAV inside it now; smaller values let such a UAV leave
             it gradually. Unused without ``safety_margin``.
+        compile: score with the dense rollouts of
+            :func:`~torchrl_ctfde.planners.lookahead_kernels.rollout_scores` compiled by
+            ``torch.compile`` for each swarm shape, rather than with the sparse kernel: a few
+            times faster for one swarm (a ground station's frame), the same choices up to float
+            rounding. The first decision of each new number of envs or UAVs compiles (one to two
+            minutes on one core); hazard slots are padded to a multiple of
+            ``HAZARD_SLOT_BLOCK``, so a changing hazard count seldom recompiles. The sparse
+            kernel stays faster for large batches of envs (training, evaluation).
 
     Raises:
-        ValueError: a bad ``mode``, ``horizon``, ``gamma``, ``actions``, ``safety_margin`` or
-            ``safety_rate`` (the message names it and its allowed range).
+        ValueError: a bad ``mode``, ``horizon``, ``gamma``, ``actions``, ``safety_margin``,
+            ``safety_rate`` or ``compile`` (the message names it and its allowed range).
 
     Reads ``("agents", "position" | "velocity" | "start" | "goal")``,
     ``("agents", "info", "path_length" | "reached")`` and ``("hazards", "position" | "mask" |
@@ -102,6 +118,7 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         gamma: float = 1.0,
         safety_margin: float | None = None,
         safety_rate: float = 0.5,
+        compile: bool = False,
     ):
         super().__init__()
         self.mode = check_choice("mode", mode, MODES)
@@ -111,6 +128,9 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         self.safety_margin = None if safety_margin is None else check_number(
             "safety_margin", safety_margin, 0, cfg.d_nei - max(cfg.rho_ij, cfg.rho_ik))  # sensed within d_nei
         self.safety_rate = check_number("safety_rate", safety_rate, 0, 1, low_open=True)
+        if not isinstance(compile, bool):
+            raise ValueError(f"compile must be True or False, got {compile!r}.")
+        self.compiled = compile
         actions = torch.as_tensor(action_grid(3) if actions is None else actions, dtype=torch.float32)
         if actions.dim() != 2 or actions.shape[-1] != 3 or actions.shape[0] < 1:
             raise ValueError(f"actions must have shape [A, 3], got {tuple(actions.shape)}.")
@@ -129,6 +149,8 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         """``[*B, n, A]``: the score of every candidate action of every UAV (and, with ``separation``,
         the ``[*B, n, A, H + 1, 2]`` predicted clearances of
         :func:`~torchrl_ctfde.planners.lookahead_kernels.lookahead_scores`)."""
+        if self.compiled:
+            return rollout_scores(self, _pad_hazard_slots(td), separation, rollout=_compiled_rollout())
         return lookahead_scores(
             self.scenario,
             td.get(("agents", "position")), td.get(("agents", "velocity")),
@@ -156,4 +178,21 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         safety = "" if self.safety_margin is None else (
             f", safety_margin={self.safety_margin:g}, safety_rate={self.safety_rate:g}")
         return (f"{type(self).__name__}(mode={self.mode!r}, actions={self.actions.shape[0]}, "
-                f"horizon={self.horizon}{safety}, tangent_frame={self.scenario.tangent_frame!r})")
+                f"horizon={self.horizon}{safety}, tangent_frame={self.scenario.tangent_frame!r}"
+                f"{', compile=True' if self.compiled else ''})")
+
+
+def _pad_hazard_slots(td: TensorDictBase) -> TensorDictBase:
+    """The planner's inputs with the hazard slots padded by empty ones to a multiple of ``HAZARD_SLOT_BLOCK``."""
+    position, mask, radius = (td.get(("hazards", k)) for k in ("position", "mask", "radius"))
+    k = position.shape[-2]
+    missing = -k % HAZARD_SLOT_BLOCK if k else HAZARD_SLOT_BLOCK
+    if not missing:
+        return td
+
+    def pad(x, value):
+        return torch.cat([x, x.new_full((*x.shape[:-2], missing, x.shape[-1]), value)], -2)
+
+    hazards = TensorDict({"position": pad(position, 0), "mask": pad(mask, False), "radius": pad(radius, 1)},
+                         batch_size=(*position.shape[:-2], k + missing))
+    return td.select("agents").set("hazards", hazards)

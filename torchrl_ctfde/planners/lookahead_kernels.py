@@ -37,7 +37,7 @@ from torchrl_ctfde.envs.planning import obstacle_flow
 from torchrl_ctfde.envs.reward import path_reward
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 
-__all__ = ["barrier_choice", "lookahead_scores", "rollout_scores"]
+__all__ = ["barrier_choice", "dense_rollout", "lookahead_scores", "rollout_scores"]
 
 _EPS = 1e-6  # ifds_flow's floor of distances and of Gamma - 1
 _EXP_CLIP = 30.0  # ifds_flow's bound on the exponent of eq. (9.1)
@@ -298,15 +298,56 @@ def lookahead_scores(
     return score.reshape(*lead, n, A)
 
 
+def dense_clearance(cfg: ScenarioConfig, at, uav_dist, hazard, hazard_present, uav_mask, parked_uav, parked_now):
+    """``[*B, n, A, 2]``: the capped clearance of points ``at`` to the nearest moving UAV and static obstacle.
+
+    The dense form of :func:`lookahead_scores`' clearances: ``uav_dist`` ``[*B, n, A, n]`` to every
+    UAV (``uav_mask`` drops the UAV itself, ``parked_uav`` marks the static ones), the present
+    hazards ``hazard`` ``[*B, 1, 1, K, 3]``; a UAV parked now (``parked_now``) gets the cap.
+    """
+    cap = cfg.d_nei - max(cfg.rho_ij, cfg.rho_ik)
+    clear = uav_dist - cfg.rho_ij
+    to_hazard = ((at.unsqueeze(-2) - hazard).norm(dim=-1) - cfg.rho_ik).masked_fill(~hazard_present, math.inf).amin(-1)
+    near = torch.stack([clear.masked_fill(~uav_mask | parked_uav, math.inf).amin(-1),
+                        torch.minimum(clear.masked_fill(~uav_mask | ~parked_uav, math.inf).amin(-1), to_hazard)], -1)
+    return torch.where(parked_now.unsqueeze(-1), torch.full_like(near, cap), near.clamp(max=cap))
+
+
+def dense_step(cfg: ScenarioConfig, local: bool, q, start, goal, action, path, arrived, others, others_next, velocity,
+               uav_mask, parked_uav, parked_now, hazard, hazard_in, hazard_radius, hazard_present):
+    """One imagined step of every candidate over all obstacles, with the env's own flow and reward.
+
+    The step of :func:`rollout_scores`, free of Python state (every input a tensor or a constant of
+    the scenario), so ``torch.compile`` fuses it into a few kernels of fixed shape: ``q``,
+    ``start``, ``goal``, ``action`` ``[*B, n, A, 3]``; ``path``, ``arrived`` ``[*B, n, A]``;
+    ``others``, ``others_next`` the other UAVs' predicted positions before and after the step and
+    ``velocity`` theirs, ``[*B, 1, 1, n, 3]``; the hazards ``[*B, 1, 1, K(, 3)]``.
+
+    Returns:
+        ``(reward, q, path, arrived, clearance)`` after the step, as :func:`dense_clearance`.
+    """
+    ubar, _ = obstacle_flow(cfg, q, goal, action, others, velocity, uav_mask, hazard, hazard_in,
+                            local=local, hazard_radius=hazard_radius)
+    new_q = q + torch.where(arrived.unsqueeze(-1), torch.zeros_like(ubar), ubar) * cfg.dt
+    segment = (new_q - q).norm(dim=-1)
+    path = path + segment
+    uav_dist = (new_q.unsqueeze(-2) - others_next).norm(dim=-1)
+    reward, arrived, _ = path_reward(cfg, new_q, start, goal, (new_q.unsqueeze(-2) - hazard).norm(dim=-1),
+                                     hazard_present, uav_dist, uav_mask.expand_as(uav_dist), segment, path, arrived)
+    clearance = dense_clearance(cfg, new_q, uav_dist, hazard, hazard_present, uav_mask, parked_uav, parked_now)
+    return reward, new_q, path, arrived, clearance
+
+
 @torch.no_grad()
-def rollout_scores(policy, td, separation: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+def rollout_scores(policy, td, separation: bool = False, rollout=None) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """``[*B, n, A]``: :func:`lookahead_scores` rolled out with the env's own flow and reward, per imagined step.
 
     The readable reference of the fused kernel (and the lookahead as it was before it): every
     candidate of every UAV flies ``policy.horizon`` steps of
     :func:`~torchrl_ctfde.envs.planning.obstacle_flow` over all obstacles, scored by
-    :func:`~torchrl_ctfde.envs.reward.path_reward`; several times slower, the same numbers up to
-    float rounding (a distance within rounding of a threshold can land on its other side).
+    :func:`~torchrl_ctfde.envs.reward.path_reward` (:func:`dense_rollout`); eagerly several times
+    slower, the same numbers up to float rounding (a distance within rounding of a threshold can
+    land on its other side).
 
     Args:
         policy: a :class:`~torchrl_ctfde.planners.LookaheadIFDSPolicy` (its scenario, mode,
@@ -314,48 +355,64 @@ def rollout_scores(policy, td, separation: bool = False) -> torch.Tensor | tuple
         td: what the policy reads.
         separation: also return :func:`lookahead_scores`' ``[*B, n, A, H + 1, 2]`` clearances,
             from every candidate's distances to all other UAVs and hazards.
+        rollout: :func:`dense_rollout` (default) or a compiled form of it.
     """
-    cfg, A, get = policy.scenario, policy.actions.shape[0], td.get
-    p, v, start, goal = (get(("agents", k)) for k in ("position", "velocity", "start", "goal"))
-    path, arrived = (get(("agents", "info", k))[..., 0] for k in ("path_length", "reached"))
-    hz = get(("hazards", "position"))[..., None, None, :, :]  # [*B, 1, 1, m, 3]: against every UAV and candidate
-    hz_in, hz_r = (get(("hazards", k))[..., 0][..., None, None, :] for k in ("mask", "radius"))
-    n, d = p.shape[-2], p.dim() - 1
+    get = td.get
+    return (rollout or dense_rollout)(
+        policy.scenario, policy.mode == "ctfde", policy.horizon, policy.gamma, separation, policy.actions,
+        *(get(("agents", k)) for k in ("position", "velocity", "start", "goal")),
+        *(get(("agents", "info", k))[..., 0] for k in ("path_length", "reached")),
+        get(("hazards", "position")), *(get(("hazards", k))[..., 0] for k in ("mask", "radius")),
+    )
+
+
+def dense_rollout(cfg: ScenarioConfig, local: bool, horizon: int, gamma: float, separation: bool, actions, p, v,
+                  start, goal, path, arrived, hazard_position, hazard_mask, hazard_radius):
+    """The imagined rollouts of :func:`rollout_scores` on dense ``[*B, n, A, n + K]`` tensors.
+
+    A function of tensors and constants only, so ``torch.compile`` can fuse a whole decision of
+    one swarm shape into a few kernels (``LookaheadIFDSPolicy(compile=True)``); the arguments are
+    :func:`lookahead_scores`' (``local`` its ``local``, ``separation`` its ``separation``), the
+    candidates ``actions`` ``[A, 3]``.
+    """
+    A, n, d = actions.shape[0], p.shape[-2], p.dim() - 1
+    hz = hazard_position[..., None, None, :, :]  # [*B, 1, 1, K, 3]: against every UAV and candidate
+    hz_in, hz_r = hazard_mask[..., None, None, :], hazard_radius[..., None, None, :]
+    parked_uav = arrived[..., None, None, :]  # [*B, 1, 1, n]
 
     def per_action(x):  # [*B, n, ...] -> [*B, n, A, ...]
         return x.unsqueeze(d).expand(*x.shape[:d], A, *x.shape[d:])
 
     q, start, goal, path, arrived = map(per_action, (p, start, goal, path, arrived))
-    action = policy.actions.to(p.device).expand(*q.shape[:-1], 3)
+    action = actions.to(p.device).expand(*q.shape[:-1], 3)
     uav_mask = ~torch.eye(n, dtype=torch.bool, device=p.device).unsqueeze(-2)
     hz_present = hz_in.expand(*q.shape[:-1], hz.shape[-2])
     score, discount = torch.zeros(q.shape[:-1], device=p.device), 1.0
     parked_now = arrived.clone()
-
-    parked_uav = get(("agents", "info", "reached"))[..., 0][..., None, None, :]  # [*B, 1, 1, n]
     cap = cfg.d_nei - max(cfg.rho_ij, cfg.rho_ik)
 
     def nearest(at, uav_dist):  # [*B, n, A, 2]: clearance to the nearest moving UAV and static obstacle, capped
         clear = uav_dist - cfg.rho_ij
-        hazard = ((at.unsqueeze(-2) - hz).norm(dim=-1) - cfg.rho_ik).masked_fill(~hz_present, math.inf).amin(-1)
+        hazard = ((at.unsqueeze(-2) - hz).norm(dim=-1) - cfg.rho_ik).masked_fill(~hz_present, math.inf)
+        hazard = hazard.amin(-1) if hazard.shape[-1] else hazard.new_full(hazard.shape[:-1], math.inf)  # no slot
         near = torch.stack([clear.masked_fill(~uav_mask | parked_uav, math.inf).amin(-1),
                             torch.minimum(clear.masked_fill(~uav_mask | ~parked_uav, math.inf).amin(-1), hazard)], -1)
-        near = near.clamp(max=cap)
-        return torch.where(parked_now.unsqueeze(-1), torch.full_like(near, cap), near)
+        return torch.where(parked_now.unsqueeze(-1), torch.full_like(near, cap), near.clamp(max=cap))
 
-    nearest_uav = [nearest(q, (q.unsqueeze(-2) - p[..., None, None, :, :]).norm(dim=-1))]
-    for h in range(policy.horizon):
+    nearest_uav = [nearest(q, (q.unsqueeze(-2) - p[..., None, None, :, :]).norm(dim=-1))] if separation else []
+    for h in range(horizon):
         others = (p + v * (h * cfg.dt))[..., None, None, :, :]
         ubar, _ = obstacle_flow(cfg, q, goal, action, others, v[..., None, None, :, :], uav_mask, hz, hz_in,
-                                local=policy.mode == "ctfde", hazard_radius=hz_r)
+                                local=local, hazard_radius=hz_r)
         new_q = q + torch.where(arrived.unsqueeze(-1), torch.zeros_like(ubar), ubar) * cfg.dt
         segment = (new_q - q).norm(dim=-1)
         path = path + segment
         uav_dist = (new_q.unsqueeze(-2) - (p + v * ((h + 1) * cfg.dt))[..., None, None, :, :]).norm(dim=-1)
         reward, arrived, _ = path_reward(cfg, new_q, start, goal, (new_q.unsqueeze(-2) - hz).norm(dim=-1), hz_present,
                                          uav_dist, uav_mask.expand_as(uav_dist), segment, path, arrived)
-        nearest_uav.append(nearest(new_q, uav_dist))
-        score, discount, q = score + discount * reward, discount * policy.gamma, new_q
+        if separation:
+            nearest_uav.append(nearest(new_q, uav_dist))
+        score, discount, q = score + discount * reward, discount * gamma, new_q
     terminal = -(q - goal).norm(dim=-1).square() / (2 * (start - goal).norm(dim=-1).clamp(min=1e-6) * cfg.v0 * cfg.dt)
     score = score + discount * torch.where(arrived, torch.zeros_like(terminal), terminal)
     return (score, torch.stack(nearest_uav, -2)) if separation else score
