@@ -298,46 +298,6 @@ def lookahead_scores(
     return score.reshape(*lead, n, A)
 
 
-def dense_clearance(cfg: ScenarioConfig, at, uav_dist, hazard, hazard_present, uav_mask, parked_uav, parked_now):
-    """``[*B, n, A, 2]``: the capped clearance of points ``at`` to the nearest moving UAV and static obstacle.
-
-    The dense form of :func:`lookahead_scores`' clearances: ``uav_dist`` ``[*B, n, A, n]`` to every
-    UAV (``uav_mask`` drops the UAV itself, ``parked_uav`` marks the static ones), the present
-    hazards ``hazard`` ``[*B, 1, 1, K, 3]``; a UAV parked now (``parked_now``) gets the cap.
-    """
-    cap = cfg.d_nei - max(cfg.rho_ij, cfg.rho_ik)
-    clear = uav_dist - cfg.rho_ij
-    to_hazard = ((at.unsqueeze(-2) - hazard).norm(dim=-1) - cfg.rho_ik).masked_fill(~hazard_present, math.inf).amin(-1)
-    near = torch.stack([clear.masked_fill(~uav_mask | parked_uav, math.inf).amin(-1),
-                        torch.minimum(clear.masked_fill(~uav_mask | ~parked_uav, math.inf).amin(-1), to_hazard)], -1)
-    return torch.where(parked_now.unsqueeze(-1), torch.full_like(near, cap), near.clamp(max=cap))
-
-
-def dense_step(cfg: ScenarioConfig, local: bool, q, start, goal, action, path, arrived, others, others_next, velocity,
-               uav_mask, parked_uav, parked_now, hazard, hazard_in, hazard_radius, hazard_present):
-    """One imagined step of every candidate over all obstacles, with the env's own flow and reward.
-
-    The step of :func:`rollout_scores`, free of Python state (every input a tensor or a constant of
-    the scenario), so ``torch.compile`` fuses it into a few kernels of fixed shape: ``q``,
-    ``start``, ``goal``, ``action`` ``[*B, n, A, 3]``; ``path``, ``arrived`` ``[*B, n, A]``;
-    ``others``, ``others_next`` the other UAVs' predicted positions before and after the step and
-    ``velocity`` theirs, ``[*B, 1, 1, n, 3]``; the hazards ``[*B, 1, 1, K(, 3)]``.
-
-    Returns:
-        ``(reward, q, path, arrived, clearance)`` after the step, as :func:`dense_clearance`.
-    """
-    ubar, _ = obstacle_flow(cfg, q, goal, action, others, velocity, uav_mask, hazard, hazard_in,
-                            local=local, hazard_radius=hazard_radius)
-    new_q = q + torch.where(arrived.unsqueeze(-1), torch.zeros_like(ubar), ubar) * cfg.dt
-    segment = (new_q - q).norm(dim=-1)
-    path = path + segment
-    uav_dist = (new_q.unsqueeze(-2) - others_next).norm(dim=-1)
-    reward, arrived, _ = path_reward(cfg, new_q, start, goal, (new_q.unsqueeze(-2) - hazard).norm(dim=-1),
-                                     hazard_present, uav_dist, uav_mask.expand_as(uav_dist), segment, path, arrived)
-    clearance = dense_clearance(cfg, new_q, uav_dist, hazard, hazard_present, uav_mask, parked_uav, parked_now)
-    return reward, new_q, path, arrived, clearance
-
-
 @torch.no_grad()
 def rollout_scores(policy, td, separation: bool = False, rollout=None) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """``[*B, n, A]``: :func:`lookahead_scores` rolled out with the env's own flow and reward, per imagined step.
