@@ -228,7 +228,8 @@ class SwarmRuntime:
         """A runtime flying :class:`~torchrl_ctfde.planners.LookaheadIFDSPolicy` (its arguments).
 
         With ``compile``, the planner's rollouts are compiled for each swarm shape, on the first
-        decision for it or by :meth:`warmup` at the swarm's size (one to two minutes on one core).
+        decision for it or by :meth:`warmup` at the swarm's size (minutes on one core the first
+        time, seconds once inductor's cache holds it).
 
         The IFDS step and the planner's rollouts follow ``mode``: ``"ctfde"`` (the UAVs within
         ``d_nei``) or ``"ctpde"`` (every other UAV). Hazards of another radius than the

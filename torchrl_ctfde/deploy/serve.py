@@ -14,7 +14,7 @@ default scenario) instead of an actor file::
 ground station) or ``--compile`` (``torch.compile`` at start-up) make each decision several
 times faster than the eager default. With ``--planner lookahead``, ``--compile --uavs N``
 compiles the lookahead's rollouts for a swarm of ``N`` planned UAVs (the roster and the unknown
-ids flown around) at start-up; a frame with another count compiles again (one to two minutes).
+ids flown around) at start-up; a frame with another count compiles again (minutes the first time).
 
 Every input line is one motion-capture frame; every frame gets exactly one output line, written
 and flushed before the next frame is read. Blank lines are skipped.

@@ -77,10 +77,11 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
             :func:`~torchrl_ctfde.planners.lookahead_kernels.rollout_scores` compiled by
             ``torch.compile`` for each swarm shape, rather than with the sparse kernel: a few
             times faster for one swarm (a ground station's frame), the same choices up to float
-            rounding. The first decision of each new number of envs or UAVs compiles (one to two
-            minutes on one core); hazard slots are padded to a multiple of
-            ``HAZARD_SLOT_BLOCK``, so a changing hazard count seldom recompiles. The sparse
-            kernel stays faster for large batches of envs (training, evaluation).
+            rounding. The first decision of each new number of envs or UAVs compiles (minutes on
+            one core the first time, seconds once inductor's cache holds it); hazard slots are
+            padded to a multiple of ``HAZARD_SLOT_BLOCK``, so a changing hazard count seldom
+            recompiles. The sparse kernel stays faster for large batches of envs (training,
+            evaluation).
 
     Raises:
         ValueError: a bad ``mode``, ``horizon``, ``gamma``, ``actions``, ``safety_margin``,

@@ -299,7 +299,9 @@ def lookahead_scores(
 
 
 @torch.no_grad()
-def rollout_scores(policy, td, separation: bool = False, rollout=None) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+def rollout_scores(
+    policy, td, separation: bool = False, rollout=None
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """``[*B, n, A]``: :func:`lookahead_scores` rolled out with the env's own flow and reward, per imagined step.
 
     The readable reference of the fused kernel (and the lookahead as it was before it): every
