@@ -6,7 +6,7 @@
 
 Every method flies the same held-out instances (seeds from ``--seed``, the scene of
 :func:`~torchrl_ctfde.evaluation.heldout_spec`, ``--max-steps`` steps) in CTFDE planning. Rows:
-the tuned constant (:func:`~torchrl_ctfde.evaluation.tuned_constant` on 32 tuning instances, or
+the tuned constant (:func:`~torchrl_ctfde.evaluation.tuned_constant_in` on 32 tuning instances, or
 ``--tune-instances-at``'s count, cached in ``results/tuned_ifds[_t<count>]/``), ORCA-3D, the lookahead (``safety_margin=None``) and the safe lookahead
 (``--safety-margin``, ``--safety-rate``). Columns per cell, means over instances: success
 (every UAV home), return per UAV, Co. (contact onsets per instance), per-agent safety rate (the
@@ -31,7 +31,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from provenance import source_commit
 from torchrl_ctfde.evaluation import (
-    PolicyMethod, ci95, episode_summary, evaluate_instance, heldout_spec, reset_instances, tuned_constant)
+    PolicyMethod, ci95, episode_summary, evaluate_instance, heldout_spec, reset_instances, tuned_constant_in)
 from torchrl_ctfde.planners import LookaheadIFDSPolicy, ORCAPlanner
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -78,9 +78,8 @@ def fly_planner(planner, spec, seeds) -> dict:
 
 def build(name: str, args, spec):
     if name == "IFDS (tuned)":
-        k = dict(args.tune_instances_at).get(spec.n_uavs, 32)
-        cache = args.out / ("tuned_ifds" if k == 32 else f"tuned_ifds_t{k}")  # the file records its seeds
-        return PolicyMethod(tuned_constant(cache, spec, seeds=range(20_000, 20_000 + k)), name=name, mode="ctfde")
+        tuned = tuned_constant_in(args.out, spec, dict(args.tune_instances_at).get(spec.n_uavs, 32))
+        return PolicyMethod(tuned, name=name, mode="ctfde")
     if name == "ORCA-3D":
         return ORCAPlanner()
     margin = args.safety_margin if name == "IFDS (safe lookahead)" else None

@@ -38,7 +38,8 @@ from table1 import LEARNED
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_ctfde.evaluation import (
-    PolicyMethod, ci95, fly, heldout_spec, load_actor_checkpoint, paired_row, reset_instances, tuned_constant)
+    PolicyMethod, ci95, fly, heldout_spec, load_actor_checkpoint, paired_row, reset_instances, tuned_constant,
+    tuned_constant_in)
 from torchrl_ctfde.planners import FixedIFDSPolicy, LookaheadIFDSPolicy, ORCAPlanner
 from torchrl_ctfde.training import load_train_config, train
 from torchrl_ctfde.training.plots import read_scalars
@@ -127,9 +128,8 @@ def other_sizes(args, out: Path, results: Path, cfg) -> dict:
     table = {}
     for n in args.sizes:
         spec = heldout_spec(args.size_steps, cfg.env.scenario.ifds_margin, n, cfg.env.change_interval)
-        k = dict(args.tune_instances_at).get(n, 32)  # the constant's tuning instances, from seed 20,000
-        cache = results / ("tuned_ifds" if k == 32 else f"tuned_ifds_t{k}")
-        base = fly(PolicyMethod(tuned_constant(cache, spec, seeds=range(20_000, 20_000 + k)), mode="ctfde"), spec, seeds)
+        tuned = tuned_constant_in(results, spec, dict(args.tune_instances_at).get(n, 32))
+        base = fly(PolicyMethod(tuned, mode="ctfde"), spec, seeds)
         look = fly(PolicyMethod(LookaheadIFDSPolicy(spec.scenario, mode="ctfde"), mode="ctfde"), spec, seeds)
         rows = {TUNED: paired_row(base, base["return"]), LOOKAHEAD: paired_row(look, base["return"])}
         gap = look["return"].mean() - base["return"].mean()

@@ -113,3 +113,16 @@ def test_tuned_constant_is_cached_per_scene_and_margin(tmp_path, monkeypatch):
     cache = ROOT / "benchmarks" / "results" / "tuned_ifds"
     for m in (0.0, 0.15):
         assert tuned_constant(cache, heldout_spec(ifds_margin=m)).action.tolist() == pytest.approx([0.825, 3.0, 3.0])
+
+
+def test_tuned_constant_in_names_its_cache_by_the_instance_count(monkeypatch, tmp_path):
+    from torchrl_ctfde.evaluation import paired
+
+    calls = []
+    monkeypatch.setattr(paired, "tuned_constant", lambda cache, spec, seeds: calls.append((cache, tuple(seeds))))
+    spec = paired.heldout_spec(max_steps=20, n_uavs=2)
+    paired.tuned_constant_in(tmp_path, spec)
+    paired.tuned_constant_in(tmp_path, spec, 8)
+    assert calls == [(tmp_path / "tuned_ifds", paired.TUNING_SEEDS), (tmp_path / "tuned_ifds_t8", tuple(range(20_000, 20_008)))]
+    with pytest.raises(ValueError, match="instances must be >= 1, got 0"):
+        paired.tuned_constant_in(tmp_path, spec, 0)

@@ -9,7 +9,7 @@ from torchrl_ctfde.evaluation.instances import (
     make_instances,
 )
 from torchrl_ctfde.evaluation.metrics import METRIC_NAMES, episode_metrics
-from torchrl_ctfde.evaluation.paired import HELDOUT_SEEDS, SECOND_HELDOUT_SEEDS, ci95, fly, heldout_spec, paired_row, tuned_constant
+from torchrl_ctfde.evaluation.paired import HELDOUT_SEEDS, SECOND_HELDOUT_SEEDS, ci95, fly, heldout_spec, paired_row, tuned_constant, tuned_constant_in
 from torchrl_ctfde.evaluation.plots import plot_trajectories_3d
 from torchrl_ctfde.envs.episodes import episode_summary, reset_instances
 from torchrl_ctfde.evaluation.runner import reset_scene, rollout_episodes
@@ -59,5 +59,6 @@ __all__ = [
     "rollout_episodes",
     "summarize",
     "tuned_constant",
+    "tuned_constant_in",
     "write_csv",
 ]

@@ -32,6 +32,7 @@ __all__ = [
     "paired_row",
     "t_quantile",
     "tuned_constant",
+    "tuned_constant_in",
 ]
 
 #: The held-out instances (never used for training, tuning or validation) and a second set.
@@ -111,6 +112,26 @@ def tuned_constant(cache_dir: str | Path, spec: InstanceSpec, seeds: Sequence[in
     return TunedIFDSPolicy.load_or_tune(Path(cache_dir) / f"{name}.json", seeds, n_uavs=spec.n_uavs,
                                         change_interval=spec.change_interval, max_steps=spec.max_steps,
                                         scenario=s, **tune_kwargs)
+
+
+def tuned_constant_in(results_dir: str | Path, spec: InstanceSpec,
+                      instances: int = len(TUNING_SEEDS)) -> TunedIFDSPolicy:
+    """:func:`tuned_constant` on the first ``instances`` seeds from ``TUNING_SEEDS[0]``, cached under ``results_dir``.
+
+    The cache is ``results_dir/tuned_ifds`` for the full 32 instances and
+    ``results_dir/tuned_ifds_t<instances>`` for another count (a benchmark's cheaper tuning at a
+    large swarm size), so the two never overwrite each other.
+
+    Examples:
+        >>> import tempfile
+        >>> tuned = tuned_constant_in(tempfile.mkdtemp(), heldout_spec(max_steps=20, n_uavs=2), 1)
+        >>> tuned.scores["max_steps"]
+        20
+    """
+    if instances < 1:
+        raise ValueError(f"instances must be >= 1, got {instances}.")
+    cache = Path(results_dir) / ("tuned_ifds" if instances == len(TUNING_SEEDS) else f"tuned_ifds_t{instances}")
+    return tuned_constant(cache, spec, seeds=range(TUNING_SEEDS[0], TUNING_SEEDS[0] + instances))
 
 
 def fly(method, spec: InstanceSpec, seeds: Sequence[int], record_actions: bool = False) -> Dict[str, np.ndarray]:
