@@ -552,8 +552,9 @@ class TestNeighbourSetActor:
         padded = torch.cat([neighbours, torch.zeros(*neighbours.shape[:-2], 3, 7)], -2)
         torch.testing.assert_close(actor(as_td(obs, padded, share))[ACTION_KEY], ref, rtol=0, atol=1e-6)
 
-    def test_pooling(self):
-        net = small_actor().net
+    @pytest.mark.parametrize("activation", [nn.ReLU, nn.Tanh])  # non-negative codes, and codes of either sign
+    def test_pooling(self, activation):
+        net = small_actor(activation_class=activation).net
         obs, neighbours, share = set_inputs(seed=2)
         pooled = net.pool(neighbours)
         codes = net.phi(neighbours)

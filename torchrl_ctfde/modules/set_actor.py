@@ -119,6 +119,7 @@ class NeighbourSetNet(nn.Module):
             activation_class=activation_class,
             device=device,
         )
+        self._nonnegative_codes = issubclass(activation_class, (nn.ReLU, nn.ReLU6, nn.Sigmoid, nn.Softplus))
         with torch.no_grad():
             self.rho[-1].weight.mul_(1e-2)
             self.rho[-1].bias.zero_()
@@ -126,11 +127,16 @@ class NeighbourSetNet(nn.Module):
     def pool(self, neighbour_set: torch.Tensor) -> torch.Tensor:
         """``[*B, n, k', F]`` to the pooled code ``[*B, n, 2 code_dim + 1]``: masked mean, masked max, count / k."""
         present = neighbour_set[..., -1:] > 0.5  # [*B, n, k', 1]
-        codes = self.phi(torch.where(present, neighbour_set, torch.zeros_like(neighbour_set)))
-        count = present.sum(-2).to(codes.dtype)  # [*B, n, 1]
-        mean = torch.where(present, codes, torch.zeros_like(codes)).sum(-2) / count.clamp_min(1.0)
-        largest = torch.where(present, codes, torch.full_like(codes, -torch.inf)).amax(-2)
-        largest = torch.where(count > 0, largest, torch.zeros_like(largest))
+        codes = self.phi(torch.where(present, neighbour_set, 0.0))
+        mask = present.to(codes.dtype)
+        count = mask.sum(-2)  # [*B, n, 1]
+        masked = codes * mask  # codes are finite: absent slots were zeroed before phi
+        mean = masked.sum(-2) / count.clamp_min(1.0)
+        if self._nonnegative_codes:  # zero is then the smallest code, so absent slots cannot win the max
+            largest = masked.amax(-2)
+        else:
+            largest = codes.masked_fill(~present, -torch.inf).amax(-2)
+            largest = torch.where(count > 0, largest, 0.0)
         return torch.cat([mean, largest, count / self.k], dim=-1)
 
     def forward(self, observation: torch.Tensor, neighbour_set: torch.Tensor, path_share: torch.Tensor) -> torch.Tensor:
