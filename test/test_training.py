@@ -28,6 +28,10 @@ def _steps(csv_path):
     return [int(float(r[0])) for r in csv.reader(open(csv_path)) if r]
 
 
+def _values(csv_path):
+    return [float(r[1]) for r in csv.reader(open(csv_path)) if r]
+
+
 @pytest.mark.parametrize("variant", ["ctpde", "ctfde", "ctfde_mpc", "dec_ddpg"])
 def test_every_variant_smoke_run_writes_csvs_plot_checkpoint(tmp_path, variant):
     res = _run(f"algo={variant}", *SMOKE, cwd=tmp_path)
@@ -345,3 +349,28 @@ def test_a_run_stopped_after_its_last_iteration_validates_its_final_actor_on_res
     assert _steps(tmp_path / "scalars" / "eval" / "return.csv") == [160]  # the last iteration was not validated
     train(cfg, tmp_path, seed=0)
     assert _steps(tmp_path / "scalars" / "eval" / "return.csv") == [160, 320]  # validated before saved as complete
+
+
+def test_a_run_resumed_with_another_validation_set_rescores_its_kept_actor_on_it(tmp_path):
+    from torchrl_ctfde.envs.episodes import penalised_return
+    from torchrl_ctfde.evaluation import load_actor_checkpoint
+    from torchrl_ctfde.training import evaluate_policy, load_train_config, train
+
+    train(load_train_config(*SMOKE, "logger.plots=false", "collector.total_frames=320"), tmp_path, seed=0)
+    first = torch.load(tmp_path / CHECKPOINT, weights_only=False)["best"]
+    kept = load_actor_checkpoint(tmp_path / "actor.pt").policy
+    assert first["validation"] == (40_000, 2)
+
+    cfg = load_train_config(*SMOKE, "logger.plots=false", "collector.total_frames=320", "logger.eval_instances=3")
+    train(cfg, tmp_path, seed=0)
+    best = torch.load(tmp_path / CHECKPOINT, weights_only=False)["best"]
+    assert best["validation"] == (40_000, 3)
+    # the last actor was validated again on the three instances: one more row at the same frame count
+    assert _steps(tmp_path / "scalars" / "eval" / "return.csv")[-2:] == [320, 320]
+    eval_env = build_env(cfg.env, cfg.algo, num_envs=3, seed=cfg.logger.eval_seed)
+    rescored = evaluate_policy(eval_env, kept, cfg.logger.eval_seed)
+    last = [_values(tmp_path / "scalars" / "eval" / f"{k}.csv")[-1] for k in ("return", "collisions")]
+    # the kept score is the better of the kept actor's and the last actor's, both on the new set
+    expected = max(float(penalised_return(rescored["return"], rescored["collisions"])),
+                   float(penalised_return(last[0], last[1])))
+    assert best["score"] == pytest.approx(expected, abs=1e-4)

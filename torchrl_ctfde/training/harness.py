@@ -16,6 +16,7 @@ SIGTERM / SIGINT stop the loop at its next safe point, after a checkpoint
 """
 from __future__ import annotations
 
+import copy
 import csv
 import os
 import random
@@ -34,7 +35,7 @@ from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
 from torchrl_ctfde import stopping
-from torchrl_ctfde.config import TrainConfig, actor_head
+from torchrl_ctfde.config import LoggerConfig, TrainConfig, actor_head
 from torchrl_ctfde.envs.episodes import episode_summary, penalised_return, reset_instances
 from torchrl_ctfde.evaluation import load_actor_checkpoint
 from torchrl_ctfde.planners import TunedIFDSPolicy
@@ -95,6 +96,14 @@ def run_tuned_constant(cfg: TrainConfig, seed: int, path: Path) -> TunedIFDSPoli
         torchrl_logger.info(f"tuning the constant IFDS action: {cfg.model.tune_points ** 3} grid points x "
                             f"{cfg.model.tune_instances} instances of {env.max_steps} steps")
     return TunedIFDSPolicy.load_or_tune(path, seeds, **kwargs)
+
+
+def _validation_set(state: dict):
+    """The ``(eval_seed, eval_instances)`` a checkpoint's kept actor was scored on."""
+    if "validation" in state["best"]:
+        return tuple(state["best"]["validation"])
+    logger = state.get("config", {}).get("logger", {})
+    return logger.get("eval_seed", LoggerConfig.eval_seed), logger.get("eval_instances", LoggerConfig.eval_instances)
 
 
 def _seed_everything(seed: int) -> None:
@@ -170,6 +179,7 @@ class _Run:
         self.best = {"score": -float("inf"), "frames": 0, "actor": None}
         self.saved = {"frames": None, "complete": False}  # checkpoint.pt on disk: its frames, whether final
         self.validated_frames: Optional[int] = None  # the frame count of the last validation
+        self.validation_set = (cfg.logger.eval_seed, cfg.logger.eval_instances)
         self.log = CSVLogger(exp_name=".", log_dir=str(run_dir)).log_scalar
         self.eval_env = build_env(cfg.env, cfg.algo, num_envs=cfg.logger.eval_instances, seed=cfg.logger.eval_seed)
         ckpt = run_dir / CHECKPOINT
@@ -192,6 +202,8 @@ class _Run:
             self.saved.update(frames=self.frames, complete=state.get("complete", False))
             self.best = state.get("best", self.best)
             self.validated_frames = state.get("validated_frames")
+            if self.best["actor"] is not None and _validation_set(state) != self.validation_set:
+                self._rescore_kept_actor()
             _set_rng_state(state["rng"], self.algorithm.envs)
             _truncate_scalars(run_dir, self.frames)
         else:
@@ -225,6 +237,20 @@ class _Run:
         _save_atomic({"actor": chosen, "config": {**config, "frames": chosen_frames}}, self.run_dir / ACTOR_FILE)
         _save_atomic({"actor": last, "config": {**config, "frames": self.frames}}, self.run_dir / FINAL_ACTOR_FILE)
 
+    def _rescore_kept_actor(self) -> None:
+        """Scores the kept actor again on this run's validation set, which differs from the checkpoint's.
+
+        Scores on different instances do not compare, so a run resumed with other ``logger.eval_*``
+        settings re-scores the actor it kept and validates its last actor again before it finishes.
+        """
+        actor = copy.deepcopy(self.algorithm.actor)
+        actor.load_state_dict(self.best["actor"])
+        metrics = evaluate_policy(self.eval_env, actor, self.cfg.logger.eval_seed)
+        self.best.update(score=float(penalised_return(metrics["return"], metrics["collisions"])),
+                         validation=self.validation_set)
+        self.validated_frames = None
+        self.saved["complete"] = False
+
     def validate_and_select(self) -> None:
         """Flies the actor on the validation instances, logs ``eval/*`` and keeps it if it scores best."""
         actor = self.algorithm.actor
@@ -234,7 +260,7 @@ class _Run:
         self.validated_frames = self.frames
         score = float(penalised_return(metrics["return"], metrics["collisions"]))
         if score > self.best["score"]:
-            self.best.update(score=score, frames=self.frames,
+            self.best.update(score=score, frames=self.frames, validation=self.validation_set,
                              actor={k: v.detach().clone() for k, v in actor.state_dict().items()})
 
     def stop_here(self):
