@@ -13,7 +13,9 @@ the tuned constant (:func:`~torchrl_ctfde.evaluation.tuned_constant_in` on 32 tu
 share of UAVs whose ``("agents", "info", "collision")`` stays 0 at every step of the episode: they
 never touch another UAV nor enter a hazard), goal-reaching rate (the share of UAVs in their target
 area when the episode ends) and decision ms per UAV-step (the method's wall time, policy calls or
-ORCA plans, over the UAV-steps of the episodes not yet ended). Writes ``results/dense_swarms.json``
+ORCA plans, over the UAV-steps of the episodes not yet ended). The refined safe lookahead adds
+``refine_actions=action_grid(--refine-grid)``: the UAVs with no safe candidate in the 27-action
+grid search the finer grid too. Writes ``results/dense_swarms.json``
 (after every cell) and ``results/dense_swarms.md``, with the commit.
 """
 from __future__ import annotations
@@ -32,10 +34,10 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from provenance import source_commit
 from torchrl_ctfde.evaluation import (
     PolicyMethod, ci95, episode_summary, evaluate_instance, heldout_spec, reset_instances, tuned_constant_in)
-from torchrl_ctfde.planners import LookaheadIFDSPolicy, ORCAPlanner
+from torchrl_ctfde.planners import LookaheadIFDSPolicy, ORCAPlanner, action_grid
 
 RESULTS = Path(__file__).resolve().parent / "results"
-METHODS = ("IFDS (tuned)", "ORCA-3D", "IFDS (lookahead)", "IFDS (safe lookahead)")
+METHODS = ("IFDS (tuned)", "ORCA-3D", "IFDS (lookahead)", "IFDS (safe lookahead)", "IFDS (refined safe lookahead)")
 COLUMNS = ("success", "return", "collisions", "safety_rate", "goal_rate", "decision_ms")
 
 
@@ -82,8 +84,10 @@ def build(name: str, args, spec):
         return PolicyMethod(tuned, name=name, mode="ctfde")
     if name == "ORCA-3D":
         return ORCAPlanner()
-    margin = args.safety_margin if name == "IFDS (safe lookahead)" else None
-    policy = LookaheadIFDSPolicy(spec.scenario, mode="ctfde", safety_margin=margin, safety_rate=args.safety_rate)
+    margin = args.safety_margin if "safe" in name else None
+    refine = action_grid(args.refine_grid) if name == "IFDS (refined safe lookahead)" else None
+    policy = LookaheadIFDSPolicy(spec.scenario, mode="ctfde", safety_margin=margin, safety_rate=args.safety_rate,
+                                 refine_actions=refine)
     return PolicyMethod(policy, name=name, mode="ctfde")
 
 
@@ -117,19 +121,23 @@ def main(argv=None) -> int:
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     p.add_argument("--safety-margin", type=float, default=0.1, help="the safe lookahead's safety_margin")
     p.add_argument("--safety-rate", type=float, default=0.5, help="the safe lookahead's safety_rate")
+    p.add_argument("--refine-grid", type=int, default=5,
+                   help="the refined safe lookahead's fine grid: COUNT values per action component (>= 2)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
     counts = dict(args.instances_at)
     if min([args.instances, *counts.values(), *dict(args.tune_instances_at).values()]) < 1 or min(args.sizes) < 2 or min(args.speeds) < 1:
         p.error("--instances must be >= 1, --sizes >= 2 and --speeds >= 1")
+    if args.refine_grid < 2:
+        p.error(f"--refine-grid must be >= 2, got {args.refine_grid}")
     LookaheadIFDSPolicy(safety_margin=args.safety_margin, safety_rate=args.safety_rate)  # a bad value fails here
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     cmd = "python benchmarks/dense_swarms.py " + " ".join(argv if argv is not None else sys.argv[1:])
     result = {"command": cmd.strip(), "commit": source_commit(), "seed": args.seed, "instances": args.instances,
               "instances_at": counts, "tune_instances_at": dict(args.tune_instances_at), "max_steps": args.max_steps, "safety_margin": args.safety_margin,
-              "safety_rate": args.safety_rate, "cells": []}
+              "safety_rate": args.safety_rate, "refine_grid": args.refine_grid, "cells": []}
     for n in args.sizes:
         seeds = list(range(args.seed, args.seed + counts.get(n, args.instances)))
         for V in args.speeds:

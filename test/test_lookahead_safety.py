@@ -12,7 +12,8 @@ import torch
 from torchrl_ctfde.envs import ScenarioConfig, UAVPathfindingEnv
 from torchrl_ctfde.evaluation import episode_summary, reset_instances, reset_scene
 from torchrl_ctfde.planners import LookaheadIFDSPolicy
-from torchrl_ctfde.planners.lookahead_kernels import barrier_choice, rollout_scores
+from torchrl_ctfde.planners.lookahead_kernels import barrier_choice, barrier_slack, rollout_scores
+from torchrl_ctfde.planners.tuned_ifds import action_grid
 
 RTOL, ATOL = 1e-4, 1e-3
 
@@ -127,6 +128,52 @@ def test_barrier_on_degenerate_geometry(one_thread):
     assert bool((sep[..., 0] == lone.scenario.d_nei - max(lone.scenario.rho_ij, lone.scenario.rho_ik)).all())
 
 
+def test_slack_matches_the_written_out_rule():
+    g = torch.Generator().manual_seed(5)
+    clearance = torch.rand(2, 3, 4, 6, 2, generator=g) - 0.3
+    policy = LookaheadIFDSPolicy(safety_margin=0.2, safety_rate=0.5)
+    torch.testing.assert_close(barrier_slack(clearance, 0.2, 0.5), _slack(clearance, policy))
+
+
+def test_active_rollouts_score_the_active_uavs_as_the_full_ones(one_thread):
+    env = UAVPathfindingEnv(num_envs=3, n_uavs=8, n_targets=2, change_interval=15, mode="ctfde", seed=0)
+    td = reset_instances(env, [300, 301, 302])
+    policy = LookaheadIFDSPolicy(env.scenario, horizon=5, safety_margin=0.1)
+    active = torch.rand(3, 8, generator=torch.Generator().manual_seed(1)) < 0.4
+    full = policy.scores(td, separation=True)
+    some = policy.scores(td, separation=True, active=active)
+    for a, b in zip(some, full):
+        torch.testing.assert_close(a[active], b[active], rtol=0, atol=0)
+
+
+def test_refined_lookahead_searches_the_fine_grid_where_the_coarse_one_has_no_safe_action(one_thread):
+    env = UAVPathfindingEnv(num_envs=1, n_uavs=12, n_targets=1, change_interval=1000, mode="ctfde", max_steps=100, seed=0)
+    start, goal = _swap_scene(12, seed=1)
+    coarse, fine = action_grid(3), action_grid(5)
+    policy = LookaheadIFDSPolicy(env.scenario, horizon=5, safety_margin=0.3, safety_rate=0.5, refine_actions=fine)
+    every = LookaheadIFDSPolicy(env.scenario, horizon=5, actions=torch.cat([coarse, fine]), safety_margin=0.3,
+                                safety_rate=0.5)
+    td, stuck_states, refined = reset_scene(env, start=start, goal=goal), 0, 0
+    for _ in range(60):
+        # brute force: every candidate of both grids rolled out for every UAV; a UAV with a safe coarse
+        # candidate flies the coarse grid's barrier choice, any other the choice among both grids
+        score, clearance = every.scores(td, separation=True)
+        first = barrier_choice(score[..., :27], clearance[..., :27, :, :], 0.3, 0.5)
+        both = barrier_choice(score, clearance, 0.3, 0.5)
+        stuck = ~(barrier_slack(clearance[..., :27, :, :], 0.3, 0.5) >= 0).any(-1)
+        expected = every.actions[torch.where(stuck, both, first)]
+        action = policy(td.clone()).get(("agents", "action"))
+        assert torch.equal(action, expected)
+        stuck_states += int(stuck.sum())
+        refined += int((stuck & (every.actions[both] != every.actions[first]).any(-1)).sum())
+        td = env.step(td.set(("agents", "action"), action))["next"]
+        if bool(td["done"].all()):
+            break
+    # the scene leaves the coarse grid without a safe action somewhere, and the fine grid changes some choices
+    assert stuck_states > 0 and refined > 0
+    assert "refine_actions=125" in repr(policy)
+
+
 @pytest.mark.parametrize("kwargs, match", [
     (dict(safety_margin=-0.1), r"safety_margin must be in \[0, 1.3\]"),
     (dict(safety_margin=1.4), r"safety_margin must be in \[0, 1.3\]"),
@@ -134,6 +181,9 @@ def test_barrier_on_degenerate_geometry(one_thread):
     (dict(safety_margin=0.1, safety_rate=0.0), r"safety_rate must be in \(0, 1\]"),
     (dict(safety_rate=1.5), r"safety_rate must be in \(0, 1\]"),
     (dict(scenario=ScenarioConfig(d_nei=3.0), safety_margin=2.4), r"safety_margin must be in \[0, 2.3\]"),
+    (dict(refine_actions=action_grid(5)), "refine_actions needs safety_margin"),
+    (dict(safety_margin=0.1, refine_actions=[[0.0, 1.0, 1.0]]), r"refine_actions must lie in \[0.1, 3.0\]\^3"),
+    (dict(safety_margin=0.1, refine_actions=[1.0, 1.0, 1.0]), r"refine_actions must have shape \[A, 3\]"),
 ])
 def test_safety_options_are_validated(kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -20,7 +20,8 @@ from tensordict.nn import TensorDictModuleBase
 
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
-from torchrl_ctfde.planners.lookahead_kernels import barrier_choice, dense_rollout, lookahead_scores, rollout_scores
+from torchrl_ctfde.planners.lookahead_kernels import (
+    barrier_choice, barrier_slack, dense_rollout, lookahead_scores, rollout_scores)
 from torchrl_ctfde.planners.tuned_ifds import action_grid
 from torchrl_ctfde.validation import MODES, check_choice, check_int, check_number
 
@@ -58,7 +59,11 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
     condition). The UAV flies its best-scoring safe candidate; when none is safe, the one that
     violates the condition least, the best-scoring among equals. The margin absorbs what the
     constant-velocity prediction of a moving neighbour misses; without it, a crowded swarm flies
-    at the contact distance and grazes its neighbours where they turn.
+    at the contact distance and grazes its neighbours where they turn. With ``refine_actions``,
+    the UAVs left with no safe candidate search those candidates too (a finer grid, e.g.
+    ``action_grid(5)``), rolled out for those UAVs only, and fly the barrier's choice among both
+    sets: a finer grid leaves fewer states with no safe action, at a cost paid only where the
+    coarse grid has none.
 
     Args:
         scenario: the env's :class:`~torchrl_ctfde.envs.ScenarioConfig` (its tangent frame
@@ -73,6 +78,8 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         safety_rate: the barrier's rate in ``(0, 1]``: ``1`` asks every imagined step to be
             outside the margin even for a UAV inside it now; smaller values let such a UAV leave
             it gradually. Unused without ``safety_margin``.
+        refine_actions: ``None`` or ``[R, 3]`` candidates searched, under the barrier, by the
+            UAVs with no safe candidate among ``actions``; needs ``safety_margin``.
         compile: score with the dense rollouts of
             :func:`~torchrl_ctfde.planners.lookahead_kernels.rollout_scores` compiled by
             ``torch.compile`` for each swarm shape, rather than with the sparse kernel: a few
@@ -85,7 +92,8 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
 
     Raises:
         ValueError: a bad ``mode``, ``horizon``, ``gamma``, ``actions``, ``safety_margin``,
-            ``safety_rate`` or ``compile`` (the message names it and its allowed range).
+            ``safety_rate``, ``refine_actions`` or ``compile`` (the message names it and its
+            allowed range).
 
     Reads ``("agents", "position" | "velocity" | "start" | "goal")``,
     ``("agents", "info", "path_length" | "reached")`` and ``("hazards", "position" | "mask" |
@@ -119,6 +127,7 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         gamma: float = 1.0,
         safety_margin: float | None = None,
         safety_rate: float = 0.5,
+        refine_actions: torch.Tensor | Sequence[Sequence[float]] | None = None,
         compile: bool = False,
     ):
         super().__init__()
@@ -132,13 +141,13 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         if not isinstance(compile, bool):
             raise ValueError(f"compile must be True or False, got {compile!r}.")
         self.compiled = compile
-        actions = torch.as_tensor(action_grid(3) if actions is None else actions, dtype=torch.float32)
-        if actions.dim() != 2 or actions.shape[-1] != 3 or actions.shape[0] < 1:
-            raise ValueError(f"actions must have shape [A, 3], got {tuple(actions.shape)}.")
-        if not bool(((actions >= ACTION_LOW) & (actions <= ACTION_HIGH)).all()):
-            raise ValueError(f"actions must lie in [{ACTION_LOW}, {ACTION_HIGH}]^3.")
         self.scenario = cfg
-        self.register_buffer("actions", actions)
+        self.register_buffer("actions", _candidates("actions", action_grid(3) if actions is None else actions))
+        if refine_actions is not None and self.safety_margin is None:
+            raise ValueError("refine_actions needs safety_margin: the finer grid is searched by the UAVs the "
+                             "barrier finds no safe candidate for.")
+        self.register_buffer("refine_actions", None if refine_actions is None else
+                             _candidates("refine_actions", refine_actions))
         self.in_keys = [("agents", k) for k in ("position", "velocity", "start", "goal")] + [
             ("agents", "info", "path_length"), ("agents", "info", "reached"),
             ("hazards", "position"), ("hazards", "mask"), ("hazards", "radius"),
@@ -146,12 +155,22 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         self.out_keys = [("agents", "action")]
 
     @torch.no_grad()
-    def scores(self, td: TensorDictBase, separation: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    def scores(
+        self, td: TensorDictBase, separation: bool = False, actions: torch.Tensor | None = None,
+        active: torch.Tensor | None = None,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """``[*B, n, A]``: the score of every candidate action of every UAV (and, with ``separation``,
         the ``[*B, n, A, H + 1, 2]`` predicted clearances of
-        :func:`~torchrl_ctfde.planners.lookahead_kernels.lookahead_scores`)."""
+        :func:`~torchrl_ctfde.planners.lookahead_kernels.lookahead_scores`).
+
+        ``actions`` (default the policy's) are the candidates scored; ``active`` (``[*B, n]``
+        bool) limits the rollouts to those UAVs, the other UAVs' outputs meaning nothing (the
+        compiled rollouts score every UAV regardless).
+        """
+        actions = self.actions if actions is None else actions
         if self.compiled:
-            return rollout_scores(self, _pad_hazard_slots(td), separation, rollout=_compiled_rollout())
+            return rollout_scores(self, _pad_hazard_slots(td), separation, rollout=_compiled_rollout(),
+                                  actions=actions)
         return lookahead_scores(
             self.scenario,
             td.get(("agents", "position")), td.get(("agents", "velocity")),
@@ -159,7 +178,7 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
             td.get(("agents", "info", "path_length"))[..., 0], td.get(("agents", "info", "reached"))[..., 0],
             td.get(("hazards", "position")), td.get(("hazards", "mask"))[..., 0],
             td.get(("hazards", "radius"))[..., 0],
-            self.actions, self.horizon, self.gamma, local=self.mode == "ctfde", separation=separation,
+            actions, self.horizon, self.gamma, local=self.mode == "ctfde", separation=separation, active=active,
         )
 
     def choose(self, score: torch.Tensor, separation: torch.Tensor | None = None) -> torch.Tensor:
@@ -172,15 +191,41 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
         if self.safety_margin is None:
             best = self.choose(self.scores(td))
         else:
-            best = self.choose(*self.scores(td, separation=True))
+            score, clearance = self.scores(td, separation=True)
+            best = self.choose(score, clearance)
+            if self.refine_actions is not None:
+                return td.set(("agents", "action"), self._refined(td, score, clearance, best))
         return td.set(("agents", "action"), self.actions.to(best.device)[best])
+
+    def _refined(self, td, score, clearance, best) -> torch.Tensor:
+        """The actions with ``refine_actions`` searched by the UAVs that have no safe candidate."""
+        stuck = ~(barrier_slack(clearance, self.safety_margin, self.safety_rate) >= 0).any(-1)
+        candidates = torch.cat([self.actions, self.refine_actions]).to(best.device)
+        if bool(stuck.any()):
+            fine_score, fine_clearance = self.scores(td, separation=True, actions=self.refine_actions, active=stuck)
+            both = barrier_choice(torch.cat([score, fine_score], -1), torch.cat([clearance, fine_clearance], -3),
+                                  self.safety_margin, self.safety_rate)
+            best = torch.where(stuck, both, best)
+        return candidates[best]
 
     def __repr__(self) -> str:
         safety = "" if self.safety_margin is None else (
             f", safety_margin={self.safety_margin:g}, safety_rate={self.safety_rate:g}")
+        if self.refine_actions is not None:
+            safety += f", refine_actions={self.refine_actions.shape[0]}"
         return (f"{type(self).__name__}(mode={self.mode!r}, actions={self.actions.shape[0]}, "
                 f"horizon={self.horizon}{safety}, tangent_frame={self.scenario.tangent_frame!r}"
                 f"{', compile=True' if self.compiled else ''})")
+
+
+def _candidates(name: str, actions) -> torch.Tensor:
+    """``actions`` as a float ``[A, 3]`` tensor inside the action box, or a ValueError naming ``name``."""
+    actions = torch.as_tensor(actions, dtype=torch.float32)
+    if actions.dim() != 2 or actions.shape[-1] != 3 or actions.shape[0] < 1:
+        raise ValueError(f"{name} must have shape [A, 3], got {tuple(actions.shape)}.")
+    if not bool(((actions >= ACTION_LOW) & (actions <= ACTION_HIGH)).all()):
+        raise ValueError(f"{name} must lie in [{ACTION_LOW}, {ACTION_HIGH}]^3.")
+    return actions
 
 
 def _pad_hazard_slots(td: TensorDictBase) -> TensorDictBase:

@@ -37,7 +37,7 @@ from torchrl_ctfde.envs.planning import obstacle_flow
 from torchrl_ctfde.envs.reward import path_reward
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 
-__all__ = ["barrier_choice", "dense_rollout", "lookahead_scores", "rollout_scores"]
+__all__ = ["barrier_choice", "barrier_slack", "dense_rollout", "lookahead_scores", "rollout_scores"]
 
 _EPS = 1e-6  # ifds_flow's floor of distances and of Gamma - 1
 _EXP_CLIP = 30.0  # ifds_flow's bound on the exponent of eq. (9.1)
@@ -74,6 +74,7 @@ def lookahead_scores(
     gamma: float,
     local: bool,
     separation: bool = False,
+    active: torch.Tensor | None = None,
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Discounted imagined return of every candidate action of every UAV, plus the terminal cost.
 
@@ -99,6 +100,9 @@ def lookahead_scores(
             ``rho_ij``) and to the nearest static obstacle (a parked UAV, minus ``rho_ij``, or a
             present hazard, minus ``rho_ik``: the env's contact distances), at their predicted
             positions, each capped at ``d_nei - max(rho_ij, rho_ik)`` (the cap for a UAV parked now).
+        active: ``None`` (every UAV) or ``[*B, n]`` bool, the UAVs whose candidates are rolled out
+            among all the others: the rows of the other UAVs get no obstacle pairs (the bulk of the
+            work), so their scores and clearances are those of free flight and mean nothing.
 
     Returns:
         ``[*B, n, A]`` scores, and with ``separation`` the ``[*B, n, A, H + 1, 2]`` clearances.
@@ -138,6 +142,8 @@ def lookahead_scores(
     counted = torch.cat([~torch.eye(n, dtype=torch.bool, device=dev).expand(E, n, n),
                          hazard_mask.reshape(E, 1, K).expand(E, n, K)], -1)
     counted = counted & ~reached.reshape(E, n, 1)
+    if active is not None:
+        counted = counted & active.reshape(E, n, 1)
     keep_sq = torch.maximum(reach, reward_rho + cfg.d_thr).square() * _SLACK
     keep_sq = torch.where(counted, keep_sq, full((), -1.0))  # [E, n, C]
 
@@ -300,7 +306,7 @@ def lookahead_scores(
 
 @torch.no_grad()
 def rollout_scores(
-    policy, td, separation: bool = False, rollout=None
+    policy, td, separation: bool = False, rollout=None, actions: torch.Tensor | None = None
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """``[*B, n, A]``: :func:`lookahead_scores` rolled out with the env's own flow and reward, per imagined step.
 
@@ -318,10 +324,12 @@ def rollout_scores(
         separation: also return :func:`lookahead_scores`' ``[*B, n, A, H + 1, 2]`` clearances,
             from every candidate's distances to all other UAVs and hazards.
         rollout: :func:`dense_rollout` (default) or a compiled form of it.
+        actions: ``[A, 3]`` the candidates to score; default ``policy.actions``.
     """
     get = td.get
     return (rollout or dense_rollout)(
-        policy.scenario, policy.mode == "ctfde", policy.horizon, policy.gamma, separation, policy.actions,
+        policy.scenario, policy.mode == "ctfde", policy.horizon, policy.gamma, separation,
+        policy.actions if actions is None else actions,
         *(get(("agents", k)) for k in ("position", "velocity", "start", "goal")),
         *(get(("agents", "info", k))[..., 0] for k in ("path_length", "reached")),
         get(("hazards", "position")), *(get(("hazards", k))[..., 0] for k in ("mask", "radius")),
@@ -410,11 +418,26 @@ def barrier_choice(score: torch.Tensor, clearance: torch.Tensor, margin: float, 
         >>> barrier_choice(score, clearance, margin=0.6, rate=1.0)  # none safe: the farthest
         tensor([2])
     """
-    b = torch.minimum(clearance[..., 0] - margin, clearance[..., 1])
-    steps = torch.arange(1, b.shape[-1], device=b.device, dtype=b.dtype)
-    floor = (1.0 - rate) ** steps * b[..., :1].clamp(max=0.0)
-    slack = (b[..., 1:] - floor).amin(-1)  # [*B, n, A]
+    slack = barrier_slack(clearance, margin, rate)
     safe = slack >= 0
     best_slack = slack.amax(-1, keepdim=True)
     allowed = torch.where(safe.any(-1, keepdim=True), safe, slack >= best_slack)
     return torch.where(allowed, score, torch.full_like(score, -math.inf)).argmax(-1)
+
+
+def barrier_slack(clearance: torch.Tensor, margin: float, rate: float) -> torch.Tensor:
+    """``[*B, n, A]``: how far each candidate keeps inside :func:`barrier_choice`'s condition (``>= 0``: safe).
+
+    ``min_h (b_h - (1 - rate)^h min(b_0, 0))`` over the imagined steps ``h = 1 .. H``, with
+    ``b_h = min(c_h^moving - margin, c_h^static)``.
+
+    Examples:
+        >>> import torch
+        >>> moving = torch.tensor([[[0.6, -0.1], [0.6, 0.2]]])  # [n=1, A=2, H + 1 = 2]
+        >>> barrier_slack(torch.stack([moving, torch.ones_like(moving)], -1), margin=0.1, rate=1.0)
+        tensor([[-0.2000,  0.1000]])
+    """
+    b = torch.minimum(clearance[..., 0] - margin, clearance[..., 1])
+    steps = torch.arange(1, b.shape[-1], device=b.device, dtype=b.dtype)
+    floor = (1.0 - rate) ** steps * b[..., :1].clamp(max=0.0)
+    return (b[..., 1:] - floor).amin(-1)
