@@ -432,6 +432,15 @@ def test_serve_process_keeps_answering_malformed_lines(policy_file):
     (["--planner", "lookahead", "--compile"], "argument --compile: with --planner lookahead, give --uavs N"),
     (["--planner", "lookahead", "--compile", "--uavs", "0"], "argument --uavs: must be an integer >= 1"),
     (["--planner", "lookahead", "--uavs", "6"], "argument --uavs: only with --planner lookahead --compile"),
+    (["--planner", "lookahead", "--safety-margin", "1.5"], "argument --safety-margin: must be a number in [0, 1.3]"),
+    (["--planner", "lookahead", "--safety-margin", "x"], "argument --safety-margin: must be a number in [0, 1.3]"),
+    (["--planner", "lookahead", "--safety-margin", "0.1", "--safety-rate", "0"],
+     "argument --safety-rate: must be a number in (0, 1]"),
+    (["--planner", "lookahead", "--safety-rate", "0.5"], "argument --safety-rate: only with --safety-margin"),
+    (["--planner", "lookahead", "--refine-grid", "5"], "argument --refine-grid: only with --safety-margin"),
+    (["--planner", "lookahead", "--safety-margin", "0.1", "--refine-grid", "1"],
+     "argument --refine-grid: must be an integer >= 2"),
+    (["--policy", "policy.pt2", "--safety-margin", "0.1"], "argument --safety-margin: only with --planner lookahead"),
     ([], "one of the arguments --policy --planner is required"),
 ])
 def test_bad_lookahead_option_is_refused_before_the_station_starts(monkeypatch, capsys, argv, named):
@@ -475,6 +484,26 @@ def test_lookahead_cli_answers_as_the_station(monkeypatch, capsys):
     assert replies == [_strict(json.dumps(station.handle_line(line))) for line in lines]
     assert [r["ok"] for r in replies] == [True, False] + [True] * 5
     assert {r["commands"]["cf0"]["mode"] for r in replies if r["ok"]} == {"plan"}
+
+
+def test_safe_lookahead_cli_flies_the_barrier_and_the_refined_grid(monkeypatch, capsys):
+    from torchrl_ctfde.deploy import serve
+    from torchrl_ctfde.planners import action_grid
+
+    lines = [json.dumps({"frame": 0, "t": 0.0, "uavs": START, "targets": GOAL, "hazards": HAZARDS})]
+    lines += [json.dumps({"frame": k, "t": 0.1 * k, "uavs": {i: [p[0] + 0.1 * k, p[1], p[2]] for i, p in START.items()}})
+              for k in range(1, 4)]
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(("\n".join(lines) + "\n").encode())))
+    argv = ["--planner", "lookahead", "--horizon", "3", "--safety-margin", "0.2", "--safety-rate", "0.7",
+            "--refine-grid", "4"]
+    assert serve.main(argv) == 0
+    replies = [_strict(text) for text in capsys.readouterr().out.splitlines()]
+    runtime = SwarmRuntime.lookahead(horizon=3, safety_margin=0.2, safety_rate=0.7, refine_actions=action_grid(4))
+    planner = runtime.planner
+    assert (planner.safety_margin, planner.safety_rate, planner.refine_actions.shape[0]) == (0.2, 0.7, 64)
+    station = GroundStation(runtime)
+    assert replies == [_strict(json.dumps(station.handle_line(line))) for line in lines]
+    assert all(r["ok"] for r in replies)
 
 
 # ---------------------------------------------------------------------- property test

@@ -224,7 +224,8 @@ class SwarmRuntime:
 
     @classmethod
     def lookahead(cls, scenario: ScenarioConfig | None = None, *, mode: str = "ctfde", horizon: int = 10,
-                  actions=None, gamma: float = 1.0, compile: bool = False) -> "SwarmRuntime":
+                  actions=None, gamma: float = 1.0, safety_margin: float | None = None, safety_rate: float = 0.5,
+                  refine_actions=None, compile: bool = False) -> "SwarmRuntime":
         """A runtime flying :class:`~torchrl_ctfde.planners.LookaheadIFDSPolicy` (its arguments).
 
         With ``compile``, the planner's rollouts are compiled for each swarm shape, on the first
@@ -242,7 +243,8 @@ class SwarmRuntime:
         """
         from torchrl_ctfde.planners.lookahead_ifds import LookaheadIFDSPolicy
 
-        planner = LookaheadIFDSPolicy(scenario, mode, actions, horizon, gamma, compile=compile)
+        planner = LookaheadIFDSPolicy(scenario, mode, actions, horizon, gamma, safety_margin=safety_margin,
+                                      safety_rate=safety_rate, refine_actions=refine_actions, compile=compile)
         config = PolicySpec(observation_dim=12, mode=mode, scenario=planner.scenario, name="lookahead").to_config()
         return cls(planner, config)
 

@@ -8,7 +8,12 @@ or, flying the lookahead planner (:meth:`~torchrl_ctfde.deploy.SwarmRuntime.look
 default scenario) instead of an actor file::
 
     python -m torchrl_ctfde.deploy.serve --planner lookahead [--horizon 10] [--gamma 1.0] \
-        [--actions "psi,theta,phi;psi,theta,phi;..."] < frames.jsonl > commands.jsonl
+        [--actions "psi,theta,phi;psi,theta,phi;..."] [--safety-margin 0.1 [--safety-rate 0.5] \
+        [--refine-grid 5]] < frames.jsonl > commands.jsonl
+
+``--safety-margin`` turns on the lookahead's separation barrier (for dense swarms) and
+``--refine-grid`` the finer grid searched where the barrier finds no safe candidate
+(:class:`~torchrl_ctfde.planners.LookaheadIFDSPolicy`).
 
 ``--decision FILE`` (from :func:`~torchrl_ctfde.deploy.compile_decision`, compiled once on the
 ground station) or ``--compile`` (``torch.compile`` at start-up) make each decision several
@@ -134,7 +139,9 @@ import numpy as np
 import torch
 
 from torchrl_ctfde.deploy.runtime import SwarmRuntime
+from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
+from torchrl_ctfde.planners.tuned_ifds import action_grid
 
 __all__ = ["GroundStation", "main"]
 
@@ -719,6 +726,36 @@ def _gamma(text: str) -> float:
     return gamma
 
 
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return math.nan
+
+
+def _safety_margin(text: str) -> float:
+    cfg = ScenarioConfig()
+    high = cfg.d_nei - max(cfg.rho_ij, cfg.rho_ik)
+    margin = _number(text)
+    if not 0 <= margin <= high:
+        raise argparse.ArgumentTypeError(f"must be a number in [0, {high:g}] (metres beyond the contact distance, "
+                                         f"within d_nei), got {text!r}")
+    return margin
+
+
+def _safety_rate(text: str) -> float:
+    rate = _number(text)
+    if not 0 < rate <= 1:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 1], got {text!r}")
+    return rate
+
+
+def _refine_grid(text: str) -> int:
+    if not text.isdigit() or int(text) < 2:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 2 (values per action component), got {text!r}")
+    return int(text)
+
+
 def _actions(text: str) -> list[list[float]]:
     """``"psi,theta,phi;..."`` as ``[A, 3]`` numbers, each in the action box."""
     try:
@@ -756,6 +793,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--actions", type=_actions, default=None,
                         help="lookahead: candidate actions 'psi,theta,phi;...' (default: the 27 of {0.1, 1.55, 3.0}^3)")
     parser.add_argument("--gamma", type=_gamma, default=None, help="lookahead: discount in (0, 1] (default 1)")
+    parser.add_argument("--safety-margin", type=_safety_margin, default=None,
+                        help="lookahead: the separation barrier's margin to moving neighbours, metres (default: no barrier)")
+    parser.add_argument("--safety-rate", type=_safety_rate, default=None,
+                        help="lookahead with --safety-margin: the barrier's rate in (0, 1] (default 0.5)")
+    parser.add_argument("--refine-grid", type=_refine_grid, default=None,
+                        help="lookahead with --safety-margin: the UAVs with no safe candidate also search the "
+                             "N^3 grid of the action box (e.g. 5)")
     parser.add_argument("--margin", type=float, default=0.5,
                         help="metres outside the world box before a fix, target, start or hazard is out of bounds")
     parser.add_argument("--frame-dt", type=float, default=None,
@@ -772,9 +816,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--decision", default=None,
                         help="the policy's decision compiled ahead of time (torchrl_ctfde.deploy.compile_decision)")
     args = parser.parse_args(argv)
-    planner_options = [f"--{k}" for k in ("horizon", "actions", "gamma") if getattr(args, k) is not None]
+    lookahead_options = ("horizon", "actions", "gamma", "safety_margin", "safety_rate", "refine_grid")
+    planner_options = [f"--{k.replace('_', '-')}" for k in lookahead_options if getattr(args, k) is not None]
     if args.planner is None and planner_options:
         parser.error(f"argument {planner_options[0]}: only with --planner lookahead")
+    for k in ("safety_rate", "refine_grid"):
+        if getattr(args, k) is not None and args.safety_margin is None:
+            parser.error(f"argument --{k.replace('_', '-')}: only with --safety-margin (the separation barrier)")
     if args.planner is not None and args.decision:
         parser.error("argument --decision: a policy file's decision compiled ahead of time, not allowed with --planner")
     if args.planner is not None and args.compile and args.uavs is None:
@@ -783,7 +831,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("argument --uavs: only with --planner lookahead --compile")
     torch.set_num_threads(args.threads)
     if args.planner is not None:
-        options = {k: getattr(args, k) for k in ("horizon", "actions", "gamma") if getattr(args, k) is not None}
+        options = {k: getattr(args, k) for k in lookahead_options[:5] if getattr(args, k) is not None}
+        if args.refine_grid is not None:
+            options["refine_actions"] = action_grid(args.refine_grid)
         runtime = SwarmRuntime.lookahead(mode="ctpde" if args.central else "ctfde", compile=args.compile, **options)
     else:
         runtime = SwarmRuntime.load(args.policy, local=False if args.central else None, compile=args.compile,
