@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import time
 from dataclasses import replace
@@ -134,7 +135,7 @@ def main(argv=None) -> int:
     LookaheadIFDSPolicy(safety_margin=args.safety_margin, safety_rate=args.safety_rate)  # a bad value fails here
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
-    cmd = "python benchmarks/dense_swarms.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    cmd = "python benchmarks/dense_swarms.py " + shlex.join(argv if argv is not None else sys.argv[1:])
     result = {"command": cmd.strip(), "commit": source_commit(), "seed": args.seed, "instances": args.instances,
               "instances_at": counts, "tune_instances_at": dict(args.tune_instances_at), "max_steps": args.max_steps, "safety_margin": args.safety_margin,
               "safety_rate": args.safety_rate, "refine_grid": args.refine_grid, "cells": []}
