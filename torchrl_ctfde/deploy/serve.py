@@ -816,7 +816,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--decision", default=None,
                         help="the policy's decision compiled ahead of time (torchrl_ctfde.deploy.compile_decision)")
     args = parser.parse_args(argv)
-    lookahead_options = ("horizon", "actions", "gamma", "safety_margin", "safety_rate", "refine_grid")
+    passed_on = ("horizon", "actions", "gamma", "safety_margin", "safety_rate")  # SwarmRuntime.lookahead's own
+    lookahead_options = (*passed_on, "refine_grid")
     planner_options = [f"--{k.replace('_', '-')}" for k in lookahead_options if getattr(args, k) is not None]
     if args.planner is None and planner_options:
         parser.error(f"argument {planner_options[0]}: only with --planner lookahead")
@@ -831,7 +832,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("argument --uavs: only with --planner lookahead --compile")
     torch.set_num_threads(args.threads)
     if args.planner is not None:
-        options = {k: getattr(args, k) for k in lookahead_options[:5] if getattr(args, k) is not None}
+        options = {k: getattr(args, k) for k in passed_on if getattr(args, k) is not None}
         if args.refine_grid is not None:
             options["refine_actions"] = action_grid(args.refine_grid)
         runtime = SwarmRuntime.lookahead(mode="ctpde" if args.central else "ctfde", compile=args.compile, **options)
