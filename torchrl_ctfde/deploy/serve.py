@@ -702,9 +702,9 @@ def _log(log: TextIO, line: str) -> None:
         pass
 
 
-def _count(text: str, what: str) -> int:
-    if not (text.strip().isdigit() and int(text) >= 1):
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1 ({what}), got {text!r}")
+def _count(text: str, what: str, low: int = 1) -> int:
+    if not (text.strip().isdigit() and int(text) >= low):
+        raise argparse.ArgumentTypeError(f"must be an integer >= {low} ({what}), got {text!r}")
     return int(text)
 
 
@@ -716,21 +716,19 @@ def _uavs(text: str) -> int:
     return _count(text, "planned UAVs")
 
 
-def _gamma(text: str) -> float:
-    try:
-        gamma = float(text)
-    except ValueError:
-        gamma = math.nan
-    if not 0 < gamma <= 1:
-        raise argparse.ArgumentTypeError(f"must be a number in (0, 1], got {text!r}")
-    return gamma
-
-
 def _number(text: str) -> float:
     try:
         return float(text)
     except ValueError:
         return math.nan
+
+
+def _unit_interval(text: str) -> float:
+    """A number in ``(0, 1]``: ``--gamma``, ``--safety-rate``."""
+    value = _number(text)
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 1], got {text!r}")
+    return value
 
 
 def _safety_margin(text: str) -> float:
@@ -743,17 +741,8 @@ def _safety_margin(text: str) -> float:
     return margin
 
 
-def _safety_rate(text: str) -> float:
-    rate = _number(text)
-    if not 0 < rate <= 1:
-        raise argparse.ArgumentTypeError(f"must be a number in (0, 1], got {text!r}")
-    return rate
-
-
 def _refine_grid(text: str) -> int:
-    if not text.isdigit() or int(text) < 2:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 2 (values per action component), got {text!r}")
-    return int(text)
+    return _count(text, "values per action component", low=2)
 
 
 def _actions(text: str) -> list[list[float]]:
@@ -792,10 +781,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--horizon", type=_horizon, default=None, help="lookahead: imagined steps (default 10)")
     parser.add_argument("--actions", type=_actions, default=None,
                         help="lookahead: candidate actions 'psi,theta,phi;...' (default: the 27 of {0.1, 1.55, 3.0}^3)")
-    parser.add_argument("--gamma", type=_gamma, default=None, help="lookahead: discount in (0, 1] (default 1)")
+    parser.add_argument("--gamma", type=_unit_interval, default=None, help="lookahead: discount in (0, 1] (default 1)")
     parser.add_argument("--safety-margin", type=_safety_margin, default=None,
                         help="lookahead: the separation barrier's margin to moving neighbours, metres (default: no barrier)")
-    parser.add_argument("--safety-rate", type=_safety_rate, default=None,
+    parser.add_argument("--safety-rate", type=_unit_interval, default=None,
                         help="lookahead with --safety-margin: the barrier's rate in (0, 1] (default 0.5)")
     parser.add_argument("--refine-grid", type=_refine_grid, default=None,
                         help="lookahead with --safety-margin: the UAVs with no safe candidate also search the "

@@ -21,7 +21,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 from torchrl_ctfde.envs.uav_env import ACTION_HIGH, ACTION_LOW
 from torchrl_ctfde.planners.lookahead_kernels import (
-    barrier_choice, barrier_slack, dense_rollout, lookahead_scores, rollout_scores)
+    barrier_choice, barrier_slack, dense_rollout, lookahead_scores, rollout_scores, slack_choice)
 from torchrl_ctfde.planners.tuned_ifds import action_grid
 from torchrl_ctfde.validation import MODES, check_choice, check_int, check_number
 
@@ -192,19 +192,21 @@ class LookaheadIFDSPolicy(TensorDictModuleBase):
             best = self.choose(self.scores(td))
         else:
             score, clearance = self.scores(td, separation=True)
-            best = self.choose(score, clearance)
             if self.refine_actions is not None:
-                return td.set(("agents", "action"), self._refined(td, score, clearance, best))
+                return td.set(("agents", "action"), self._refined(td, score, clearance))
+            best = self.choose(score, clearance)
         return td.set(("agents", "action"), self.actions.to(best.device)[best])
 
-    def _refined(self, td, score, clearance, best) -> torch.Tensor:
-        """The actions with ``refine_actions`` searched by the UAVs that have no safe candidate."""
-        stuck = ~(barrier_slack(clearance, self.safety_margin, self.safety_rate) >= 0).any(-1)
+    def _refined(self, td, score, clearance) -> torch.Tensor:
+        """The barrier's actions, with ``refine_actions`` searched by the UAVs that have no safe candidate."""
+        slack = barrier_slack(clearance, self.safety_margin, self.safety_rate)
+        best = slack_choice(score, slack)
+        stuck = ~(slack >= 0).any(-1)
         candidates = torch.cat([self.actions, self.refine_actions]).to(best.device)
         if bool(stuck.any()):
             fine_score, fine_clearance = self.scores(td, separation=True, actions=self.refine_actions, active=stuck)
-            both = barrier_choice(torch.cat([score, fine_score], -1), torch.cat([clearance, fine_clearance], -3),
-                                  self.safety_margin, self.safety_rate)
+            fine_slack = barrier_slack(fine_clearance, self.safety_margin, self.safety_rate)
+            both = slack_choice(torch.cat([score, fine_score], -1), torch.cat([slack, fine_slack], -1))
             best = torch.where(stuck, both, best)
         return candidates[best]
 

@@ -37,7 +37,7 @@ from torchrl_ctfde.envs.planning import obstacle_flow
 from torchrl_ctfde.envs.reward import path_reward
 from torchrl_ctfde.envs.scenario import ScenarioConfig
 
-__all__ = ["barrier_choice", "barrier_slack", "dense_rollout", "lookahead_scores", "rollout_scores"]
+__all__ = ["barrier_choice", "barrier_slack", "dense_rollout", "lookahead_scores", "rollout_scores", "slack_choice"]
 
 _EPS = 1e-6  # ifds_flow's floor of distances and of Gamma - 1
 _EXP_CLIP = 30.0  # ifds_flow's bound on the exponent of eq. (9.1)
@@ -418,7 +418,19 @@ def barrier_choice(score: torch.Tensor, clearance: torch.Tensor, margin: float, 
         >>> barrier_choice(score, clearance, margin=0.6, rate=1.0)  # none safe: the farthest
         tensor([2])
     """
-    slack = barrier_slack(clearance, margin, rate)
+    return slack_choice(score, barrier_slack(clearance, margin, rate))
+
+
+def slack_choice(score: torch.Tensor, slack: torch.Tensor) -> torch.Tensor:
+    """``[*B, n]``: :func:`barrier_choice` from the candidates' :func:`barrier_slack` ``[*B, n, A]``.
+
+    Examples:
+        >>> import torch
+        >>> slack_choice(torch.tensor([[3.0, 2.0, 1.0]]), torch.tensor([[-0.1, 0.2, 0.3]]))
+        tensor([1])
+        >>> slack_choice(torch.tensor([[3.0, 2.0, 1.0]]), torch.tensor([[-0.3, -0.2, -0.2]]))  # none safe
+        tensor([1])
+    """
     safe = slack >= 0
     best_slack = slack.amax(-1, keepdim=True)
     allowed = torch.where(safe.any(-1, keepdim=True), safe, slack >= best_slack)
